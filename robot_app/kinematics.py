@@ -1,0 +1,157 @@
+"""Pinocchio kinematics of the PR2 left arm and the three points of the held object.
+
+The reduced model keeps exactly the 7 left-arm joints; every other joint is locked at the
+nominal pose of models/pr2/nominal_pose.toml (the same pose the MuJoCo model bakes in). The two
+continuous roll joints have nq = 2 in Pinocchio (cos, sin); this module takes and returns plain
+angles in rad, in ARM_JOINT_NAMES order. All positions are in the base frame (base_footprint).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pinocchio as pin
+
+from robot_app.assets import nominal_pose
+from robot_app.errors import KinematicsError
+from robot_app.types import ARM_JOINT_NAMES, N_JOINTS, N_POINTS
+from robot_app.urdf import arm_joint_limits, urdf_path
+
+if TYPE_CHECKING:
+    from robot_app.tasks import Task
+
+
+@functools.cache
+def _reduced_arm_model() -> pin.Model:
+    """The PR2 with all joints but the 7 left-arm joints locked at the nominal pose."""
+    full = pin.buildModelFromUrdf(str(urdf_path()))
+    q_locked = pin.neutral(full)
+    pose = nominal_pose()
+    locked_ids = []
+    for joint_id in range(1, full.njoints):
+        name = full.names[joint_id]
+        if name in ARM_JOINT_NAMES:
+            continue
+        joint = full.joints[joint_id]
+        value = pose.get(name, 0.0)
+        if joint.nq == 2:  # continuous joint: (cos, sin)
+            q_locked[joint.idx_q : joint.idx_q + 2] = (np.cos(value), np.sin(value))
+        else:
+            q_locked[joint.idx_q] = value
+        locked_ids.append(joint_id)
+    reduced = pin.buildReducedModel(full, locked_ids, q_locked)
+    if tuple(reduced.names[1:]) != ARM_JOINT_NAMES:
+        raise KinematicsError(f"unexpected reduced joint order {tuple(reduced.names[1:])}")
+    return reduced
+
+
+def se3_from_xyz_rpy(xyz, rpy) -> pin.SE3:
+    """Pose from a translation (m) and roll-pitch-yaw (rad, URDF convention: R = Rz Ry Rx)."""
+    return pin.SE3(pin.rpy.rpyToMatrix(*np.asarray(rpy, float)), np.asarray(xyz, float))
+
+
+class ArmKinematics:
+    """FK and Jacobians of the held object's 3 points for the PR2 left arm.
+
+    Args:
+        parent_frame: URDF link the object is rigidly attached to (e.g. l_gripper_tool_frame).
+        object_in_parent: pose of the object frame in the parent link's frame.
+        object_points: (3, 3) m, the points in the object frame (row i = point i).
+    """
+
+    def __init__(self, parent_frame: str, object_in_parent: pin.SE3, object_points) -> None:
+        model = _reduced_arm_model().copy()
+        if not model.existFrame(parent_frame):
+            raise KinematicsError(f"unknown frame {parent_frame!r}: use a link of pr2.urdf")
+        points = np.asarray(object_points, dtype=float)
+        if points.shape != (N_POINTS, 3) or not np.all(np.isfinite(points)):
+            raise KinematicsError(f"object_points must be a finite (3, 3) array, got {points.shape}")
+        parent = model.frames[model.getFrameId(parent_frame)]
+        object_pose = parent.placement * object_in_parent  # object frame in the parent joint
+        self._point_frames = []
+        for i, point in enumerate(points):
+            placement = object_pose * pin.SE3(np.eye(3), point)
+            frame = pin.Frame(f"object_point_{i}", parent.parentJoint, placement, pin.OP_FRAME)
+            self._point_frames.append(model.addFrame(frame))
+        self.model = model
+        self.data = model.createData()
+        self.object_points = points
+        self._roll_columns = [i for i, name in enumerate(ARM_JOINT_NAMES)
+                              if arm_joint_limits()[name].continuous]
+        limits = arm_joint_limits()
+        self.lower = np.array([limits[n].lower for n in ARM_JOINT_NAMES])
+        self.upper = np.array([limits[n].upper for n in ARM_JOINT_NAMES])
+
+    @classmethod
+    def from_task(cls, task: Task) -> ArmKinematics:
+        obj = task.object
+        return cls(obj.parent_frame, se3_from_xyz_rpy(obj.offset_xyz, obj.offset_rpy), obj.points)
+
+    def _pin_configuration(self, q: np.ndarray) -> np.ndarray:
+        """7 angles (rad) -> Pinocchio's nq = 9 vector (cos, sin for the continuous joints)."""
+        out = np.empty(self.model.nq)
+        for joint_id in range(1, self.model.njoints):
+            joint = self.model.joints[joint_id]
+            angle = q[joint_id - 1]
+            if joint.nq == 2:
+                out[joint.idx_q] = np.cos(angle)
+                out[joint.idx_q + 1] = np.sin(angle)
+            else:
+                out[joint.idx_q] = angle
+        return out
+
+    @staticmethod
+    def _check_q(q) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        if q.shape[-1:] != (N_JOINTS,) or q.ndim not in (1, 2):
+            raise KinematicsError(f"q must have shape (7,) or (N, 7) rad, got {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise KinematicsError("q contains NaN or inf; joint angles must be finite (rad)")
+        return q
+
+    def fk_points(self, q) -> np.ndarray:
+        """Object points in the base frame: q (7,) or (N, 7) rad -> (9,) or (N, 9) m."""
+        q = self._check_q(q)
+        batch = np.atleast_2d(q)
+        out = np.empty((batch.shape[0], 3 * N_POINTS))
+        model, data, frames = self.model, self.data, self._point_frames
+        for row, qi in enumerate(batch):
+            pin.forwardKinematics(model, data, self._pin_configuration(qi))
+            for k, frame_id in enumerate(frames):
+                out[row, 3 * k : 3 * k + 3] = pin.updateFramePlacement(model, data, frame_id).translation
+        return out[0] if q.ndim == 1 else out
+
+    def jacobian(self, q) -> np.ndarray:
+        """d fk_points / d q at one configuration q (7,) rad -> (9, 7) m/rad."""
+        q = self._check_q(q)
+        if q.ndim != 1:
+            raise KinematicsError(f"jacobian takes one configuration (7,), got {q.shape}")
+        qp = self._pin_configuration(q)
+        pin.computeJointJacobians(self.model, self.data, qp)
+        pin.updateFramePlacements(self.model, self.data)
+        rows = [
+            pin.getFrameJacobian(self.model, self.data, f, pin.LOCAL_WORLD_ALIGNED)[:3]
+            for f in self._point_frames
+        ]
+        return np.vstack(rows)
+
+    def inverse_kinematics(self, target_points, q_start, *, tolerance_m: float = 1e-4,
+                           max_iterations: int = 500, damping: float = 1e-3) -> tuple[np.ndarray, float]:
+        """Damped least-squares IK for the 9 point coordinates within the joint limits.
+
+        Returns (q, residual) where residual is the norm (m) of the 9-vector error. The roll
+        joints are continuous and stay unbounded; the others are clipped to the URDF limits.
+        """
+        target = np.asarray(target_points, float).reshape(3 * N_POINTS)
+        q = np.clip(self._check_q(q_start).copy(), self.lower, self.upper)
+        error = target - self.fk_points(q)
+        for _ in range(max_iterations):
+            if np.linalg.norm(error) < tolerance_m:
+                break
+            jac = self.jacobian(q)
+            step = jac.T @ np.linalg.solve(jac @ jac.T + damping * np.eye(3 * N_POINTS), error)
+            q = np.clip(q + step, self.lower, self.upper)
+            error = target - self.fk_points(q)
+        return q, float(np.linalg.norm(error))
