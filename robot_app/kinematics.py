@@ -70,16 +70,29 @@ class ArmKinematics:
             raise KinematicsError(f"object_points must be a finite (3, 3) array, got {points.shape}")
         parent = model.frames[model.getFrameId(parent_frame)]
         object_pose = parent.placement * object_in_parent  # object frame in the parent joint
+        self._joint_id = parent.parentJoint
         self._point_frames = []
         for i, point in enumerate(points):
             placement = object_pose * pin.SE3(np.eye(3), point)
             frame = pin.Frame(f"object_point_{i}", parent.parentJoint, placement, pin.OP_FRAME)
             self._point_frames.append(model.addFrame(frame))
+        # The points in the parent joint's frame, (3, 3): FK then needs one joint placement.
+        self._points_in_joint = np.array([object_pose.act(p) for p in points])
         self.model = model
         self.data = model.createData()
         self.object_points = points
-        self._roll_columns = [i for i, name in enumerate(ARM_JOINT_NAMES)
-                              if arm_joint_limits()[name].continuous]
+        # Index maps from the 7 angles to Pinocchio's nq = 9 vector (cos, sin for continuous).
+        self._angle_cols, self._cos_cols, self._sin_cols, self._plain_q, self._plain_cols = (
+            [], [], [], [], [])
+        for column, joint_id in enumerate(range(1, model.njoints)):
+            joint = model.joints[joint_id]
+            if joint.nq == 2:
+                self._cos_cols.append(joint.idx_q)
+                self._sin_cols.append(joint.idx_q + 1)
+                self._angle_cols.append(column)
+            else:
+                self._plain_q.append(joint.idx_q)
+                self._plain_cols.append(column)
         limits = arm_joint_limits()
         self.lower = np.array([limits[n].lower for n in ARM_JOINT_NAMES])
         self.upper = np.array([limits[n].upper for n in ARM_JOINT_NAMES])
@@ -89,17 +102,12 @@ class ArmKinematics:
         obj = task.object
         return cls(obj.parent_frame, se3_from_xyz_rpy(obj.offset_xyz, obj.offset_rpy), obj.points)
 
-    def _pin_configuration(self, q: np.ndarray) -> np.ndarray:
-        """7 angles (rad) -> Pinocchio's nq = 9 vector (cos, sin for the continuous joints)."""
-        out = np.empty(self.model.nq)
-        for joint_id in range(1, self.model.njoints):
-            joint = self.model.joints[joint_id]
-            angle = q[joint_id - 1]
-            if joint.nq == 2:
-                out[joint.idx_q] = np.cos(angle)
-                out[joint.idx_q + 1] = np.sin(angle)
-            else:
-                out[joint.idx_q] = angle
+    def _pin_configurations(self, q: np.ndarray) -> np.ndarray:
+        """(N, 7) angles (rad) -> (N, 9) Pinocchio configurations."""
+        out = np.empty((q.shape[0], self.model.nq))
+        out[:, self._plain_q] = q[:, self._plain_cols]
+        out[:, self._cos_cols] = np.cos(q[:, self._angle_cols])
+        out[:, self._sin_cols] = np.sin(q[:, self._angle_cols])
         return out
 
     @staticmethod
@@ -114,13 +122,25 @@ class ArmKinematics:
     def fk_points(self, q) -> np.ndarray:
         """Object points in the base frame: q (7,) or (N, 7) rad -> (9,) or (N, 9) m."""
         q = self._check_q(q)
-        batch = np.atleast_2d(q)
-        out = np.empty((batch.shape[0], 3 * N_POINTS))
-        model, data, frames = self.model, self.data, self._point_frames
-        for row, qi in enumerate(batch):
-            pin.forwardKinematics(model, data, self._pin_configuration(qi))
-            for k, frame_id in enumerate(frames):
-                out[row, 3 * k : 3 * k + 3] = pin.updateFramePlacement(model, data, frame_id).translation
+        model, data, joint_id = self.model, self.data, self._joint_id
+        if q.ndim == 1:  # the control loop's case: skip the batch machinery (~10 µs)
+            configuration = np.empty(model.nq)
+            configuration[self._plain_q] = q[self._plain_cols]
+            configuration[self._cos_cols] = np.cos(q[self._angle_cols])
+            configuration[self._sin_cols] = np.sin(q[self._angle_cols])
+            pin.forwardKinematics(model, data, configuration)
+            placement = data.oMi[joint_id]
+            return (self._points_in_joint @ placement.rotation.T + placement.translation).ravel()
+        configurations = self._pin_configurations(q)
+        # Only the parent joint's placement is read per configuration; the 3 points are then
+        # moved in one vectorised step (the Python loop is the cost: ~3 µs per configuration).
+        placements = np.empty((configurations.shape[0], 4, 4))
+        for row, configuration in enumerate(configurations):
+            pin.forwardKinematics(model, data, configuration)
+            placements[row] = data.oMi[joint_id].homogeneous
+        points = (np.einsum("nij,kj->nki", placements[:, :3, :3], self._points_in_joint)
+                  + placements[:, None, :3, 3])
+        out = points.reshape(-1, 3 * N_POINTS)
         return out[0] if q.ndim == 1 else out
 
     def jacobian(self, q) -> np.ndarray:
@@ -128,7 +148,7 @@ class ArmKinematics:
         q = self._check_q(q)
         if q.ndim != 1:
             raise KinematicsError(f"jacobian takes one configuration (7,), got {q.shape}")
-        qp = self._pin_configuration(q)
+        qp = self._pin_configurations(q[None])[0]
         pin.computeJointJacobians(self.model, self.data, qp)
         pin.updateFramePlacements(self.model, self.data)
         rows = [

@@ -1,0 +1,132 @@
+"""robot-app: the command line.
+
+    robot-app models build [--out DIR]     export the PR2 model and every task scene as MJCF
+    robot-app tasks list                   the tasks in tasks/
+    robot-app tasks check FILE|NAME        validate a task; reachability and start distance
+    robot-app demo [TASK ...]              one scripted episode per task on MuJoCo (headless)
+
+Bad input prints one clear message and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from robot_app.errors import RobotAppError
+
+EXIT_BAD_INPUT = 2
+
+
+def _cmd_models_build(args: argparse.Namespace) -> int:
+    from robot_app.assets import robot_spec
+    from robot_app.paths import models_dir
+    from robot_app.scenes import export_scene
+    from robot_app.tasks import available_tasks, load_task
+
+    out = Path(args.out) if args.out else models_dir() / "build"
+    out.mkdir(parents=True, exist_ok=True)
+    robot = out / "pr2_left_arm.xml"
+    robot.write_text(robot_spec().to_xml(), encoding="utf-8")
+    print(f"wrote {robot}")
+    for name in available_tasks():
+        print(f"wrote {export_scene(load_task(name), out)}")
+    print("note: MJCF export rounds to 6 significant digits; robot_app itself builds the exact "
+          "model in memory from example-robot-data on every load.")
+    return 0
+
+
+def _cmd_tasks_list(args: argparse.Namespace) -> int:
+    from robot_app.tasks import available_tasks, load_task
+
+    for name in available_tasks():
+        task = load_task(name)
+        print(f"{name:16s} horizon {task.control.horizon_steps:3d} steps at "
+              f"{task.control.rate_hz:g} Hz, success < {task.success_threshold_m:g} m  "
+              f"{task.description}")
+    return 0
+
+
+def _cmd_tasks_check(args: argparse.Namespace) -> int:
+    from robot_app.checks import REACH_TOLERANCE_M, check_task
+    from robot_app.tasks import load_task
+
+    report = check_task(load_task(args.task))
+    if args.json:
+        print(json.dumps(report.as_dict(), indent=2))
+    else:
+        print(f"{report.task}: valid")
+        verdict = "reachable" if report.target_reachable else "NOT reachable"
+        print(f"  target {verdict} (IK residual {report.ik_residual_m:.2e} m, "
+              f"tolerance {REACH_TOLERANCE_M:g} m)")
+        print(f"  start distance {report.start_distance_m:.4f} m, "
+              f"success threshold {report.success_threshold_m:g} m")
+        print(f"  contacts at the initial configuration: {report.contacts_at_start}")
+    if not report.target_reachable:
+        print(f"error: the target of {report.task} is not reachable within the joint limits; "
+              "move the target or the fixture closer to the arm", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from robot_app.scripted import run_scripted_episode
+    from robot_app.tasks import available_tasks, load_task
+
+    names = args.tasks or available_tasks()
+    results = [run_scripted_episode(load_task(name), seed=args.seed) for name in names]
+    if args.json:
+        print(json.dumps([r.__dict__ for r in results], indent=2))
+        return 0
+    print("scripted episode per task (MuJoCo, 10 Hz torque control; the learner replaces it)")
+    print(f"{'task':16s} {'start d (m)':>12s} {'final d (m)':>12s} {'threshold':>10s} "
+          f"{'robot time':>10s}  result")
+    for r in results:
+        threshold = load_task(r.task).success_threshold_m
+        print(f"{r.task:16s} {r.start_distance_m:12.4f} {r.final_distance_m:12.4f} "
+              f"{threshold:10.4f} {r.robot_time_s:9.1f}s  {'success' if r.success else 'miss'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="robot-app",
+        description="Teach a PR2 arm contact-rich skills with asynchronous model-based RL.",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    models = commands.add_parser("models", help="the PR2 MuJoCo model and task scenes")
+    models_commands = models.add_subparsers(dest="models_command", required=True)
+    build = models_commands.add_parser("build", help="export the model and scenes as MJCF")
+    build.add_argument("--out", help="output folder (default: models/pr2/build)")
+    build.set_defaults(handler=_cmd_models_build)
+
+    tasks = commands.add_parser("tasks", help="task definitions in tasks/")
+    tasks_commands = tasks.add_subparsers(dest="tasks_command", required=True)
+    tasks_commands.add_parser("list", help="list the tasks").set_defaults(handler=_cmd_tasks_list)
+    check = tasks_commands.add_parser("check", help="validate a task file and its target")
+    check.add_argument("task", help="a task name in tasks/ or a path to a .toml file")
+    check.add_argument("--json", action="store_true", help="print the report as JSON")
+    check.set_defaults(handler=_cmd_tasks_check)
+
+    demo = commands.add_parser("demo", help="one scripted episode per task, headless on MuJoCo")
+    demo.add_argument("tasks", nargs="*", help="task names or paths (default: all in tasks/)")
+    demo.add_argument("--seed", type=int, default=None, help="seed for the reset noise")
+    demo.add_argument("--json", action="store_true", help="print results as JSON")
+    demo.set_defaults(handler=_cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.handler(args)
+    except RobotAppError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())
