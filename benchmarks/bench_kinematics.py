@@ -58,8 +58,8 @@ class Counts:
     sim_repeats: int  # repeats of the scene (and as many of the bare robot)
 
 
-DEFAULT_COUNTS = Counts(single_calls=2000, single_repeats=7, batch_repeats=5,
-                        sim_periods=200, sim_repeats=5)
+DEFAULT_COUNTS = Counts(single_calls=2000, single_repeats=9, batch_repeats=5,
+                        sim_periods=300, sim_repeats=7)
 QUICK_COUNTS = Counts(single_calls=300, single_repeats=3, batch_repeats=3,
                       sim_periods=20, sim_repeats=3)
 

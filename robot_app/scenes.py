@@ -21,7 +21,7 @@ from robot_app.tasks import LegoStackingScene, ShapeMatchingScene, Task
 
 HELD_OBJECT_BODY = "held_object"
 FIXTURE_BODY = "fixture"
-HELD_OBJECT_MASS_KG = 0.05
+HELD_OBJECT_MASS_KG = 0.05  # peg or brick; gravity-compensated like the arm it hangs on
 TABLE_HALF_SIZE_XY = (0.25, 0.4)  # m
 FIXTURE_RGBA = (0.55, 0.4, 0.25, 1.0)
 OBJECT_RGBA = (0.1, 0.45, 0.85, 1.0)
@@ -101,9 +101,6 @@ def scene_spec(task: Task) -> mujoco.MjSpec:
     offset = se3_from_xyz_rpy(obj.offset_xyz, obj.offset_rpy)
     held = spec.body(obj.parent_frame).add_body(name=HELD_OBJECT_BODY, pos=offset.translation,
                                                  quat=_quat(offset.rotation), gravcomp=1.0)
-    held.mass = HELD_OBJECT_MASS_KG
-    held.inertia = [1e-5, 1e-5, 1e-5]
-    held.explicitinertial = True
 
     if isinstance(task.scene, (ShapeMatchingScene, LegoStackingScene)):
         goal = se3_from_xyz_rpy(task.target.object_xyz, task.target.object_rpy or (0, 0, 0))
@@ -115,6 +112,10 @@ def scene_spec(task: Task) -> mujoco.MjSpec:
         else:
             _add_hollow_brick(held, task.scene)
             depth = _add_base_brick(fixture, task.scene)
+        # The held object's mass is spread over its geoms (inertia then follows their shapes).
+        held_geoms = list(held.geoms)
+        for geom in held_geoms:
+            geom.mass = HELD_OBJECT_MASS_KG / len(held_geoms)
         # A table from the floor up to the bottom of the fixture (assumes an upright fixture).
         top = goal.translation[2] - depth
         hx, hy = TABLE_HALF_SIZE_XY

@@ -8,11 +8,23 @@ per-joint torque limits, the reward weights and the success threshold. Load with
 from __future__ import annotations
 
 import functools
+import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import Field, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    BeforeValidator,
+    Field,
+    Strict,
+    ValidationError,
+    ValidatorFunctionWrapHandler,
+    WrapValidator,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from robot_app.config import FiniteFloat, FrozenModel, PositiveFloat, load_toml_model
 from robot_app.errors import ConfigError
@@ -21,29 +33,119 @@ from robot_app.rewards import RewardWeights
 from robot_app.types import ARM_JOINT_NAMES
 from robot_app.urdf import arm_joint_limits
 
-Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
-JointValues = dict[str, FiniteFloat]
+# TOML values are typed, so a number must be written as a number: Strict refuses `true` (which
+# lax validation reads as 1.0) and quoted numbers such as "10". Ints are accepted as floats.
+Finite = Annotated[FiniteFloat, Strict()]
+Positive = Annotated[PositiveFloat, Strict()]
+SCENE_KINDS = ("reach", "shape_matching", "lego_stacking")
 
 
-def _check_joint_keys(values: dict[str, float], what: str) -> dict[str, float]:
-    missing = [n for n in ARM_JOINT_NAMES if n not in values]
-    unknown = [n for n in values if n not in ARM_JOINT_NAMES]
-    if missing or unknown:
-        raise ValueError(
-            f"{what} must give exactly the 7 arm joints {list(ARM_JOINT_NAMES)}; "
-            f"missing {missing}, unknown {unknown}"
-        )
-    return values
+# --- errors with a field path ---------------------------------------------------------------
+# Raising a ValidationError inside a validator nests its locations under the field's, so each
+# problem below is reported at its own dotted path (control.torque_limits_nm.l_wrist_roll_joint).
 
 
-def _check_within_limits(values: dict[str, float], what: str) -> dict[str, float]:
-    limits = arm_joint_limits()
-    for name, value in values.items():
-        lim = limits[name]
-        if not lim.lower <= value <= lim.upper:
-            raise ValueError(f"{what}.{name} = {value} rad is outside the URDF range "
-                             f"[{lim.lower}, {lim.upper}] rad")
-    return values
+def _problem(loc: tuple[str | int, ...], kind: str, message: str, given: Any) -> InitErrorDetails:
+    return InitErrorDetails(type=PydanticCustomError(kind, "{message}", {"message": message}),
+                            loc=loc, input=given)
+
+
+def _rewrapped(exc: ValidationError, strip_first: Any = None) -> list[InitErrorDetails]:
+    """The problems of `exc` as they are (optionally without a leading location part)."""
+    problems = []
+    for error in exc.errors():
+        loc = tuple(error["loc"])
+        if loc and strip_first is not None and loc[0] == strip_first:
+            loc = loc[1:]
+        problems.append(_problem(loc, error["type"], error["msg"], error.get("input")))
+    return problems
+
+
+def _raise(problems: list[InitErrorDetails]) -> None:
+    if problems:
+        raise ValidationError.from_exception_data("task", problems)
+
+
+def _three(what: str):
+    """Refuse anything but a list of exactly 3 items, saying what the 3 items are."""
+
+    def check(value: Any) -> Any:
+        if not isinstance(value, (list, tuple)):
+            raise PydanticCustomError("three_items", f"must be a list of 3 {what}")
+        if len(value) != 3:
+            raise PydanticCustomError("three_items", f"must be a list of 3 {what}, got "
+                                      f"{len(value)} item(s)")
+        return value
+
+    return BeforeValidator(check)
+
+
+def _numbers_only(value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
+    """Refuse booleans and strings in a table of numbers (such as [reward]), reporting every
+    such field together with the table's own problems."""
+    if not isinstance(value, dict):
+        return handler(value)
+    bad = {k: v for k, v in value.items() if isinstance(v, (bool, str))}
+    problems = [_problem((k,), "float_type", "Input should be a valid number", v)
+                for k, v in bad.items()]
+    try:
+        result = handler({k: v for k, v in value.items() if k not in bad})
+    except ValidationError as exc:
+        problems += _rewrapped(exc)
+    _raise(problems)
+    return result
+
+
+Vec3 = Annotated[tuple[Finite, Finite, Finite], _three("numbers [x, y, z]")]
+_ARM_JOINTS = ", ".join(ARM_JOINT_NAMES)
+
+
+def _joint_table(check: Callable[[str, float], str | None]):
+    """A table of exactly the 7 arm joints, each a finite number passing `check` (which returns
+    a problem or None). Reports every missing, unknown, malformed and out-of-range joint."""
+
+    def validate(values: Any, handler: ValidatorFunctionWrapHandler) -> dict[str, float]:
+        problems = []
+        if isinstance(values, dict):
+            problems += [_problem((n,), "missing", "required field is missing", None)
+                         for n in ARM_JOINT_NAMES if n not in values]
+            problems += [_problem((n,), "unknown_joint",
+                                  f"not a PR2 left-arm joint (the arm joints are {_ARM_JOINTS})",
+                                  values[n])
+                         for n in values if n not in ARM_JOINT_NAMES]
+        result = None
+        try:
+            result = handler(values)
+        except ValidationError as exc:
+            problems += _rewrapped(exc)
+        if isinstance(values, dict):  # check the well-formed values even if others are not
+            for name, value in values.items():
+                well_formed = type(value) in (int, float) and math.isfinite(value)
+                message = check(name, value) if well_formed and name in ARM_JOINT_NAMES else None
+                if message:
+                    problems.append(_problem((name,), "joint_limit", message, value))
+        _raise(problems)
+        return result
+
+    return WrapValidator(validate)
+
+
+def _within_range(name: str, value: float) -> str | None:
+    lim = arm_joint_limits()[name]
+    if lim.lower <= value <= lim.upper:
+        return None
+    return f"outside the URDF range [{lim.lower}, {lim.upper}] rad"
+
+
+def _within_effort(name: str, value: float) -> str | None:
+    effort = arm_joint_limits()[name].effort
+    if 0.0 < value <= effort:
+        return None
+    return f"must be > 0 and <= the URDF effort {effort} N·m"
+
+
+JointPositions = Annotated[dict[str, Finite], _joint_table(_within_range)]  # rad
+TorqueLimits = Annotated[dict[str, Finite], _joint_table(_within_effort)]  # N·m
 
 
 class ReachScene(FrozenModel):
@@ -56,20 +158,28 @@ class ShapeMatchingScene(FrozenModel):
     """A box on a table with a plus-shaped hole; the matching plus-shaped peg is held."""
 
     kind: Literal["shape_matching"]
-    arm_width_m: PositiveFloat = 0.02  # width of each bar of the plus-shaped peg
-    arm_span_m: PositiveFloat = 0.06  # tip-to-tip length of each bar
-    peg_length_m: PositiveFloat = 0.08
-    clearance_m: Annotated[float, Field(gt=0.0, le=0.005)] = 0.003  # per side, peg to hole wall
-    hole_depth_m: PositiveFloat = 0.04
-    box_width_m: PositiveFloat = 0.16
-    box_floor_m: PositiveFloat = 0.02  # thickness under the hole
+    arm_width_m: Positive = 0.02  # width of each bar of the plus-shaped peg
+    arm_span_m: Positive = 0.06  # tip-to-tip length of each bar
+    peg_length_m: Positive = 0.08
+    # per side, peg to hole wall
+    clearance_m: Annotated[float, Strict(), Field(gt=0.0, le=0.005)] = 0.003
+    hole_depth_m: Positive = 0.04
+    box_width_m: Positive = 0.16
+    box_floor_m: Positive = 0.02  # thickness under the hole
 
     @model_validator(mode="after")
     def _fits(self):
+        problems = []
         if self.arm_width_m >= self.arm_span_m:
-            raise ValueError("arm_width_m must be smaller than arm_span_m")
+            problems.append(_problem(("arm_width_m",), "geometry",
+                                     f"must be smaller than arm_span_m = {self.arm_span_m} m",
+                                     self.arm_width_m))
         if self.arm_span_m + 2 * self.clearance_m >= self.box_width_m:
-            raise ValueError("the hole (arm_span_m + 2 clearance_m) must fit inside box_width_m")
+            problems.append(_problem(("box_width_m",), "geometry",
+                                     "must be larger than the hole (arm_span_m + 2 clearance_m = "
+                                     f"{self.arm_span_m + 2 * self.clearance_m} m)",
+                                     self.box_width_m))
+        _raise(problems)
         return self
 
 
@@ -77,12 +187,13 @@ class LegoStackingScene(FrozenModel):
     """A 2x2 base brick with studs on a table; a hollow 2x2 brick held, to seat over the studs."""
 
     kind: Literal["lego_stacking"]
-    stud_pitch_m: PositiveFloat = 0.016
-    stud_radius_m: PositiveFloat = 0.0048
-    stud_height_m: PositiveFloat = 0.0034
-    brick_height_m: PositiveFloat = 0.0192
-    wall_thickness_m: PositiveFloat = 0.002
-    clearance_m: Annotated[float, Field(gt=0.0, le=0.002)] = 0.001  # studs to inner walls
+    stud_pitch_m: Positive = 0.016
+    stud_radius_m: Positive = 0.0048
+    stud_height_m: Positive = 0.0034
+    brick_height_m: Positive = 0.0192
+    wall_thickness_m: Positive = 0.002
+    # studs to the inner walls of the held brick
+    clearance_m: Annotated[float, Strict(), Field(gt=0.0, le=0.002)] = 0.001
 
     @property
     def brick_half_width_m(self) -> float:
@@ -97,56 +208,43 @@ class HeldObject(FrozenModel):
     parent_frame: str = "l_gripper_tool_frame"  # URDF link the object is rigidly attached to
     offset_xyz: Vec3 = (0.0, 0.0, 0.0)  # m, object frame origin in the parent frame
     offset_rpy: Vec3 = (0.0, 0.0, 0.0)  # rad, object frame orientation in the parent frame
-    points: tuple[Vec3, Vec3, Vec3]  # m, object frame
+    points: Annotated[tuple[Vec3, Vec3, Vec3], _three("points [x, y, z]")]  # m, object frame
 
 
 class Target(FrozenModel):
     """Exactly one of: a joint configuration whose FK gives the target points, or the goal pose
     of the object frame in the base frame (the fixture is placed at it)."""
 
-    joint_positions: JointValues | None = None  # rad
+    joint_positions: JointPositions | None = None  # rad
     object_xyz: Vec3 | None = None  # m, base frame
     object_rpy: Vec3 | None = None  # rad, base frame
 
     @model_validator(mode="after")
     def _exactly_one(self):
         by_pose = self.object_xyz is not None
-        if (self.joint_positions is not None) == by_pose:
-            raise ValueError("give either joint_positions or object_xyz (+ object_rpy), not both")
+        if self.joint_positions is not None and by_pose:
+            _raise([_problem((), "target_kind", "give either joint_positions or object_xyz "
+                             "(+ object_rpy), not both", {})])
+        if self.joint_positions is None and not by_pose:
+            _raise([_problem((), "target_kind", "give the target as joint_positions (a table of "
+                             "the 7 arm joints) or as object_xyz (+ object_rpy), the goal pose "
+                             "of the object", {})])
         if self.object_rpy is not None and not by_pose:
-            raise ValueError("object_rpy needs object_xyz")
-        if self.joint_positions is not None:
-            _check_joint_keys(self.joint_positions, "target.joint_positions")
-            _check_within_limits(self.joint_positions, "target.joint_positions")
+            _raise([_problem(("object_rpy",), "target_kind",
+                             "object_rpy needs object_xyz (it is the goal pose's orientation)",
+                             self.object_rpy)])
         return self
 
 
 class Initial(FrozenModel):
-    joint_positions: JointValues  # rad
-    noise_rad: Annotated[float, Field(ge=0.0, le=0.5)] = 0.0  # uniform ± per joint at reset
-
-    @field_validator("joint_positions")
-    @classmethod
-    def _joints(cls, values):
-        return _check_within_limits(_check_joint_keys(values, "initial.joint_positions"),
-                                    "initial.joint_positions")
+    joint_positions: JointPositions  # rad
+    noise_rad: Annotated[float, Strict(), Field(ge=0.0, le=0.5)] = 0.0  # uniform ± per joint
 
 
 class Control(FrozenModel):
-    rate_hz: PositiveFloat = 10.0
-    horizon_steps: Annotated[int, Field(gt=0, le=10_000)]
-    torque_limits_nm: JointValues  # N·m, per joint, never above the URDF effort
-
-    @field_validator("torque_limits_nm")
-    @classmethod
-    def _limits(cls, values):
-        _check_joint_keys(values, "control.torque_limits_nm")
-        efforts = arm_joint_limits()
-        for name, value in values.items():
-            if not 0.0 < value <= efforts[name].effort:
-                raise ValueError(f"control.torque_limits_nm.{name} = {value} N·m must be > 0 and "
-                                 f"<= the URDF effort {efforts[name].effort} N·m")
-        return values
+    rate_hz: Positive = 10.0
+    horizon_steps: Annotated[int, Strict(), Field(gt=0, le=10_000)]
+    torque_limits_nm: TorqueLimits  # N·m, per joint, never above the URDF effort
 
 
 class Task(FrozenModel):
@@ -160,10 +258,38 @@ class Task(FrozenModel):
     target: Target
     initial: Initial
     control: Control
-    reward: RewardWeights = RewardWeights()
-    success_threshold_m: PositiveFloat
+    reward: Annotated[RewardWeights, WrapValidator(_numbers_only)] = RewardWeights()
+    success_threshold_m: Positive
 
     source: Path | None = Field(default=None, exclude=True)  # set by load_task
+
+    @field_validator("schema_version", mode="before")
+    @classmethod
+    def _version(cls, value):
+        if type(value) is not int or value != 1:
+            raise PydanticCustomError("schema_version", "unsupported schema_version: this version "
+                                      "of robot_app reads only schema_version = 1")
+        return value
+
+    @field_validator("scene", mode="wrap")
+    @classmethod
+    def _scene(cls, value, handler: ValidatorFunctionWrapHandler):
+        # Report scene problems at the fields as written (scene.clearance_m), without the
+        # union's tag (scene.shape_matching.clearance_m), and a bad kind at scene.kind.
+        kinds = ", ".join(repr(k) for k in SCENE_KINDS)
+        if isinstance(value, dict):
+            if "kind" not in value:
+                _raise([_problem(("kind",), "scene_kind", f"required field is missing: one of "
+                                 f"{kinds}", value)])
+            if not isinstance(value["kind"], str) or value["kind"] not in SCENE_KINDS:
+                _raise([_problem(("kind",), "scene_kind", f"must be one of {kinds}",
+                                 value["kind"])])
+        try:
+            return handler(value)
+        except ValidationError as exc:
+            _raise(_rewrapped(exc, strip_first=value.get("kind") if isinstance(value, dict)
+                              else None))
+            raise
 
     @property
     def joint_names(self) -> tuple[str, ...]:

@@ -1,0 +1,117 @@
+"""Model assets tested like code (MuJoCo Menagerie style): every scene compiles, holds still at
+zero torque, steps under noisy torques without warnings, and its geometry is what the task says."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from robot_app.assets import TIMESTEP_S, robot_spec, srdf_disabled_collision_pairs
+from robot_app.scenes import export_scene, load_scene_model
+from robot_app.sim import ArmSim
+from robot_app.tasks import load_task
+from robot_app.types import ARM_JOINT_NAMES
+from robot_app.urdf import arm_joint_limits
+
+
+def test_the_robot_has_exactly_the_seven_left_arm_joints_each_with_a_torque_motor():
+    model = robot_spec().compile()
+    assert tuple(model.joint(i).name for i in range(model.njnt)) == ARM_JOINT_NAMES
+    assert model.nu == 7
+    for name in ARM_JOINT_NAMES:
+        actuator = model.actuator(name.removesuffix("_joint"))
+        assert model.joint(actuator.trnid[0]).name == name
+        effort = arm_joint_limits()[name].effort
+        np.testing.assert_allclose(actuator.ctrlrange, [-effort, effort])
+        assert actuator.gainprm[0] == 1.0 and actuator.biastype == mujoco.mjtBias.mjBIAS_NONE
+    assert model.opt.timestep == TIMESTEP_S == 0.002
+
+
+def test_the_base_footprint_is_the_world_origin_and_every_body_is_gravity_compensated():
+    model = robot_spec().compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    np.testing.assert_array_equal(data.body("base_footprint").xpos, np.zeros(3))
+    assert np.all(model.body_gravcomp[1:] == 1.0)
+
+
+def test_the_srdf_collision_pairs_are_excluded():
+    model = robot_spec().compile()
+    assert model.nexclude >= len(srdf_disabled_collision_pairs()) * 0.9
+    pairs = {(int(model.exclude_signature[i]) >> 16, int(model.exclude_signature[i]) & 0xFFFF)
+             for i in range(model.nexclude)}
+    shoulder, upper_arm = model.body("l_shoulder_pan_link").id, model.body("l_shoulder_lift_link").id
+    assert (min(shoulder, upper_arm), max(shoulder, upper_arm)) in pairs
+
+
+def test_every_scene_has_the_object_and_target_sites(task):
+    model = load_scene_model(task)
+    for i in range(3):
+        assert model.site(f"object_point_{i}").bodyid == model.body("held_object").id
+        assert model.site(f"target_point_{i}").bodyid == 0  # fixed in the world
+    sim = ArmSim(task)
+    sim.reset(task.initial_q)
+    np.testing.assert_allclose(sim.target_points(), task.target_points.ravel(), atol=1e-12)
+
+
+def test_every_scene_starts_without_contacts(task):
+    sim = ArmSim(task)
+    sim.reset(task.initial_q)
+    assert sim.data.ncon == 0
+
+
+def test_every_scene_holds_still_at_zero_torque_for_two_seconds(task):
+    sim = ArmSim(task)
+    sim.reset(task.initial_q)
+    for _ in range(20):  # 20 control periods of 0.1 s
+        sim.step(np.zeros(7))
+    assert sim.time_s == pytest.approx(2.0)
+    assert np.max(np.abs(sim.q - task.initial_q)) < 1e-6
+
+
+def test_every_scene_steps_two_seconds_of_noisy_torques_without_warnings_or_nan(task):
+    sim = ArmSim(task)
+    rng = np.random.default_rng(0)
+    limits = np.array([arm_joint_limits()[n].effort for n in ARM_JOINT_NAMES])
+    sim.reset(task.initial_q)
+    for _ in range(20):
+        sim.step(rng.uniform(-0.3, 0.3, 7) * limits)
+        assert np.all(np.isfinite(sim.observation()))
+    assert np.all(sim.data.warning.number == 0), sim.data.warning.number
+
+
+def test_the_shape_matching_peg_fits_its_hole_with_at_most_5_mm_clearance():
+    task = load_task("shape_matching")
+    model = load_scene_model(task)
+    bar = model.geom("peg_bar_x").size  # half sizes (m)
+    end = model.geom("box_end_x+1")
+    hole_half_span = model.geom_pos[end.id][0] - model.geom_size[end.id][0]
+    corner = model.geom("box_corner_+1+1")
+    hole_half_width = model.geom_pos[corner.id][0] - model.geom_size[corner.id][0]
+    span_clearance, width_clearance = hole_half_span - bar[0], hole_half_width - bar[1]
+    assert 0 < span_clearance <= 0.005 and 0 < width_clearance <= 0.005
+    assert span_clearance == pytest.approx(task.scene.clearance_m)
+
+
+def test_the_lego_brick_seats_over_the_studs_with_at_most_2_mm_clearance():
+    model = load_scene_model(load_task("lego_stacking"))
+    wall = model.geom("brick_wall_x+1")
+    inner = model.geom_pos[wall.id][1] - model.geom_size[wall.id][1]
+    stud = model.geom("stud_+1+1")
+    stud_outer = model.geom_pos[stud.id][1] + model.geom_size[stud.id][0]
+    assert 0 < inner - stud_outer <= 0.002
+    cavity_height = 2 * model.geom_size[wall.id][2]
+    assert cavity_height > 2 * model.geom_size[stud.id][1]  # studs fit under the top plate
+
+
+def test_the_exported_mjcf_compiles_to_the_in_memory_model_up_to_its_rounding(task, tmp_path):
+    path = export_scene(task, tmp_path)
+    exported = mujoco.MjModel.from_xml_path(str(path))
+    exact = load_scene_model(task)
+    assert (exported.nbody, exported.ngeom, exported.nu, exported.nsite) == (
+        exact.nbody, exact.ngeom, exact.nu, exact.nsite)
+    np.testing.assert_allclose(exported.body_pos, exact.body_pos, atol=1e-5)
+    np.testing.assert_allclose(exported.site_pos, exact.site_pos, atol=1e-5)
+    np.testing.assert_allclose(exported.body_mass, exact.body_mass, atol=1e-4)
+    np.testing.assert_array_equal(exported.body_gravcomp[1:], exact.body_gravcomp[1:])
