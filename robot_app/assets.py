@@ -11,7 +11,9 @@ Derivation (also in models/pr2/README.md):
     options the URDF needs (balanced inertias, visuals kept, static bodies not fused);
  2. lock every joint except the 7 left-arm joints at the nominal pose by folding its
     displacement into the child body's pose, then delete it (and the gripper mimic equalities);
- 3. exclude contacts between the link pairs the SRDF disables (the raw model self-collides at q=0);
+    delete the empty frame-only links;
+ 3. exclude contacts between the link pairs the SRDF disables (the raw model self-collides at
+    q=0), and let the compiler fuse the links that no longer move into their parents;
  4. gravity-compensate every body (the real PR2 arm is passively counterbalanced);
  5. one torque motor per arm joint, named after the joint, ctrlrange = ±URDF effort (N·m);
  6. 2 ms timestep (10 Hz control = 50 physics steps per action).
@@ -108,6 +110,51 @@ def _lock_joint(spec: mujoco.MjSpec, joint: mujoco.MjsJoint, position: float) ->
     spec.delete(joint)
 
 
+# Links marked with a site of the same name (bodies may be fused away at compile time; sites
+# stay): where the object hangs, and reference points to compare against Pinocchio.
+KEPT_FRAMES = frozenset({"base_footprint", "torso_lift_link", "head_tilt_link",
+                         "l_gripper_tool_frame", "r_gripper_tool_frame"})
+
+
+def _prune_empty_bodies(spec: mujoco.MjSpec) -> None:
+    """Delete leaf bodies with nothing in them (sensor and camera frames of the URDF).
+
+    They carry no geometry, mass or joint, so physics is unchanged, and each physics step gets
+    cheaper (kinematics runs over every body).
+    """
+    pruned = True
+    while pruned:
+        pruned = False
+        for body in list(spec.bodies)[1:]:
+            empty = not (body.bodies or body.geoms or body.sites or body.joints or body.cameras)
+            if empty and body.mass == 0.0 and body.name not in KEPT_FRAMES:
+                spec.delete(body)
+                pruned = True
+
+
+def _moving_bodies(spec: mujoco.MjSpec) -> list:
+    """Bodies with a joint on their path from the world (the left arm and what it carries)."""
+    moving, stack = [], [(spec.worldbody, False)]
+    while stack:
+        body, below_joint = stack.pop()
+        below_joint = below_joint or bool(body.joints)
+        if below_joint:
+            moving.append(body)
+        stack.extend((child, below_joint) for child in body.bodies)
+    return moving
+
+
+def _rigid_groups(spec: mujoco.MjSpec) -> dict[str, str]:
+    """Body name -> name of the nearest ancestor-or-self with a joint ("world" if none)."""
+    groups, stack = {}, [(spec.worldbody, "world")]
+    while stack:
+        body, group = stack.pop()
+        group = body.name if body.joints else group
+        groups[body.name] = group
+        stack.extend((child, group) for child in body.bodies)
+    return groups
+
+
 def robot_spec() -> mujoco.MjSpec:
     """A fresh MjSpec of the PR2 with only the 7 left-arm joints free and actuated."""
     spec = mujoco.MjSpec.from_string(_prepared_urdf_text())
@@ -126,17 +173,27 @@ def robot_spec() -> mujoco.MjSpec:
         if joint.name not in ARM_JOINT_NAMES:
             _lock_joint(spec, joint, pose.get(joint.name, 0.0))
 
-    body_names = {body.name for body in spec.bodies}
+    _prune_empty_bodies(spec)
+    for name in sorted(KEPT_FRAMES):  # sites survive fusion; bodies named here may not
+        spec.body(name).add_site(name=name, size=(0.005, 0, 0), group=4)
+
+    # Excludes only matter between bodies that can move relative to each other: MuJoCo never
+    # collides two bodies of one rigid group. Keeping only those lets the compiler fuse the
+    # static links into their parents (fusestatic skips bodies that an exclude names), which
+    # makes each physics step about 1.5x faster with identical physics.
+    group = _rigid_groups(spec)
     extra = _nominal_pose_file().contact_excludes
-    missing = {name for pair in extra for name in pair} - body_names
+    missing = {name for pair in extra for name in pair} - set(group)
     if missing:
         raise AssetError(f"nominal_pose.toml contact_excludes names unknown links {sorted(missing)}")
     for link1, link2 in srdf_disabled_collision_pairs() + extra:
-        if link1 in body_names and link2 in body_names:
+        if link1 in group and link2 in group and group[link1] != group[link2]:
             spec.add_exclude(bodyname1=link1, bodyname2=link2)
-
-    for body in spec.bodies:
-        body.gravcomp = 1.0  # passive counterbalance: zero torque holds the arm
+    spec.compiler.fusestatic = True
+    # Passive counterbalance: zero torque holds the arm. Only the moving bodies need it; on the
+    # ~60 bodies welded to the world it would only cost time in every physics step.
+    for body in _moving_bodies(spec):
+        body.gravcomp = 1.0
 
     limits = arm_joint_limits()
     for name in ARM_JOINT_NAMES:

@@ -120,14 +120,23 @@ def _joint_table(check: Callable[[str, float], str | None]):
             problems += _rewrapped(exc)
         if isinstance(values, dict):  # check the well-formed values even if others are not
             for name, value in values.items():
-                well_formed = type(value) in (int, float) and math.isfinite(value)
-                message = check(name, value) if well_formed and name in ARM_JOINT_NAMES else None
+                usable = name in ARM_JOINT_NAMES and _is_finite_number(value)
+                message = check(name, value) if usable else None
                 if message:
                     problems.append(_problem((name,), "joint_limit", message, value))
         _raise(problems)
         return result
 
     return WrapValidator(validate)
+
+
+def _is_finite_number(value: Any) -> bool:
+    if type(value) not in (int, float):  # bool and str are refused by the strict schema
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int too large for a float
+        return False
 
 
 def _within_range(name: str, value: float) -> str | None:

@@ -39,7 +39,7 @@ def test_pinocchio_locks_the_same_nominal_pose_as_mujoco_for_the_rest_of_the_rob
     sim.reset(np.zeros(7))
     for link in ("torso_lift_link", "r_gripper_tool_frame", "head_tilt_link", "l_gripper_tool_frame"):
         pin_pos = data.oMf[model.getFrameId(link)].translation
-        np.testing.assert_allclose(pin_pos, sim.data.body(link).xpos, atol=1e-9, err_msg=link)
+        np.testing.assert_allclose(pin_pos, sim.data.site(link).xpos, atol=1e-9, err_msg=link)
 
 
 def test_single_and_batched_fk_give_the_same_points(task):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from robot_app.assets import TIMESTEP_S, robot_spec, srdf_disabled_collision_pairs
-from robot_app.scenes import export_scene, load_scene_model
+from robot_app.scenes import export_scene, load_scene_model, scene_spec
 from robot_app.sim import ArmSim
 from robot_app.tasks import load_task
 from robot_app.types import ARM_JOINT_NAMES
@@ -28,17 +28,21 @@ def test_the_robot_has_exactly_the_seven_left_arm_joints_each_with_a_torque_moto
     assert model.opt.timestep == TIMESTEP_S == 0.002
 
 
-def test_the_base_footprint_is_the_world_origin_and_every_body_is_gravity_compensated():
+def test_the_base_footprint_is_the_world_origin_and_every_moving_body_is_gravity_compensated():
     model = robot_spec().compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    np.testing.assert_array_equal(data.body("base_footprint").xpos, np.zeros(3))
-    assert np.all(model.body_gravcomp[1:] == 1.0)
+    np.testing.assert_array_equal(data.site("base_footprint").xpos, np.zeros(3))
+    moving = [b for b in range(1, model.nbody) if model.body_weldid[b] != 0]
+    assert len(moving) >= 7
+    assert all(model.body_gravcomp[b] == 1.0 for b in moving)
 
 
 def test_the_srdf_collision_pairs_are_excluded():
     model = robot_spec().compile()
-    assert model.nexclude >= len(srdf_disabled_collision_pairs()) * 0.9
+    # Pairs within one rigid group never collide anyway and are dropped so the static links can
+    # be fused; every pair that can move relative to each other must stay.
+    assert 300 < model.nexclude < len(srdf_disabled_collision_pairs())
     pairs = {(int(model.exclude_signature[i]) >> 16, int(model.exclude_signature[i]) & 0xFFFF)
              for i in range(model.nexclude)}
     shoulder, upper_arm = model.body("l_shoulder_pan_link").id, model.body("l_shoulder_lift_link").id
@@ -47,9 +51,11 @@ def test_the_srdf_collision_pairs_are_excluded():
 
 def test_every_scene_has_the_object_and_target_sites(task):
     model = load_scene_model(task)
+    hand = model.body_weldid[model.body("l_wrist_roll_link").id]
     for i in range(3):
-        assert model.site(f"object_point_{i}").bodyid == model.body("held_object").id
-        assert model.site(f"target_point_{i}").bodyid == 0  # fixed in the world
+        # The held object is fused into the last arm link: its points move with the hand.
+        assert model.body_weldid[model.site(f"object_point_{i}").bodyid] == hand
+        assert model.body_weldid[model.site(f"target_point_{i}").bodyid] == 0  # fixed in the world
     sim = ArmSim(task)
     sim.reset(task.initial_q)
     np.testing.assert_allclose(sim.target_points(), task.target_points.ravel(), atol=1e-12)
@@ -81,28 +87,28 @@ def test_every_scene_steps_two_seconds_of_noisy_torques_without_warnings_or_nan(
     assert np.all(sim.data.warning.number == 0), sim.data.warning.number
 
 
+# Geometry is read from the spec, where each geom is in its own body's frame (the fixture's and
+# the held object's); the compiled model fuses those bodies into their parents.
 def test_the_shape_matching_peg_fits_its_hole_with_at_most_5_mm_clearance():
     task = load_task("shape_matching")
-    model = load_scene_model(task)
-    bar = model.geom("peg_bar_x").size  # half sizes (m)
-    end = model.geom("box_end_x+1")
-    hole_half_span = model.geom_pos[end.id][0] - model.geom_size[end.id][0]
-    corner = model.geom("box_corner_+1+1")
-    hole_half_width = model.geom_pos[corner.id][0] - model.geom_size[corner.id][0]
+    spec = scene_spec(task)
+    bar = spec.geom("peg_bar_x").size  # half sizes (m)
+    end = spec.geom("box_end_x+1")
+    hole_half_span = end.pos[0] - end.size[0]
+    corner = spec.geom("box_corner_+1+1")
+    hole_half_width = corner.pos[0] - corner.size[0]
     span_clearance, width_clearance = hole_half_span - bar[0], hole_half_width - bar[1]
     assert 0 < span_clearance <= 0.005 and 0 < width_clearance <= 0.005
     assert span_clearance == pytest.approx(task.scene.clearance_m)
 
 
 def test_the_lego_brick_seats_over_the_studs_with_at_most_2_mm_clearance():
-    model = load_scene_model(load_task("lego_stacking"))
-    wall = model.geom("brick_wall_x+1")
-    inner = model.geom_pos[wall.id][1] - model.geom_size[wall.id][1]
-    stud = model.geom("stud_+1+1")
-    stud_outer = model.geom_pos[stud.id][1] + model.geom_size[stud.id][0]
+    spec = scene_spec(load_task("lego_stacking"))
+    wall, stud = spec.geom("brick_wall_x+1"), spec.geom("stud_+1+1")
+    inner = wall.pos[1] - wall.size[1]
+    stud_outer = stud.pos[1] + stud.size[0]
     assert 0 < inner - stud_outer <= 0.002
-    cavity_height = 2 * model.geom_size[wall.id][2]
-    assert cavity_height > 2 * model.geom_size[stud.id][1]  # studs fit under the top plate
+    assert 2 * wall.size[2] > 2 * stud.size[1]  # the studs fit under the top plate
 
 
 def test_the_exported_mjcf_compiles_to_the_in_memory_model_up_to_its_rounding(task, tmp_path):
