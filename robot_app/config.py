@@ -47,7 +47,7 @@ def format_validation_error(error: ValidationError, source: str) -> str:
     lines = [f"{source}: invalid configuration ({error.error_count()} problem(s)):"]
     for problem in error.errors():
         field = ".".join(str(part) for part in problem["loc"]) or "<top level>"
-        message = problem["msg"]
+        message = problem["msg"].removeprefix("Value error, ")
         if problem["type"] == "extra_forbidden":
             message = "unknown field (check its spelling; see the example files for allowed fields)"
         elif problem["type"] == "missing":

@@ -31,7 +31,7 @@ from robot_app.errors import ConfigError
 from robot_app.paths import tasks_dir
 from robot_app.rewards import RewardWeights
 from robot_app.types import ARM_JOINT_NAMES
-from robot_app.urdf import arm_joint_limits
+from robot_app.urdf import arm_joint_limits, link_names
 
 # TOML values are typed, so a number must be written as a number: Strict refuses `true` (which
 # lax validation reads as 1.0) and quoted numbers such as "10". Ints are accepted as floats.
@@ -219,6 +219,14 @@ class HeldObject(FrozenModel):
     offset_rpy: Vec3 = (0.0, 0.0, 0.0)  # rad, object frame orientation in the parent frame
     points: Annotated[tuple[Vec3, Vec3, Vec3], _three("points [x, y, z]")]  # m, object frame
 
+    @field_validator("parent_frame")
+    @classmethod
+    def _known_link(cls, value: str) -> str:
+        if value not in link_names():
+            raise ValueError(f"{value!r} is not a link of pr2.urdf; the held object hangs on a "
+                             "left-arm link, usually l_gripper_tool_frame")
+        return value
+
 
 class Target(FrozenModel):
     """Exactly one of: a joint configuration whose FK gives the target points, or the goal pose
@@ -259,7 +267,7 @@ class Control(FrozenModel):
 class Task(FrozenModel):
     """A validated task file. Arrays in ARM_JOINT_NAMES order come from the helpers below."""
 
-    schema_version: Literal[1] = 1
+    schema_version: Literal[1]
     name: str = Field(min_length=1)
     description: str = ""
     scene: Scene

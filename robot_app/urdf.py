@@ -52,6 +52,12 @@ def resolve_package_uri(uri: str) -> str:
     return uri
 
 
+@functools.cache
+def link_names() -> frozenset[str]:
+    """Every link name of pr2.urdf."""
+    return frozenset(link.get("name") for link in ET.parse(urdf_path()).getroot().iter("link"))
+
+
 @dataclass(frozen=True)
 class JointLimits:
     """One joint's URDF limits. Continuous joints have lower = -inf, upper = +inf."""

@@ -298,7 +298,8 @@ def test_object_rpy_defaults_to_no_rotation(bad_dir: Path) -> None:
 @pytest.mark.parametrize(
     "field",
     ["control.horizon_steps", "success_threshold_m", "name", "scene", "object", "object.points",
-     "target", "initial", "initial.joint_positions", "control", "control.torque_limits_nm"],
+     "target", "initial", "initial.joint_positions", "control", "control.torque_limits_nm",
+     "schema_version"],
 )
 def test_a_missing_required_field_is_named(bad_dir: Path, field: str) -> None:
     config_error(write(bad_dir, without(task_data("shape_matching"), field)), f"{field}: required field is missing")
@@ -315,7 +316,10 @@ def test_an_unknown_field_is_named_wherever_it_is(bad_dir: Path, where: str) -> 
     config_error(write(bad_dir, mutated("shape_matching", field, 1.0)), f"{field}: unknown field")
 
 
-@pytest.mark.parametrize(("name", "field"), [("reach", "clearance_m"), ("shape_matching", "stud_pitch_m"), ("lego_stacking", "box_width_m")])
+@pytest.mark.parametrize(
+    ("name", "field"),
+    [("reach", "clearance_m"), ("shape_matching", "stud_pitch_m"), ("lego_stacking", "box_width_m")],
+)
 def test_a_field_of_another_scene_kind_is_named_as_written_in_the_file(bad_dir: Path, name: str, field: str) -> None:
     message = config_error(write(bad_dir, mutated(name, f"scene.{field}", 0.01)), f"scene.{field}: unknown field")
     assert f"scene.{name}." not in message  # the union's tag is not part of the field path
@@ -351,7 +355,9 @@ def bad_torque_limits(draw: st.DrawFn) -> tuple[str, float, str]:
 
 @settings(max_examples=80, deadline=None)
 @given(case=bad_torque_limits(), name=st.sampled_from(SHIPPED))
-def test_a_nan_infinite_zero_negative_or_above_effort_torque_limit_is_refused(bad_dir: Path, case: tuple, name: str) -> None:
+def test_a_nan_infinite_zero_negative_or_above_effort_torque_limit_is_refused(
+    bad_dir: Path, case: tuple, name: str
+) -> None:
     joint, value, fragment = case
     path = write(bad_dir, mutated(name, f"control.torque_limits_nm.{joint}", value))
     message = config_error(path, f"control.torque_limits_nm.{joint}: ", fragment)
@@ -439,7 +445,9 @@ def test_object_rpy_without_object_xyz_is_refused(bad_dir: Path) -> None:
 
 
 @pytest.mark.parametrize(("name", "maximum"), [("shape_matching", 0.005), ("lego_stacking", 0.002)])
-def test_a_clearance_above_the_allowed_maximum_is_refused_with_the_maximum(bad_dir: Path, name: str, maximum: float) -> None:
+def test_a_clearance_above_the_allowed_maximum_is_refused_with_the_maximum(
+    bad_dir: Path, name: str, maximum: float
+) -> None:
     config_error(write(bad_dir, mutated(name, "scene.clearance_m", maximum * 1.01)),
                  "scene.clearance_m: ", f"less than or equal to {maximum}")
     assert load_task(write(bad_dir, mutated(name, "scene.clearance_m", maximum))).scene.clearance_m == maximum
@@ -519,9 +527,12 @@ NUMERIC_FIELDS = (
 
 @pytest.mark.parametrize("field", NUMERIC_FIELDS)
 @pytest.mark.parametrize("text", ["ten", "", "1 N·m"])
-def test_a_non_numeric_string_where_a_number_is_expected_is_named_with_the_value(bad_dir: Path, field: str, text: str) -> None:
+def test_a_non_numeric_string_where_a_number_is_expected_is_named_with_the_value(
+    bad_dir: Path, field: str, text: str
+) -> None:
     expected = "valid integer" if field.endswith("horizon_steps") else "valid number"
-    config_error(write(bad_dir, mutated("shape_matching", field, text)), f"{field}: Input should be a {expected}", f"(given: {text!r})")
+    config_error(write(bad_dir, mutated("shape_matching", field, text)),
+                 f"{field}: Input should be a {expected}", f"(given: {text!r})")
 
 
 @pytest.mark.parametrize("field", NUMERIC_FIELDS)
@@ -574,7 +585,8 @@ def test_one_message_lists_every_problem_each_on_its_own_line_with_its_field(bad
 def test_a_joint_problem_names_only_that_joint_and_does_not_dump_the_table(bad_dir: Path) -> None:
     path = write(bad_dir, mutated("reach", "control.torque_limits_nm.l_wrist_flex_joint", 11.0))
     (line,) = problem_lines(config_error(path))
-    assert line == "  - control.torque_limits_nm.l_wrist_flex_joint: must be > 0 and <= the URDF effort 10.0 N·m (given: 11.0)"
+    assert line == ("  - control.torque_limits_nm.l_wrist_flex_joint: "
+                    "must be > 0 and <= the URDF effort 10.0 N·m (given: 11.0)")
 
 
 def test_a_bad_table_value_is_reported_without_dumping_it(bad_dir: Path) -> None:
@@ -655,7 +667,9 @@ _any_junk = (
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(name=st.sampled_from(SHIPPED), data=st.data())
-def test_any_value_in_any_field_either_loads_a_sound_task_or_is_a_config_error(bad_dir: Path, name: str, data: st.DataObject) -> None:
+def test_any_value_in_any_field_either_loads_a_sound_task_or_is_a_config_error(
+    bad_dir: Path, name: str, data: st.DataObject
+) -> None:
     field, _ = data.draw(st.sampled_from(FIELDS[name]), label="field")
     junk = data.draw(_any_junk, label="value")
     path = write(bad_dir, mutated(name, field, junk))
@@ -669,3 +683,10 @@ def test_any_value_in_any_field_either_loads_a_sound_task_or_is_a_config_error(b
     assert 0 < outcome.control.horizon_steps <= 10_000 and math.isfinite(outcome.control_period_s)
     if outcome.target_q is None:  # the pose target is pure numpy; FK targets are covered above
         assert np.all(np.isfinite(outcome.target_points))
+
+
+@pytest.mark.parametrize("frame", ["l_gripper_tool_frme", "", "world"])
+def test_an_unknown_parent_frame_of_the_held_object_is_refused_when_the_file_loads(
+        bad_dir: Path, frame: str) -> None:
+    path = write(bad_dir, mutated("reach", "object.parent_frame", frame))
+    config_error(path, "object.parent_frame", "not a link of pr2.urdf")
