@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -25,8 +24,7 @@ def test_pinocchio_and_mujoco_agree_on_the_object_points_to_a_nanometre(task):
     configurations = random_in_limit_configurations(kin, 1000)
     mujoco_points = np.empty((len(configurations), 9))
     for row, q in enumerate(configurations):
-        sim.data.qpos[sim._qpos] = q
-        mujoco.mj_kinematics(sim.model, sim.data)
+        sim.reset(q)
         mujoco_points[row] = sim.object_points()
     assert np.max(np.abs(kin.fk_points(configurations) - mujoco_points)) <= 1e-9
 
