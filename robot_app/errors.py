@@ -28,3 +28,19 @@ class KinematicsError(RobotAppError, ValueError):
 
 class ShapeError(RobotAppError, ValueError):
     """An array given to a batched function has the wrong trailing shape."""
+
+
+class BackendError(RobotAppError):
+    """A backend (MuJoCo or CAN) refused an operation or failed."""
+
+
+class BackendStateError(BackendError):
+    """An operation was called in the wrong lifecycle state (e.g. write() while INACTIVE)."""
+
+
+class BackendFault(BackendError):
+    """The backend is in its FAULT state (a drive fault, a stale joint, a lost bus)."""
+
+
+class SafetyError(RobotAppError):
+    """The safety layer refused to build (bad limits) or refused a command outright."""

@@ -1,0 +1,1 @@
+"""Hardware-abstraction layer: one Backend interface, a MuJoCo and a CAN implementation."""
