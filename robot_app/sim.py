@@ -42,10 +42,10 @@ class ArmSim:
         self.data.qvel[self._qvel] = 0.0 if qd is None else self._check(qd, "qd")
         mujoco.mj_forward(self.model, self.data)
 
-    def step(self, torques) -> None:
-        """Hold `torques` (N·m) for one control period (zero-order hold over the substeps)."""
+    def step(self, torques, n_steps: int | None = None) -> None:
+        """Hold `torques` (N·m) for one control period, or for `n_steps` physics steps."""
         self.data.ctrl[self._ctrl] = self._check(torques, "torques")
-        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        mujoco.mj_step(self.model, self.data, nstep=self.substeps if n_steps is None else n_steps)
 
     @property
     def time_s(self) -> float:
