@@ -80,7 +80,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps([r.__dict__ for r in results], indent=2))
         return 0
-    print("scripted episode per task (MuJoCo, 10 Hz torque control; the learner replaces it)")
+    print("scripted episode per task (gymnasium env -> control loop -> safety layer -> MuJoCo, "
+          "10 Hz torque control; the learner replaces it)")
     print(f"{'task':16s} {'start d (m)':>12s} {'final d (m)':>12s} {'threshold':>10s} "
           f"{'robot time':>10s}  result")
     for r in results:

@@ -1,11 +1,10 @@
-"""A scripted (non-learned) episode per task: proof that each task is feasible at 10 Hz within
-its torque limits and horizon, and the main job until the learner lands.
+"""A scripted (non-learned) episode per task, run through the whole control stack (gymnasium
+env -> control loop -> safety layer -> MuJoCo backend): proof that each task is feasible at
+10 Hz within its torque limits and horizon, and the main job until the learner lands.
 
-The controller tracks joint-space waypoints with a PD law whose gains come from the arm's
-inertia at the start (critically damped at `bandwidth_rad_s`, minus the joint's own damping):
-    tau = Kp (q_waypoint - q) - Kd qd,  Kp = I w^2,  Kd = max(2 I w - b, 0)   [N·m]
-Insertion tasks approach from above along a vertical line of IK waypoints, so the peg or brick
-enters straight down. Torques are clipped to the task's limits before they reach the simulator.
+The policy is robot_app.control.pd.PDController tracking joint-space waypoints. Insertion tasks
+approach from above along a vertical line of IK waypoints, so the peg or brick enters straight
+down.
 """
 
 from __future__ import annotations
@@ -14,9 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from robot_app.control.pd import PDController
 from robot_app.kinematics import ArmKinematics
-from robot_app.rewards import distance
-from robot_app.sim import ArmSim
 from robot_app.tasks import Task
 
 APPROACH_HEIGHTS_M = (0.06, 0.05, 0.045, 0.04, 0.035, 0.03, 0.025, 0.02, 0.015, 0.01, 0.005, 0.0)
@@ -31,7 +29,8 @@ class EpisodeResult:
     final_distance_m: float
     success: bool
     robot_time_s: float
-    max_abs_torque_nm: tuple[float, ...]
+    max_abs_torque_sent_nm: tuple[float, ...]
+    safety_stages_acted: int  # ticks where the safety layer changed the command
 
 
 def waypoints(task: Task, kin: ArmKinematics) -> list[np.ndarray]:
@@ -45,38 +44,30 @@ def waypoints(task: Task, kin: ArmKinematics) -> list[np.ndarray]:
     return path
 
 
-def run_scripted_episode(task: Task, *, seed: int | None = None,
-                         bandwidth_rad_s: float = 4.0) -> EpisodeResult:
-    """Run one episode from the task's initial configuration (plus reset noise if seeded)."""
-    sim, kin = ArmSim(task), ArmKinematics.from_task(task)
-    q0 = task.initial_q
-    if seed is not None and task.initial.noise_rad > 0:
-        noise = np.random.default_rng(seed).uniform(-1, 1, q0.shape) * task.initial.noise_rad
-        q0 = np.clip(q0 + noise, kin.lower, kin.upper)
-    sim.reset(q0)
-    joint_inertia = sim.joint_inertia()  # kg·m²
-    kp = joint_inertia * bandwidth_rad_s**2
-    kd = np.maximum(2.0 * joint_inertia * bandwidth_rad_s - sim.joint_damping, 0.0)
+def run_scripted_episode(task: Task, *, seed: int | None = None, **env_kwargs) -> EpisodeResult:
+    """One episode from the task's initial configuration (plus reset noise when seeded)."""
+    from robot_app.env import PR2Env
 
-    target = task.target_points.ravel()
-    path, index = waypoints(task, kin), 0
-    start = float(distance(sim.object_points(), target))
-    max_torque = np.zeros(7)
-    limits = task.torque_limits
-    for _ in range(task.control.horizon_steps):
-        while (index < len(path) - 1 and
-               np.linalg.norm(kin.fk_points(path[index]) - sim.object_points()) < WAYPOINT_TOLERANCE_M):
-            index += 1
-        torque = np.clip(kp * (path[index] - sim.q) - kd * sim.qd, -limits, limits)
-        sim.step(torque)
-        max_torque = np.maximum(max_torque, np.abs(torque))
-    final = float(distance(sim.object_points(), target))
-    return EpisodeResult(
-        task=task.name,
-        steps=task.control.horizon_steps,
-        start_distance_m=start,
-        final_distance_m=final,
-        success=final < task.success_threshold_m,
-        robot_time_s=task.control.horizon_steps * task.control_period_s,
-        max_abs_torque_nm=tuple(float(x) for x in max_torque),
-    )
+    env = PR2Env(task, **env_kwargs)
+    try:
+        options = None if seed is not None else {"initial_q": task.initial_q}
+        observation, info = env.reset(seed=seed, options=options)
+        start = info["distance"]
+        policy = PDController(task, waypoints(task, env.kinematics), kinematics=env.kinematics,
+                              tolerance_m=WAYPOINT_TOLERANCE_M)
+        max_torque, acted, steps = np.zeros(7), 0, 0
+        done = False
+        while not done:
+            observation, _, terminated, truncated, info = env.step(policy(observation.astype(float)))
+            max_torque = np.maximum(max_torque, np.abs(info["torque_sent"]))
+            acted += bool(info["safety"]["stages"])
+            steps += 1
+            done = terminated or truncated
+        return EpisodeResult(
+            task=task.name, steps=steps, start_distance_m=start,
+            final_distance_m=info["distance"], success=info["is_success"],
+            robot_time_s=info["robot_time"],
+            max_abs_torque_sent_nm=tuple(float(x) for x in max_torque),
+            safety_stages_acted=acted)
+    finally:
+        env.close()

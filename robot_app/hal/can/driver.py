@@ -1,0 +1,326 @@
+"""The CAN backend: the 7 drives of the PR2 left arm behind the Backend lifecycle.
+
+One background thread receives JointState frames (decoded with the DBC, converted to joint
+units with the calibration) into per-joint latest values with their arrival stamps, and sends
+the heartbeat every `calibration.bus.heartbeat_period_s`. `read()` never hides a problem: a
+joint with no state yet, a state older than `bus.state_timeout_s`, a drive fault bit or a
+receive error is named in `JointState.faults` (the old value is still returned, flagged).
+
+Counters (`counters`): frames_received, states_received, dropped (per-joint seq gaps),
+duplicate, out_of_order, late (gap between two states of a joint > state_timeout_s), malformed
+(wrong length, undecodable, out-of-range value, unknown node id in our id range), ignored
+(valid frames not for the host), rx_errors, frames_sent, commands_sent (JointCommand frames),
+heartbeats_sent, saturated (values clamped to their DBC range before sending), send_errors.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import can
+import numpy as np
+
+from robot_app.calibration import Calibration
+from robot_app.errors import BackendError, BackendFault, BackendStateError
+from robot_app.hal.base import Backend, BackendState
+from robot_app.hal.can import frames
+from robot_app.hal.can.frames import ArmCommand, DriveFault, MalformedFrame
+from robot_app.types import ARM_JOINT_NAMES, N_JOINTS, JointState, SafeCommand
+
+RECV_POLL_S = 0.02  # s; longest the receive thread blocks before checking for stop/heartbeat
+COUNTER_NAMES = ("frames_received", "states_received", "dropped", "duplicate", "out_of_order",
+                 "late", "malformed", "ignored", "rx_errors", "frames_sent", "commands_sent",
+                 "heartbeats_sent", "saturated", "send_errors")
+
+
+class CanBackend(Backend):
+    """The PR2 left arm over CAN (protocol: models/pr2/pr2_arm.dbc).
+
+    Args:
+        calibration: joint <-> motor conversions, node ids and bus settings.
+        bus: an open python-can bus to use (tests); None opens
+            can.Bus(interface, channel, bitrate) from calibration.bus on connect() and shuts
+            it down on disconnect(). A bus passed in is left open.
+        sync_states: read() first waits (at most bus.state_timeout_s) until every joint has
+            reported a state sent after the last write(); a joint that has not is flagged.
+            Use with a lockstep simulation (SimMotorNode(mode="lockstep")).
+        ready_timeout_s: how long activate() waits for all drives to report enabled and
+            fault-free before raising BackendFault.
+    """
+
+    name = "can"
+
+    def __init__(self, calibration: Calibration, bus: can.BusABC | None = None, *,
+                 sync_states: bool = False, ready_timeout_s: float = 0.5) -> None:
+        super().__init__()
+        self.calibration = calibration
+        self.sync_states = sync_states
+        self.ready_timeout_s = float(ready_timeout_s)
+        self._given_bus = bus
+        self._bus: can.BusABC | None = None
+        self._node_ids = calibration.node_ids
+        self._joint_of_node = {node: j for j, node in enumerate(self._node_ids)}
+        self._timeout = calibration.bus.state_timeout_s
+        self._cond = threading.Condition()  # guards the per-joint tables below
+        self._send_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._seq = 0  # command-set counter
+        self._expect_enabled = False  # between activate() and deactivate(): DISABLED is a fault
+        self._sync_after: np.ndarray | None = None  # rx counts at the last write
+        self._reset_tables()
+
+    def _reset_tables(self) -> None:
+        self._motor = np.full((3, N_JOINTS), np.nan)  # rows: position, velocity, torque (motor)
+        self._faults = np.zeros(N_JOINTS, dtype=int)
+        self._seqs = np.full(N_JOINTS, -1, dtype=int)
+        self._stamps = np.full(N_JOINTS, np.nan)  # monotonic s of the newest accepted state
+        self._rx_counts = np.zeros(N_JOINTS, dtype=int)
+        self._dropped = np.zeros(N_JOINTS, dtype=int)
+        self._counters = dict.fromkeys(COUNTER_NAMES, 0)
+        self._bus_error = ""
+        self.last_malformed = ""  # why the newest malformed frame was refused
+        self._connected_at = time.monotonic()
+
+    # -- public extras -----------------------------------------------------------------------
+    @property
+    def counters(self) -> dict[str, int]:
+        """A snapshot of the frame counters (see the module docstring)."""
+        return dict(self._counters)
+
+    @property
+    def dropped_by_joint(self) -> dict[str, int]:
+        """State frames lost (seq gaps), per joint."""
+        return {n: int(d) for n, d in zip(ARM_JOINT_NAMES, self._dropped)}
+
+    def drive_faults(self) -> dict[str, DriveFault]:
+        """The newest fault bits each drive reported (DISABLED included)."""
+        with self._cond:
+            return {n: DriveFault(int(f)) for n, f in zip(ARM_JOINT_NAMES, self._faults)}
+
+    def estop(self) -> None:
+        """Broadcast ArmControl estop at once; if ACTIVE the backend then enters FAULT (zero
+        torque, disable). Raises BackendStateError when not connected, BackendFault if the
+        frame could not be sent (then cut the drives' power)."""
+        if self._bus is None:
+            raise BackendStateError("can: estop() needs a connected bus; call connect() first "
+                                    "(or cut the drives' power)")
+        self._send(frames.arm_control(ArmCommand.ESTOP))
+        if self.state == BackendState.ACTIVE:
+            self._enter_fault("e-stop sent by the host (CanBackend.estop)")
+
+    # -- lifecycle hooks ---------------------------------------------------------------------
+    def _connect(self) -> None:
+        bus_cfg = self.calibration.bus
+        if self._given_bus is not None:
+            self._bus = self._given_bus
+        else:
+            try:
+                self._bus = can.Bus(interface=bus_cfg.interface, channel=bus_cfg.channel,
+                                    bitrate=bus_cfg.bitrate)
+            except Exception as exc:  # noqa: BLE001 - python-can raises many types here
+                raise BackendError(
+                    f"cannot open CAN bus {bus_cfg.interface}:{bus_cfg.channel} at "
+                    f"{bus_cfg.bitrate} bit/s ({type(exc).__name__}: {exc}); check the adapter "
+                    f"is plugged in and the interface is up (e.g. ip link set {bus_cfg.channel} "
+                    f"up type can bitrate {bus_cfg.bitrate})") from exc
+        with self._cond:
+            self._reset_tables()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="can-backend-rx", daemon=True)
+        self._thread.start()
+
+    def _activate(self) -> None:
+        # activate() is the operator's explicit (re-)enable: clear latched drive faults first.
+        with self._cond:
+            before = self._rx_counts.copy()
+        self._send(frames.arm_control(ArmCommand.CLEAR_FAULT))
+        self._send(frames.arm_control(ArmCommand.ENABLE))
+        self._expect_enabled = True
+        self._sync_after = None
+
+        def ready() -> bool:
+            return bool(np.all(self._rx_counts > before) and not self._faults.any())
+
+        with self._cond:
+            if self._cond.wait_for(ready, timeout=self.ready_timeout_s):
+                return
+        problems = self._joint_problems(time.monotonic(), ready_since=before)
+        raise BackendFault(f"can: drives not ready {self.ready_timeout_s:g} s after enable: "
+                           f"{'; '.join(problems) or 'no fresh state'}; check drive power, the "
+                           f"e-stop circuit and the CAN wiring ({self.calibration.bus.channel})")
+
+    def _deactivate(self) -> None:
+        self._expect_enabled = False
+        self._sync_after = None
+        if self._bus is None:
+            return
+        try:  # best effort, never raises: zero torque first, then disable
+            for frame in self._command_set(np.zeros(N_JOINTS), enable=False):
+                self._send(frame)
+            self._send(frames.arm_control(ArmCommand.DISABLE))
+        except Exception as exc:  # noqa: BLE001
+            self._bus_error = self._bus_error or f"deactivate could not send: {exc}"
+
+    def _disconnect(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._bus is not None and self._given_bus is None:
+            self._bus.shutdown()
+        self._bus = None
+
+    # -- data hooks --------------------------------------------------------------------------
+    def _read(self) -> JointState:
+        with self._cond:
+            if self.sync_states and self._sync_after is not None:
+                after = self._sync_after
+                self._cond.wait_for(lambda: bool(np.all(self._rx_counts > after)),
+                                    timeout=self._timeout)
+            now = time.monotonic()
+            motor = self._motor.copy()
+            stamps = self._stamps.copy()
+            problems = self._joint_problems(now, sync_after=self._sync_after if self.sync_states else None)
+        cal = self.calibration
+        newest = np.nanmax(stamps) if np.isfinite(stamps).any() else self._connected_at
+        return JointState(q=cal.motor_to_joint_position(motor[0]),
+                          qd=cal.motor_to_joint_velocity(motor[1]),
+                          tau=cal.motor_to_joint_torque(motor[2]),
+                          stamp=now, robot_time=float(newest - self._connected_at),
+                          faults=tuple(problems))
+
+    def _write(self, command: SafeCommand) -> None:
+        set_ = self._command_set(np.asarray(command.torques, dtype=float), enable=command.enable)
+        with self._cond:  # before sending: a fast drive may answer before send() returns
+            self._sync_after = self._rx_counts.copy()
+        for frame in set_:
+            self._send(frame)
+
+    # -- helpers -----------------------------------------------------------------------------
+    def _command_set(self, joint_torques: np.ndarray, enable: bool) -> list[frames.EncodedFrame]:
+        """The 7 JointCommand frames of one command set (one seq), joint N·m -> motor N·m."""
+        motor = self.calibration.joint_to_motor_torque(joint_torques)
+        seq, self._seq = self._seq, (self._seq + 1) % frames.COMMAND_SEQ_MODULO
+        return [frames.joint_command(node, float(t), seq, enable) for node, t in zip(self._node_ids, motor)]
+
+    def _send(self, frame: frames.EncodedFrame) -> None:
+        bus = self._bus
+        if bus is None:
+            raise BackendStateError("can: no bus; call connect() first")
+        with self._send_lock:
+            try:
+                bus.send(frame.to_can(), timeout=self._timeout)
+            except Exception as exc:  # noqa: BLE001
+                self._counters["send_errors"] += 1
+                raise BackendFault(f"can: sending frame 0x{frame.arbitration_id:03X} on "
+                                   f"{self.calibration.bus.channel} failed ({exc}); check the "
+                                   "adapter, bus termination and wiring") from exc
+            self._counters["frames_sent"] += 1
+            self._counters["saturated"] += len(frame.saturated)
+            base = frame.arbitration_id & ~(frames.NODE_ID_SPAN - 1)
+            if base == frames.JOINT_COMMAND_BASE_ID:
+                self._counters["commands_sent"] += 1
+            elif frame.arbitration_id == frames.HEARTBEAT_ID:
+                self._counters["heartbeats_sent"] += 1
+
+    def _joint_problems(self, now: float, sync_after: np.ndarray | None = None,
+                        ready_since: np.ndarray | None = None) -> list[str]:
+        """What is wrong with each joint's newest state (call with self._cond held)."""
+        problems = []
+        for j, name in enumerate(ARM_JOINT_NAMES):
+            if self._rx_counts[j] == 0:
+                problems.append(f"{name}: no state received yet (drive node "
+                                f"0x{self._node_ids[j]:02X}); check it is powered and on the bus")
+                continue
+            age = now - self._stamps[j]
+            if age > self._timeout:
+                problems.append(f"{name}: state {age:.3f} s old (limit {self._timeout:g} s)")
+            elif sync_after is not None and self._rx_counts[j] <= sync_after[j]:
+                problems.append(f"{name}: no state since the last command (waited "
+                                f"{self._timeout:g} s)")
+            elif ready_since is not None and self._rx_counts[j] <= ready_since[j]:
+                problems.append(f"{name}: no state since enable")
+            bits = DriveFault(int(self._faults[j]))
+            if not self._expect_enabled and ready_since is None:
+                bits &= ~DriveFault.DISABLED  # disabled is the normal state while inactive
+            if bits:
+                problems.append(f"{name}: drive fault 0x{int(bits):X} ({bits.describe()})")
+        if self._bus_error:
+            problems.append(f"CAN bus {self.calibration.bus.channel}: {self._bus_error}; check "
+                            "the adapter and wiring")
+        return problems
+
+    # -- the receive thread --------------------------------------------------------------------
+    def _run(self) -> None:
+        period = self.calibration.bus.heartbeat_period_s
+        next_beat = time.monotonic()
+        beat = 0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_beat:
+                try:
+                    self._send(frames.heartbeat(beat))
+                    beat += 1
+                except Exception:  # noqa: BLE001 - counted in send_errors; keep receiving
+                    pass
+                next_beat = max(next_beat + period, now)
+            try:
+                msg = self._bus.recv(timeout=max(0.0, min(next_beat - now, RECV_POLL_S)))
+                if self._bus_error.startswith("receive failed"):
+                    self._bus_error = ""
+            except Exception as exc:  # noqa: BLE001 - a bus error must not kill the thread
+                self._bus_error = f"receive failed ({type(exc).__name__}: {exc})"
+                self._stop.wait(RECV_POLL_S)
+                continue
+            if msg is not None:
+                try:
+                    self._on_frame(msg, time.monotonic())
+                except Exception:  # noqa: BLE001 - never crash on a bad frame
+                    self._counters["rx_errors"] += 1
+
+    def _on_frame(self, msg: can.Message, now: float) -> None:
+        counters = self._counters
+        counters["frames_received"] += 1
+        try:
+            frame = frames.decode_message(msg)
+        except MalformedFrame as exc:
+            counters["malformed"] += 1
+            self.last_malformed = str(exc)
+            return
+        if frame is None or frame.name != frames.JOINT_STATE:
+            counters["ignored"] += 1  # not ours, or a host->drive frame of another host
+            return
+        j = self._joint_of_node.get(frame.node_id)
+        if j is None:
+            counters["malformed"] += 1
+            self.last_malformed = f"JointState from unknown drive node 0x{frame.node_id:02X}"
+            return
+        s = frame.signals
+        seq = int(s["seq"])
+        with self._cond:
+            if self._seqs[j] >= 0:
+                gap_s = now - self._stamps[j]
+                step = (seq - self._seqs[j]) % frames.STATE_SEQ_MODULO
+                resync = gap_s > self._timeout  # after a silence, accept whatever comes next
+                if gap_s > self._timeout:
+                    counters["late"] += 1
+                if step == 0:
+                    counters["duplicate"] += 1
+                    if not resync:
+                        return
+                elif step > frames.STATE_SEQ_MODULO // 2:
+                    counters["out_of_order"] += 1  # older than what we hold: keep the newer
+                    if not resync:
+                        return
+                elif step > 1:
+                    counters["dropped"] += step - 1
+                    self._dropped[j] += step - 1
+            self._motor[:, j] = (s["position"], s["velocity"], s["torque"])
+            self._faults[j] = int(s["faults"])
+            self._seqs[j] = seq
+            self._stamps[j] = now
+            self._rx_counts[j] += 1
+            counters["states_received"] += 1
+            self._cond.notify_all()

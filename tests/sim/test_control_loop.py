@@ -1,0 +1,82 @@
+"""The control loop: its order, its timing, and what it does when something breaks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from robot_app.control import ControlLoop, ControlLoopError
+from robot_app.hal.base import BackendState
+from robot_app.hal.mujoco import MujocoBackend
+from robot_app.kinematics import ArmKinematics
+from robot_app.safety import SafetyLayer, SafetyLimits
+from robot_app.tasks import load_task
+
+
+def make_loop(pacing="fast", paced=False, **kw):
+    task = load_task("reach")
+    backend = MujocoBackend(task, pacing=pacing)
+    loop = ControlLoop(backend, ArmKinematics.from_task(task), SafetyLayer(SafetyLimits.from_task(task)),
+                       rate_hz=task.control.rate_hz, paced=paced, **kw)
+    return task, backend, loop
+
+
+def test_a_tick_reads_observes_runs_the_policy_filters_and_writes_in_that_order():
+    task, backend, loop = make_loop()
+    loop.start()
+    seen = []
+
+    def policy(observation):
+        seen.append(observation.copy())
+        return np.full(7, 100.0)  # far above every limit
+
+    record = loop.tick(policy)
+    assert record.observation.shape == (23,)
+    np.testing.assert_array_equal(seen[0], record.observation)
+    np.testing.assert_array_equal(record.observation[:7], record.state.q)
+    np.testing.assert_allclose(record.observation[14:], loop.kinematics.fk_points(record.state.q))
+    assert record.state.robot_time == 0.0  # read before the write advanced the physics
+    assert "clamp" in " ".join(record.command.stages) or "rate" in " ".join(record.command.stages)
+    np.testing.assert_array_equal(backend.sim.data.ctrl, record.command.torques)
+    assert np.all(np.abs(record.command.torques) <= task.torque_limits)
+
+
+def test_an_exception_in_the_policy_stops_the_arm_and_carries_the_flight_log():
+    _, backend, loop = make_loop()
+    loop.start()
+    for _ in range(3):
+        loop.tick(lambda obs: np.full(7, 0.5))
+
+    def broken(observation):
+        raise RuntimeError("policy blew up")
+
+    with pytest.raises(ControlLoopError, match="policy blew up") as info:
+        loop.tick(broken)
+    assert backend.state == BackendState.INACTIVE
+    np.testing.assert_array_equal(backend.sim.data.ctrl, np.zeros(7))
+    assert len(info.value.flight_log) == 3
+    assert set(info.value.flight_log[-1]) >= {"q", "tau_sent", "safety_stages", "robot_time"}
+
+
+def test_an_estop_sends_zero_torque_at_once_and_later_writes_stay_zero():
+    _, backend, loop = make_loop()
+    loop.start()
+    for _ in range(5):
+        loop.tick(lambda obs: np.full(7, 0.8))
+    assert np.any(backend.sim.data.ctrl != 0)
+    loop.estop("operator pressed E-STOP")
+    np.testing.assert_array_equal(backend.sim.data.ctrl, np.zeros(7))
+    record = loop.tick(lambda obs: np.full(7, 0.8))
+    np.testing.assert_array_equal(record.command.torques, np.zeros(7))
+    assert record.command.zero_reason
+
+
+def test_a_paced_loop_holds_its_rate_and_counts_its_periods():
+    _, _, loop = make_loop(pacing="realtime", paced=True, time_scale=10.0)  # 10 ms wall periods
+    loop.start()
+    for _ in range(20):
+        loop.tick(lambda obs: np.zeros(7))
+    timing = loop.timing()
+    assert timing["ticks"] == 20
+    assert timing["period_ms_median"] == pytest.approx(10.0, abs=1.0)
+    assert timing["jitter_ms_p99"] < 5.0
