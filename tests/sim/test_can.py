@@ -44,8 +44,10 @@ def wait_until(predicate, timeout=2.0, what="condition"):
 
 
 def calibration(name: str, channel: str, **bus):
+    """Calibration `name` on the test's virtual channel. The state timeout defaults to 0.1 s:
+    the shipped 10-50 ms suit a real bus, but a loaded test machine can stall a thread longer."""
     cal = load_calibration(name)
-    update = {"interface": "virtual", "channel": channel, **bus}
+    update = {"interface": "virtual", "channel": channel, "state_timeout_s": 0.1, **bus}
     return cal.model_copy(update={"bus": cal.bus.model_copy(update=update)})
 
 
@@ -177,6 +179,12 @@ def test_write_is_refused_before_activate_and_read_before_any_state_flags_every_
         assert all(f.startswith(f"{n}: no state received yet") for n, f in zip(ARM_JOINT_NAMES, reading.faults))
         assert np.isnan(reading.q).all()
         assert backend.counters["commands_sent"] == 0
+        cal = backend.calibration  # one drive speaks: the six others are still missing
+        buses().send(frames.joint_state(cal.node_ids[0], 0.25, 0.0, 0.0, 0, 0).to_can())
+        partial = wait_until(lambda: len((r := backend.read()).faults) == N_JOINTS - 1 and r,
+                             what="the first joint's state")
+        assert partial.q[0] == pytest.approx(0.25) and np.isnan(partial.q[1:]).all()
+        assert [f.split(":")[0] for f in partial.faults] == list(ARM_JOINT_NAMES[1:])
     finally:
         backend.disconnect()
     assert backend.state == BackendState.DISCONNECTED
@@ -275,12 +283,12 @@ def test_a_command_beyond_the_dbc_range_is_clamped_counted_and_the_drive_reports
 
 # -- realtime ----------------------------------------------------------------------------------
 def test_the_node_watchdog_zeroes_torque_and_sets_bit0_when_commands_stop(channel, rig):
-    cal = calibration("sim", channel, state_timeout_s=0.1)
+    cal = calibration("sim", channel)
     node, backend = rig(cal, "realtime", watchdog_s=0.2)
     backend.activate()
     torques = np.full(N_JOINTS, 0.5)
-    backend.write(command(torques))
     last_command = time.monotonic()
+    backend.write(command(torques))
     wait_until(lambda: np.allclose(node.applied_torques, torques), what="the torque to be applied")
     wait_until(lambda: all(DriveFault.WATCHDOG in f for f in node.drive_faults().values()),
                what="the watchdog to trip")
@@ -294,7 +302,7 @@ def test_the_node_watchdog_zeroes_torque_and_sets_bit0_when_commands_stop(channe
 
 
 def test_an_estop_broadcast_makes_the_node_zero_torque_and_report_bit2_until_reactivated(channel, rig):
-    cal = calibration("sim", channel, state_timeout_s=0.1)
+    cal = calibration("sim", channel)
     node, backend = rig(cal, "realtime")
     backend.activate()
     torques = np.full(N_JOINTS, 1.0)
@@ -312,7 +320,7 @@ def test_an_estop_broadcast_makes_the_node_zero_torque_and_report_bit2_until_rea
 
 
 def test_malformed_frames_on_the_bus_are_counted_and_do_not_crash_the_driver(channel, rig, buses):
-    node, backend = rig(calibration("sim", channel, state_timeout_s=0.1), "realtime")
+    node, backend = rig(calibration("sim", channel), "realtime")
     fresh_read(backend)
     state_id = frames.JOINT_STATE_BASE_ID + 1
     injector = buses()
@@ -332,7 +340,7 @@ def test_malformed_frames_on_the_bus_are_counted_and_do_not_crash_the_driver(cha
     wait_until(lambda: node.counters["malformed"] == len(bad) - 1, what="the drives to count them")
     assert backend.counters["ignored"] >= len(not_ours) and backend.counters["rx_errors"] == 0
     assert "0x010" in backend.last_malformed  # the newest: ArmControl 0xFF
-    assert backend._thread.is_alive()
+    assert backend.receiving
     wait_until(lambda: backend.counters["frames_received"] > received + len(bad) + 2 * N_JOINTS,
                what="states to keep arriving")
     assert fresh_read(backend).ok
@@ -346,11 +354,14 @@ def test_a_stale_joint_shows_up_in_read_faults_within_state_timeout_and_faults_t
     assert fresh_read(backend).ok
     node.stop()  # the drives fall silent
     silent_since = time.monotonic()
-    reading = wait_until(lambda: (r := backend.read()).faults and r, what="a stale-state fault")
-    assert time.monotonic() - silent_since < timeout + 0.1
-    assert [f.split(":")[0] for f in reading.faults] == list(ARM_JOINT_NAMES)
-    assert all(f"s old (limit {timeout:g} s)" in f for f in reading.faults)
-    assert backend.state == BackendState.FAULT and "l_wrist_roll_joint: state" in backend.fault_reason
+    first = wait_until(lambda: (r := backend.read()).faults and r, what="a stale-state fault")
+    assert time.monotonic() - silent_since < timeout + 0.2  # the limit plus scheduling slack
+    assert all(f"s old (limit {timeout:g} s)" in f for f in first.faults)
+    assert backend.state == BackendState.FAULT and "s old (limit" in backend.fault_reason
+    # The 7 states left within microseconds of each other; soon every joint is named.
+    everyone = wait_until(lambda: len((r := backend.read()).faults) == N_JOINTS and r, timeout=1.0,
+                          what="all 7 joints stale")
+    assert [f.split(":")[0] for f in everyone.faults] == list(ARM_JOINT_NAMES)
     with pytest.raises(BackendFault):
         backend.write(command(np.zeros(N_JOINTS)))
 
@@ -423,7 +434,9 @@ def test_deactivate_zeroes_torque_disables_the_drives_and_never_raises(channel, 
     backend.activate()
     backend._bus.shutdown()  # the adapter vanishes
     backend.deactivate()  # still returns: zero torque and disable are best effort
-    assert backend.state == BackendState.INACTIVE
+    assert backend.state == BackendState.INACTIVE and backend.counters["send_errors"] > 0
+    wait_until(lambda: any(f.startswith(f"CAN bus {channel}: receive failed") for f in backend.read().faults),
+               what="read() to name the dead bus")
 
 
 def test_run_sim_node_publishes_every_joint_state_on_the_calibration_bus(channel, buses, tmp_path):

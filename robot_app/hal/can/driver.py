@@ -79,7 +79,8 @@ class CanBackend(Backend):
         self._rx_counts = np.zeros(N_JOINTS, dtype=int)
         self._dropped = np.zeros(N_JOINTS, dtype=int)
         self._counters = dict.fromkeys(COUNTER_NAMES, 0)
-        self._bus_error = ""
+        self._rx_error = ""  # why the newest recv() failed; cleared by the next success
+        self._tx_error = ""  # why the newest send() failed; cleared by the next success
         self.last_malformed = ""  # why the newest malformed frame was refused
         self._connected_at = time.monotonic()
 
@@ -93,6 +94,11 @@ class CanBackend(Backend):
     def dropped_by_joint(self) -> dict[str, int]:
         """State frames lost (seq gaps), per joint."""
         return {n: int(d) for n, d in zip(ARM_JOINT_NAMES, self._dropped)}
+
+    @property
+    def receiving(self) -> bool:
+        """True while the receive/heartbeat thread runs (between connect and disconnect)."""
+        return self._thread is not None and self._thread.is_alive()
 
     def drive_faults(self) -> dict[str, DriveFault]:
         """The newest fault bits each drive reported (DISABLED included)."""
@@ -146,7 +152,8 @@ class CanBackend(Backend):
         with self._cond:
             if self._cond.wait_for(ready, timeout=self.ready_timeout_s):
                 return
-        problems = self._joint_problems(time.monotonic(), ready_since=before)
+        with self._cond:
+            problems = self._joint_problems(time.monotonic(), ready_since=before)
         raise BackendFault(f"can: drives not ready {self.ready_timeout_s:g} s after enable: "
                            f"{'; '.join(problems) or 'no fresh state'}; check drive power, the "
                            f"e-stop circuit and the CAN wiring ({self.calibration.bus.channel})")
@@ -160,8 +167,8 @@ class CanBackend(Backend):
             for frame in self._command_set(np.zeros(N_JOINTS), enable=False):
                 self._send(frame)
             self._send(frames.arm_control(ArmCommand.DISABLE))
-        except Exception as exc:  # noqa: BLE001
-            self._bus_error = self._bus_error or f"deactivate could not send: {exc}"
+        except Exception:  # noqa: BLE001 - counted in send_errors, named by read() (tx error)
+            pass
 
     def _disconnect(self) -> None:
         self._stop.set()
@@ -214,9 +221,11 @@ class CanBackend(Backend):
                 bus.send(frame.to_can(), timeout=self._timeout)
             except Exception as exc:  # noqa: BLE001
                 self._counters["send_errors"] += 1
+                self._tx_error = f"send failed ({type(exc).__name__}: {exc})"
                 raise BackendFault(f"can: sending frame 0x{frame.arbitration_id:03X} on "
                                    f"{self.calibration.bus.channel} failed ({exc}); check the "
                                    "adapter, bus termination and wiring") from exc
+            self._tx_error = ""
             self._counters["frames_sent"] += 1
             self._counters["saturated"] += len(frame.saturated)
             base = frame.arbitration_id & ~(frames.NODE_ID_SPAN - 1)
@@ -243,13 +252,14 @@ class CanBackend(Backend):
             elif ready_since is not None and self._rx_counts[j] <= ready_since[j]:
                 problems.append(f"{name}: no state since enable")
             bits = DriveFault(int(self._faults[j]))
-            if not self._expect_enabled and ready_since is None:
+            if not self._expect_enabled:
                 bits &= ~DriveFault.DISABLED  # disabled is the normal state while inactive
             if bits:
                 problems.append(f"{name}: drive fault 0x{int(bits):X} ({bits.describe()})")
-        if self._bus_error:
-            problems.append(f"CAN bus {self.calibration.bus.channel}: {self._bus_error}; check "
-                            "the adapter and wiring")
+        for error in (self._rx_error, self._tx_error):
+            if error:
+                problems.append(f"CAN bus {self.calibration.bus.channel}: {error}; check the "
+                                "adapter and wiring")
         return problems
 
     # -- the receive thread --------------------------------------------------------------------
@@ -268,10 +278,9 @@ class CanBackend(Backend):
                 next_beat = max(next_beat + period, now)
             try:
                 msg = self._bus.recv(timeout=max(0.0, min(next_beat - now, RECV_POLL_S)))
-                if self._bus_error.startswith("receive failed"):
-                    self._bus_error = ""
+                self._rx_error = ""
             except Exception as exc:  # noqa: BLE001 - a bus error must not kill the thread
-                self._bus_error = f"receive failed ({type(exc).__name__}: {exc})"
+                self._rx_error = f"receive failed ({type(exc).__name__}: {exc})"
                 self._stop.wait(RECV_POLL_S)
                 continue
             if msg is not None:
@@ -301,8 +310,8 @@ class CanBackend(Backend):
         seq = int(s["seq"])
         with self._cond:
             if self._seqs[j] >= 0:
-                gap_s = now - self._stamps[j]
-                step = (seq - self._seqs[j]) % frames.STATE_SEQ_MODULO
+                gap_s = now - float(self._stamps[j])
+                step = (seq - int(self._seqs[j])) % frames.STATE_SEQ_MODULO
                 resync = gap_s > self._timeout  # after a silence, accept whatever comes next
                 if gap_s > self._timeout:
                     counters["late"] += 1
