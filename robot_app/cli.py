@@ -4,6 +4,10 @@
     robot-app tasks list                   the tasks in tasks/
     robot-app tasks check FILE|NAME        validate a task; reachability and start distance
     robot-app demo [TASK ...]              one scripted episode per task on MuJoCo (headless)
+    robot-app hil [--task T] [--seconds S] [--inject SPEC] [--json]
+                                           CAN driver <-> simulated drives session, with faults
+    robot-app sim-node [--task T] [--calibration C] [--seconds S]
+                                           simulated motor controllers on the calibration's bus
 
 Bad input prints one clear message and exits with code 2.
 """
@@ -91,6 +95,46 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_hil(args: argparse.Namespace) -> int:
+    from robot_app.hil import run_hil_session
+
+    report = run_hil_session(task=args.task, seconds=args.seconds, inject=args.inject,
+                             calibration=args.calibration, seed=args.seed)
+    if args.json:
+        print(json.dumps(report, indent=2, default=str))
+        return 0
+    print(f"HIL session: {args.task}, {args.seconds:g} s, CAN driver <-> virtual bus <-> "
+          f"simulated drives (MuJoCo){', injecting ' + args.inject if args.inject else ''}")
+    for section, values in report.items():
+        if isinstance(values, dict):
+            shown = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                              for k, v in values.items())
+            print(f"  {section}: {shown}")
+        else:
+            print(f"  {section}: {values}")
+    return 0
+
+
+def _cmd_sim_node(args: argparse.Namespace) -> int:
+    from robot_app.hal.sim_node import run_sim_node
+
+    print(f"simulated drives for {args.task} on the bus of calibration {args.calibration!r} "
+          f"({'until Ctrl-C' if args.seconds is None else f'{args.seconds:g} s'})", flush=True)
+    counters = run_sim_node(args.task, args.calibration, args.seconds, mode=args.mode)
+    print(json.dumps(counters, indent=2))
+    return 0
+
+
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"seconds must be a finite number > 0, got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="robot-app",
@@ -117,6 +161,26 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=None, help="seed for the reset noise")
     demo.add_argument("--json", action="store_true", help="print results as JSON")
     demo.set_defaults(handler=_cmd_demo)
+
+    hil = commands.add_parser("hil", help="run the CAN driver against simulated drives (HIL)")
+    hil.add_argument("--task", default="reach", help="task name or path (default: reach)")
+    hil.add_argument("--seconds", type=_positive_seconds, default=5.0, help="wall seconds (default 5)")
+    hil.add_argument("--inject", default=None, metavar="SPEC",
+                     help="faults, e.g. drop=0.1,corrupt=0.05,delay=0.02,duplicate=0.05,"
+                          "reorder=0.05,silence=l_wrist_roll_joint,seed=1")
+    hil.add_argument("--calibration", default="sim", help="calibration name or path (default sim)")
+    hil.add_argument("--seed", type=int, default=0)
+    hil.add_argument("--json", action="store_true", help="print the report as JSON")
+    hil.set_defaults(handler=_cmd_hil)
+
+    node = commands.add_parser("sim-node", help="simulated motor controllers on a CAN bus")
+    node.add_argument("--task", default="reach", help="task whose scene to simulate")
+    node.add_argument("--calibration", default="sim",
+                      help="calibration whose [bus] to use (python-can interface, channel, bitrate)")
+    node.add_argument("--seconds", type=_positive_seconds, default=None,
+                      help="stop after this many seconds (default: until Ctrl-C)")
+    node.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    node.set_defaults(handler=_cmd_sim_node)
     return parser
 
 

@@ -1,7 +1,9 @@
 """Gymnasium environments: one step is one control tick through the safety layer.
 
     import gymnasium as gym
+    import robot_app.env                                         # registers the envs
     env = gym.make("robot_app/PR2Reach-v0")                      # MuJoCo, fast pacing
+    env = gym.make("robot_app.env:robot_app/PR2Reach-v0")        # the same, importing for you
     env = gym.make("robot_app/PR2Reach-v0", pacing="realtime")   # robot time = wall time
     env = gym.make("robot_app/PR2Reach-v0", backend="can", calibration="sim", reset_mode="physical")
 
@@ -190,7 +192,7 @@ class PR2Env(gym.Env):
 
 
 def register_envs() -> None:
-    """Register the three task envs with gymnasium (also run by its plugin entry point)."""
+    """Register the three task envs with gymnasium (runs when robot_app.env is imported)."""
     for env_id, task_name in ENV_IDS.items():
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point="robot_app.env:PR2Env", kwargs={"task": task_name})

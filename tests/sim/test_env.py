@@ -139,3 +139,14 @@ def test_stable_baselines3_ppo_runs_on_pr2_reach():
     assert env.action_space.shape == action.shape
     assert model.num_timesteps >= 128
     env.close()
+
+
+def test_gym_make_with_the_module_prefix_registers_the_envs_in_a_fresh_interpreter():
+    import subprocess
+    import sys
+
+    code = ("import gymnasium as gym; e = gym.make('robot_app.env:robot_app/PR2LegoStacking-v0'); "
+            "o, _ = e.reset(seed=0); print(o.shape)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "(23,)"
