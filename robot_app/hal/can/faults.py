@@ -36,7 +36,7 @@ class FaultSpec:
 
     drop: frame lost. corrupt: payload bytes randomised or the frame truncated. delay: frame
     held back `delay_s` seconds. duplicate: frame delivered twice. reorder: frame swapped with
-    the next one. silence: every state frame of this joint (a name) is lost.
+    the next frame of the same id (the same drive), so its sequence numbers arrive out of order. silence: every state frame of this joint (a name) is lost.
     """
 
     drop: float = 0.0
@@ -86,7 +86,7 @@ class FaultInjectingBus(can.BusABC):
         self._lock = threading.Lock()
         self._delayed: list[tuple[float, int, can.Message]] = []  # (release time, n, frame)
         self._ready: list[can.Message] = []
-        self._held: can.Message | None = None  # a frame waiting to be swapped with the next
+        self._held: dict[int, can.Message] = {}  # per id: a frame to swap with the next one
         self._order = itertools.count()
         self.silenced_id = None
         if spec.silence is not None:
@@ -148,12 +148,12 @@ class FaultInjectingBus(can.BusABC):
         if rng.random() < spec.duplicate:
             self.injected["duplicate"] += 1
             out.append(_copy(msg))
-        if self._held is not None:  # complete a pending swap: this frame goes first
-            out.append(self._held)
-            self._held = None
+        held = self._held.pop(msg.arbitration_id, None)
+        if held is not None:  # complete a pending swap: the newer frame of this id goes first
+            out.append(held)
         elif rng.random() < spec.reorder:
             self.injected["reorder"] += 1
-            self._held = out.pop(0)
+            self._held[msg.arbitration_id] = out.pop(0)
         return out
 
     def _corrupted(self, msg: can.Message) -> can.Message:
