@@ -3,6 +3,8 @@
     robot-app models build [--out DIR]     export the PR2 model and every task scene as MJCF
     robot-app tasks list                   the tasks in tasks/
     robot-app tasks check FILE|NAME        validate a task; reachability and start distance
+    robot-app run TASK --mode sequential [--algo mbmpo|metrpo|meppo] [...]
+                                           learn a task headless on MuJoCo
     robot-app demo [TASK ...]              one scripted episode per task on MuJoCo (headless)
     robot-app hil [--task T] [--seconds S] [--inject SPEC] [--json]
                                            CAN driver <-> simulated drives session, with faults
@@ -95,6 +97,64 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    import csv
+    import datetime
+
+    from robot_app.config import validate_model
+    from robot_app.learning.sequential import SequentialConfig, train_sequential
+    from robot_app.paths import project_root
+    from robot_app.tasks import load_task
+
+    if args.mode != "sequential":
+        print("error: --mode async arrives with the asynchronous runtime (issue 5); "
+              "use --mode sequential", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    task = load_task(args.task)
+    config = validate_model(SequentialConfig, {
+        "task": task.name, "algo": args.algo, "iterations": args.iterations,
+        "rollouts_per_iteration": args.rollouts, "max_epochs": args.epochs,
+        "policy_steps": args.policy_steps, "robot_time_budget_s": args.budget_s,
+        "seed": args.seed, "device": args.device}, "command-line options")
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    run_dir = Path(args.runs_dir or project_root() / "runs") / f"{stamp}-{task.name}-sequential"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(config.model_dump_json(indent=2))
+    print(f"sequential {config.algo} on {task.name}: up to {config.iterations} iterations of "
+          f"{config.rollouts_per_iteration} rollouts, {config.max_epochs} model epochs, "
+          f"{config.policy_steps} policy steps; robot-time budget {config.robot_time_budget_s:g} s")
+    print(f"run folder: {run_dir}")
+    print(f"{'iter':>4s} {'robot s':>8s} {'return':>9s} {'final d (m)':>11s} {'success':>7s} "
+          f"{'model loss':>10s} {'epochs':>6s} {'imagined':>9s} {'wall s':>7s}", flush=True)
+    metrics = (run_dir / "metrics.csv").open("w", newline="")
+    writer = None
+
+    def show(stats) -> None:
+        nonlocal writer
+        row = {k: v for k, v in stats.__dict__.items() if k != "policy_stats"}
+        row.update({f"policy_{k}": v for k, v in stats.policy_stats.items()})
+        if writer is None:
+            writer = csv.DictWriter(metrics, fieldnames=list(row))
+            writer.writeheader()
+        writer.writerow(row)
+        metrics.flush()
+        print(f"{stats.iteration:4d} {stats.robot_time_s:8.1f} {stats.mean_return:9.2f} "
+              f"{stats.final_distance_m:11.4f} {stats.success_rate:7.0%} "
+              f"{stats.model_val_loss:10.4f} {stats.model_epochs:6d} "
+              f"{stats.policy_stats.get('imagined_return', float('nan')):9.2f} "
+              f"{stats.wall_s:7.1f}", flush=True)
+
+    try:
+        history = train_sequential(config, task=task, on_iteration=show)
+    finally:
+        metrics.close()
+    last = history[-1]
+    verdict = "reached" if last.success_rate >= config.success_rate else "did not reach"
+    print(f"{verdict} the success rate {config.success_rate:.0%} after {last.robot_time_s:.1f} s "
+          f"of robot time ({last.env_steps} env steps); metrics in {run_dir / 'metrics.csv'}")
+    return 0
+
+
 def _cmd_hil(args: argparse.Namespace) -> int:
     from robot_app.hil import run_hil_session
 
@@ -155,6 +215,20 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("task", help="a task name in tasks/ or a path to a .toml file")
     check.add_argument("--json", action="store_true", help="print the report as JSON")
     check.set_defaults(handler=_cmd_tasks_check)
+
+    run = commands.add_parser("run", help="learn a task (headless, MuJoCo backend)")
+    run.add_argument("task", help="a task name in tasks/ or a path")
+    run.add_argument("--mode", choices=("sequential", "async"), default="sequential")
+    run.add_argument("--algo", choices=("mbmpo", "metrpo", "meppo"), default="mbmpo")
+    run.add_argument("--iterations", type=int, default=30, help="collect/fit/improve rounds")
+    run.add_argument("--rollouts", type=int, default=5, help="N: rollouts per iteration")
+    run.add_argument("--epochs", type=int, default=50, help="E: max model epochs per iteration")
+    run.add_argument("--policy-steps", type=int, default=5, help="G: policy steps per iteration")
+    run.add_argument("--budget-s", type=float, default=600.0, help="robot-time budget (s)")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
+    run.add_argument("--runs-dir", default=None, help="where run folders go (default: runs/)")
+    run.set_defaults(handler=_cmd_run)
 
     demo = commands.add_parser("demo", help="one scripted episode per task, headless on MuJoCo")
     demo.add_argument("tasks", nargs="*", help="task names or paths (default: all in tasks/)")

@@ -1,0 +1,11 @@
+"""Model-based learning: dynamics ensemble, Gaussian policy, imagined rollouts, MB-MPO /
+ME-TRPO / ME-PPO policy improvement, and the sequential trainer.
+
+Shapes and conventions shared by every module here:
+  - observations (..., 23): 7 q (rad), 7 qd (rad/s), 9 object-point coordinates (m, base frame);
+  - policy actions are normalised: a in roughly [-1, 1]^7; torque (N·m) = a * action_scale,
+    action_scale = the task's torque limits. Learners, imagined rollouts and the env all clip
+    a to [-1, 1] before scaling, so rewards are computed on the same torques everywhere;
+  - rewards come from robot_app.rewards (one batched implementation, numpy and torch);
+  - K = ensemble size (default 5), members indexed 0..K-1.
+"""

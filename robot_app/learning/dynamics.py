@@ -1,0 +1,432 @@
+"""Learned dynamics: an ensemble of K MLPs and its trainer with per-member early stopping.
+
+    trainer = EnsembleTrainer(DynamicsConfig())
+    trainer.set_data(buffer)                      # a TransitionBuffer; refits the normalisers
+    while not trainer.all_stopped:
+        losses = trainer.fit_one_epoch()          # (K,) validation MSE, normalised delta space
+    next_obs = trainer.model.predict(obs, actions, members)       # (M, 23), torch
+
+Each member maps the normalised (obs, action) (..., 23 + 7) to the normalised state delta
+(next_obs - obs) (..., 23); next_obs = obs + delta. All K members run in one batched pass:
+layer weights are (K, in, out) tensors applied with torch.baddbmm, never a loop over members.
+Early stopping follows the seed paper: per member, an exponential moving average of its
+validation loss; a member stops when the average rises after an epoch, and stays frozen until
+new data arrives (`notify_new_data`).
+
+Default hidden sizes (200, 200, 200), not the seed paper's (500, 500, 500): on this 2-core CPU
+an epoch on 20k transitions takes ~0.3-0.5 s instead of ~1.2-1.9 s and an imagined step is ~4x
+cheaper, while on PR2 arm data both reach about the same validation error per epoch, so the
+small net learns a task faster per wall-second. benchmarks/bench_dynamics.py measures both.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Annotated, Literal
+
+import numpy as np
+import torch
+from pydantic import Field
+from torch import nn
+
+from robot_app.config import FrozenModel, PositiveFloat
+from robot_app.errors import ConfigError, RobotAppError, ShapeError
+from robot_app.learning.buffer import TransitionBuffer
+from robot_app.types import N_JOINTS, OBS_DIM
+
+
+class DynamicsError(RobotAppError, RuntimeError):
+    """The trainer was used before it had data, or was given data it cannot learn from."""
+
+
+class Normalizer(nn.Module):
+    """Per-feature (x - mean) / std with std floored at `min_std`; works on any leading dims.
+
+    Before `fit` it is the identity (mean 0, std 1). mean and std are buffers, so they move
+    with `.to(device)` and are saved in `state_dict()`.
+    """
+
+    def __init__(self, dim: int, min_std: float = 1e-6) -> None:
+        super().__init__()
+        self.min_std = float(min_std)
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    def fit(self, data) -> None:
+        """Set mean and std from data (N, dim), computed in float64."""
+        data = torch.as_tensor(data, dtype=torch.float64)
+        if data.ndim != 2 or data.shape[1] != self.mean.numel() or data.shape[0] < 1:
+            raise ShapeError(f"Normalizer.fit needs (N >= 1, {self.mean.numel()}), got "
+                             f"{tuple(data.shape)}")
+        self.mean.copy_(data.mean(0))
+        self.std.copy_(data.std(0, correction=0).clamp_min(self.min_std))
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+    def denormalize(self, z: torch.Tensor) -> torch.Tensor:
+        return z * self.std + self.mean
+
+
+PositiveInt = Annotated[int, Field(ge=1)]
+
+
+class DynamicsConfig(FrozenModel):
+    """Ensemble and training settings (validated, frozen).
+
+    hidden_sizes: widths of the hidden layers of every member (see the module docstring for why
+    (200, 200, 200) and not (500, 500, 500)). learning_rate, weight_decay: Adam's (L2 on all
+    weights and biases). batch_size: transitions per member per step. ema_weight: w of the
+    early-stopping average, ema <- w * ema + (1 - w) * loss. max_epochs_per_data: a cap; after
+    this many epochs without new data every member counts as stopped. bootstrap: each member
+    draws its epoch with replacement instead of a plain shuffle of the training split. bf16:
+    bfloat16 autocast for the matmuls of training and prediction (float32 master weights,
+    float32 loss). device: "auto" picks CUDA when present. compile: torch.compile the training
+    step (tens of seconds the first time). seed: weights and shuffles.
+    """
+
+    ensemble_size: PositiveInt = 5
+    hidden_sizes: tuple[PositiveInt, ...] = Field(default=(200, 200, 200), min_length=1)
+    activation: Literal["relu", "swish"] = "relu"
+    learning_rate: PositiveFloat = 1e-3
+    weight_decay: Annotated[float, Field(ge=0.0)] = 0.0
+    batch_size: PositiveInt = 256
+    ema_weight: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.99
+    max_epochs_per_data: PositiveInt = 50
+    bootstrap: bool = False
+    bf16: bool = False
+    device: Literal["cpu", "cuda", "auto"] = "cpu"
+    compile: bool = False
+    seed: int = 0
+
+
+class DynamicsEnsemble(nn.Module):
+    """K MLPs in one batched pass, with their input and output normalisers.
+
+    Parameters: weights[i] (K, in_i, out_i), biases[i] (K, 1, out_i). input_normalizer covers
+    the concatenated (obs, action) (obs_dim + act_dim); delta_normalizer the delta (obs_dim).
+    `bf16` (set by the trainer from the config) runs predict's matmuls under bfloat16 autocast.
+    """
+
+    def __init__(self, ensemble_size: int = 5, hidden_sizes=(200, 200, 200),
+                 activation: str = "relu", obs_dim: int = OBS_DIM, act_dim: int = N_JOINTS,
+                 generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        self.ensemble_size, self.obs_dim, self.act_dim = ensemble_size, obs_dim, act_dim
+        self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        self.activation = {"relu": nn.ReLU(), "swish": nn.SiLU()}[activation]
+        self.bf16 = False
+        sizes = (obs_dim + act_dim, *self.hidden_sizes, obs_dim)
+        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            bound = fan_in ** -0.5  # nn.Linear's default init, drawn for each member
+            draw = lambda *shape: (torch.rand(*shape, generator=generator) * 2 - 1) * bound  # noqa: E731
+            self.weights.append(nn.Parameter(draw(ensemble_size, fan_in, fan_out)))
+            self.biases.append(nn.Parameter(draw(ensemble_size, 1, fan_out)))
+        self.input_normalizer = Normalizer(obs_dim + act_dim)
+        self.delta_normalizer = Normalizer(obs_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (K, B, obs_dim + act_dim) normalised inputs -> (K, B, obs_dim) normalised deltas."""
+        if x.ndim != 3 or x.shape[0] != self.ensemble_size or x.shape[2] != self.weights[0].shape[1]:
+            raise ShapeError(f"forward needs (K={self.ensemble_size}, B, "
+                             f"{self.weights[0].shape[1]}), got {tuple(x.shape)}")
+        last = len(self.weights) - 1
+        for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+            x = torch.baddbmm(bias, x, weight)
+            if i < last:
+                x = self.activation(x)
+        return x
+
+    def predict_all(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Every member on every row: obs (M, obs_dim), actions (M, act_dim) -> (K, M, obs_dim).
+
+        Differentiable with respect to obs and actions; needs no grad (use under no_grad too).
+        """
+        obs, x = self._inputs(obs, actions)
+        z = self._run(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
+        return obs + self.delta_normalizer.denormalize(z)
+
+    def predict(self, obs: torch.Tensor, actions: torch.Tensor,
+                members: torch.Tensor) -> torch.Tensor:
+        """Row i on member members[i]: obs (M, obs_dim), actions (M, act_dim), members (M,) long
+        in [0, K) -> next_obs (M, obs_dim).
+
+        Rows are packed by member into a (K, L, in) block, L the largest group, and run as one
+        batched pass (no per-row copy of weights). Balanced members waste nothing on padding.
+        """
+        obs, x = self._inputs(obs, actions)
+        members = torch.as_tensor(members, device=x.device)
+        if members.shape != (x.shape[0],) or members.dtype != torch.long:
+            raise ShapeError(f"members must be a long tensor of shape ({x.shape[0]},), got "
+                             f"{members.dtype} {tuple(members.shape)}")
+        counts = torch.bincount(members, minlength=self.ensemble_size)  # raises on negatives
+        if counts.numel() > self.ensemble_size:
+            raise ShapeError(f"members must lie in [0, {self.ensemble_size}), got "
+                             f"{int(members.max())}")
+        one_hot = nn.functional.one_hot(members, self.ensemble_size)
+        slot = one_hot.cumsum(0).gather(1, members[:, None]).squeeze(1) - 1  # rank within group
+        packed = x.new_zeros(self.ensemble_size, int(counts.max()), x.shape[1])
+        packed = packed.index_put((members, slot), x)
+        z = self._run(packed)[members, slot]
+        return obs + self.delta_normalizer.denormalize(z)
+
+    def frozen_copy(self) -> DynamicsEnsemble:
+        """A deep copy in eval mode with every parameter's requires_grad off (for the policy's
+        imagined rollouts: gradients reach obs and actions, never the model)."""
+        twin = copy.deepcopy(self).eval()
+        twin.requires_grad_(False)
+        return twin
+
+    def export_params(self) -> dict[str, np.ndarray]:
+        """Weights, biases and normaliser statistics as flat numpy arrays (for a param server)."""
+        return {name: t.detach().cpu().numpy().copy() for name, t in self.state_dict().items()}
+
+    def import_params(self, params: dict[str, np.ndarray]) -> None:
+        """Load export_params() output; raises ShapeError on a missing, extra or mis-shaped key."""
+        own = self.state_dict()
+        if set(params) != set(own):
+            raise ShapeError(f"params keys differ: missing {sorted(set(own) - set(params))}, "
+                             f"unexpected {sorted(set(params) - set(own))}")
+        for name, tensor in own.items():
+            if tuple(np.shape(params[name])) != tuple(tensor.shape):
+                raise ShapeError(f"param {name} has shape {np.shape(params[name])}, this model "
+                                 f"needs {tuple(tensor.shape)} (another hidden_sizes?)")
+        self.load_state_dict({n: torch.as_tensor(np.asarray(v)) for n, v in params.items()})
+
+    def _inputs(self, obs, actions) -> tuple[torch.Tensor, torch.Tensor]:
+        dtype, device = self.weights[0].dtype, self.weights[0].device
+        obs = torch.as_tensor(obs, dtype=dtype, device=device)
+        actions = torch.as_tensor(actions, dtype=dtype, device=device)
+        if (obs.ndim != 2 or obs.shape[1] != self.obs_dim
+                or actions.shape != (obs.shape[0], self.act_dim)):
+            raise ShapeError(f"predict needs obs (M, {self.obs_dim}) and actions (M, "
+                             f"{self.act_dim}), got {tuple(obs.shape)}, {tuple(actions.shape)}")
+        return obs, self.input_normalizer.normalize(torch.cat([obs, actions], dim=1))
+
+    def _run(self, x: torch.Tensor) -> torch.Tensor:
+        """forward at predict's precision, float32 out. In bf16 on a frozen model (no param
+        requires grad: frozen_copy), reuse one bfloat16 copy of the weights (autocast recasts
+        ~2.6M weights per call at (500, 500, 500), a third of an imagined step); same numbers
+        as autocast. Trainable models always take autocast: fused Adam updates weights without
+        bumping their version counter, so a cache keyed on it could go stale."""
+        if not self.bf16:
+            return self(x)
+        if any(p.requires_grad for p in self.parameters()):
+            with torch.autocast(x.device.type, dtype=torch.bfloat16):
+                return self(x).float()
+        key = tuple((p.data_ptr(), p._version) for p in self.parameters())
+        if getattr(self, "_bf16_cache", (None,))[0] != key:  # weights changed since cached
+            self._bf16_cache = (key, [(w.detach().bfloat16(), b.detach().bfloat16())
+                                      for w, b in zip(self.weights, self.biases)])
+        h, last = x.to(torch.bfloat16), len(self.weights) - 1
+        for i, (weight, bias) in enumerate(self._bf16_cache[1]):
+            h = torch.baddbmm(bias, h, weight)
+            h = self.activation(h) if i < last else h
+        return h.float()
+
+
+def _resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("dynamics.device = 'cuda' but torch sees no CUDA GPU: use 'cpu' or "
+                          "'auto', or install a CUDA build of torch")
+    return torch.device(name)
+
+
+class EnsembleTrainer:
+    """Owns a DynamicsEnsemble (with its normalisers) and its Adam; trains it epoch by epoch.
+
+    `model` is the ensemble; `epochs` counts the epochs run; `ema` (K,) and `stopped` (K,) are
+    the early-stopping state; `last_losses` (K,) the latest validation MSE per member.
+    """
+
+    def __init__(self, config: DynamicsConfig | None = None, obs_dim: int = OBS_DIM,
+                 act_dim: int = N_JOINTS) -> None:
+        self.config = config = config or DynamicsConfig()
+        self.device = _resolve_device(config.device)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.model = DynamicsEnsemble(config.ensemble_size, config.hidden_sizes,
+                                      config.activation, obs_dim, act_dim,
+                                      self.generator).to(self.device)
+        self.model.bf16 = config.bf16
+        params = list(self.model.parameters())
+        try:  # one fused kernel for the whole update: Adam is memory-bound at these sizes
+            self.optimizer = torch.optim.Adam(params, config.learning_rate,
+                                              weight_decay=config.weight_decay, fused=True)
+        except (RuntimeError, ValueError):
+            self.optimizer = torch.optim.Adam(params, config.learning_rate,
+                                              weight_decay=config.weight_decay)
+        self._loss = torch.compile(self._batch_loss) if config.compile else self._batch_loss
+        k = config.ensemble_size
+        self.ema = np.full(k, np.nan)
+        self.stopped = np.zeros(k, bool)
+        self.last_losses = np.full(k, np.nan)
+        self.epochs = 0
+        self._epochs_on_data = 0
+        self._train: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._val: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    @property
+    def all_stopped(self) -> bool:
+        return bool(self.stopped.all())
+
+    def set_data(self, buffer: TransitionBuffer) -> None:
+        """Take the buffer's splits, refit the normalisers on the training split, reset the
+        early-stopping averages and resume every member.
+
+        Raises DynamicsError when the training or the validation split is empty.
+        """
+        train, val = buffer.train_arrays(), buffer.validation_arrays()
+        if len(train[0]) == 0 or len(val[0]) == 0:
+            raise DynamicsError(f"the buffer has {len(train[0])} training and {len(val[0])} "
+                                f"validation transitions; both must be non-empty: add more data "
+                                f"or raise validation_fraction")
+        obs, act, nxt = (torch.as_tensor(a, device=self.device) for a in train)
+        self.model.input_normalizer.fit(torch.cat([obs, act], 1))
+        self.model.delta_normalizer.fit(nxt - obs)
+        self._train = self._normalised(obs, act, nxt)
+        self._val = self._normalised(*(torch.as_tensor(a, device=self.device) for a in val))
+        self.ema[:] = np.nan
+        self.stopped[:] = False
+        self._epochs_on_data = 0
+
+    notify_new_data = set_data  # the same: new data refits, resets the EMAs, resumes members
+
+    def fit_one_epoch(self) -> np.ndarray:
+        """One pass of each active member over its own shuffle (or bootstrap) of the training
+        split; returns the (K,) validation MSE (normalised delta space, float64).
+
+        Stopped members are not updated (their loss is masked and their weights and Adam
+        moments restored after the epoch). When all are stopped nothing is trained.
+        """
+        if self._train is None:
+            raise DynamicsError("fit_one_epoch before set_data: give the trainer a buffer first")
+        if self.all_stopped:
+            return self.last_losses.copy()
+        frozen = self._snapshot_stopped()
+        mask = torch.as_tensor(~self.stopped, dtype=torch.float32, device=self.device)
+        x_all, y_all = self._train
+        self.model.train()
+        for rows in self._epoch_rows(x_all.shape[0]):
+            self.optimizer.zero_grad(set_to_none=True)
+            self._loss(x_all[rows], y_all[rows], mask).backward()
+            self.optimizer.step()
+        self._restore_stopped(frozen)
+        losses = self.validation_losses()
+        self._update_early_stopping(losses)
+        self.epochs += 1
+        self._epochs_on_data += 1
+        if self._epochs_on_data >= self.config.max_epochs_per_data:
+            self.stopped[:] = True
+        return losses
+
+    @torch.no_grad()
+    def validation_losses(self, chunk: int = 8192) -> np.ndarray:
+        """(K,) MSE of each member on the validation split, normalised delta space, computed at
+        the precision predict uses (bf16 autocast when configured)."""
+        x_val, y_val = self._val
+        self.model.eval()
+        total = torch.zeros(self.config.ensemble_size, dtype=torch.float64, device=self.device)
+        for start in range(0, x_val.shape[0], chunk):
+            x, y = x_val[start:start + chunk], y_val[start:start + chunk]
+            z = self.model._run(x.unsqueeze(0).expand(self.config.ensemble_size, -1, -1))
+            total += ((z - y) ** 2).sum(dim=(1, 2), dtype=torch.float64)
+        losses = (total / y_val.numel()).cpu().numpy()
+        if not np.isfinite(losses).all():
+            raise DynamicsError(f"validation loss is not finite for members "
+                                f"{np.flatnonzero(~np.isfinite(losses)).tolist()}: training "
+                                f"diverged; lower learning_rate or check the data")
+        self.last_losses = losses
+        return losses.copy()
+
+    def state_dict(self) -> dict:
+        """Model (with normalisers), Adam, early-stopping state, counters and the RNG; tensors
+        and plain values only, so torch.load's default weights_only=True reads it back."""
+        return {"config": self.config.model_dump(), "model": self.model.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "ema": torch.tensor(self.ema),
+                "stopped": torch.tensor(self.stopped),
+                "last_losses": torch.tensor(self.last_losses), "epochs": self.epochs,
+                "epochs_on_data": self._epochs_on_data, "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore state_dict(); training data is not saved: call set_data before training."""
+        saved = DynamicsConfig(**state["config"])
+        if (saved.ensemble_size, saved.hidden_sizes) != (self.config.ensemble_size,
+                                                         self.config.hidden_sizes):
+            raise ConfigError(f"checkpoint has ensemble_size={saved.ensemble_size}, hidden_sizes="
+                              f"{saved.hidden_sizes}; this trainer has {self.config.ensemble_size}"
+                              f", {self.config.hidden_sizes}: build it with the saved config")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.ema, self.stopped = state["ema"].numpy().copy(), state["stopped"].numpy().copy()
+        self.last_losses = state["last_losses"].numpy().copy()
+        self.epochs, self._epochs_on_data = state["epochs"], state["epochs_on_data"]
+        self.generator.set_state(state["generator"])
+
+    def export_params(self) -> dict[str, np.ndarray]:
+        return self.model.export_params()
+
+    def import_params(self, params: dict[str, np.ndarray]) -> None:
+        self.model.import_params(params)
+
+    # --- helpers ---------------------------------------------------------------------------------
+
+    def _normalised(self, obs, act, nxt) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.model.input_normalizer.normalize(torch.cat([obs, act], 1))
+        return x.contiguous(), self.model.delta_normalizer.normalize(nxt - obs).contiguous()
+
+    def _batch_loss(self, x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Sum over members of mask_k * MSE_k; members share no weights, so each one's gradient
+        comes from its own term only. x (K, B, in), y (K, B, out), mask (K,)."""
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.config.bf16):
+            z = self.model(x)
+        return (((z.float() - y) ** 2).mean(dim=(1, 2)) * mask).sum()
+
+    def _epoch_rows(self, n: int):
+        """Per step, the (K, B) training rows of every member: each member its own permutation
+        (or bootstrap draw), padded by wrapping so that every step has the same B (one compiled
+        shape) and every row is seen at least once per epoch."""
+        k, batch = self.config.ensemble_size, min(self.config.batch_size, n)
+        if self.config.bootstrap:
+            order = torch.randint(n, (k, n), generator=self.generator)
+        else:
+            order = torch.argsort(torch.rand(k, n, generator=self.generator), dim=1)
+        steps = -(-n // batch)
+        order = torch.cat([order, order[:, :steps * batch - n]], 1).to(self.device)
+        for step in range(steps):
+            yield order[:, step * batch:(step + 1) * batch]
+
+    def _snapshot_stopped(self):
+        if not self.stopped.any():
+            return None
+        which = torch.as_tensor(self.stopped, device=self.device)
+        saved = []
+        for p in self.model.parameters():
+            moments = {key: v[which].clone() for key, v in self.optimizer.state.get(p, {}).items()
+                       if torch.is_tensor(v) and v.shape == p.shape}
+            saved.append((p, p.detach()[which].clone(), moments))
+        return which, saved
+
+    @torch.no_grad()
+    def _restore_stopped(self, frozen) -> None:
+        if frozen is None:
+            return
+        which, saved = frozen
+        for p, value, moments in saved:
+            p[which] = value
+            for key, v in self.optimizer.state.get(p, {}).items():
+                if torch.is_tensor(v) and v.shape == p.shape:
+                    v[which] = moments[key] if key in moments else 0.0
+
+    def _update_early_stopping(self, losses: np.ndarray) -> None:
+        w = self.config.ema_weight
+        for k in np.flatnonzero(~self.stopped):
+            if np.isnan(self.ema[k]):
+                self.ema[k] = losses[k]
+                continue
+            average = w * self.ema[k] + (1.0 - w) * losses[k]
+            if average > self.ema[k]:  # the smoothed validation loss went up: stop member k
+                self.stopped[k] = True
+            self.ema[k] = average

@@ -1,0 +1,172 @@
+"""The sequential trainer (the seed paper's baseline): collect -> fit -> improve, in order.
+
+    for iteration in range(iterations):
+        collect N rollouts on the backend through the control loop and the safety layer
+        fit the dynamics ensemble for up to E epochs (EMA early stopping ends it sooner)
+        G policy-improvement steps (MB-MPO, ME-TRPO or ME-PPO) on imagined rollouts
+
+Robot time (env steps x control period, resets included) is the budget that matters; the
+asynchronous runtime runs the same three steps in parallel workers.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from pydantic import Field
+
+from robot_app.config import FrozenModel
+from robot_app.env import PR2Env
+from robot_app.learning.buffer import TransitionBuffer
+from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
+from robot_app.learning.policy import GaussianMLPPolicy
+from robot_app.tasks import Task, load_task
+from robot_app.types import OBS_DIM
+
+ALGORITHMS = ("mbmpo", "metrpo", "meppo")
+
+
+class SequentialConfig(FrozenModel):
+    """Counts per iteration, and the stop criteria."""
+
+    task: str = "reach"
+    algo: str = Field("mbmpo", pattern="^(mbmpo|metrpo|meppo)$")
+    iterations: int = Field(20, gt=0)  # at most this many collect/fit/improve rounds
+    rollouts_per_iteration: int = Field(5, gt=0)  # N
+    max_epochs: int = Field(50, gt=0)  # E, per iteration (early stopping usually ends sooner)
+    policy_steps: int = Field(5, gt=0)  # G, per iteration
+    robot_time_budget_s: float = Field(600.0, gt=0)  # stop when collection used this much
+    stop_on_success: bool = True  # stop once an evaluation batch meets the success rate
+    success_rate: float = Field(0.8, gt=0, le=1)
+    seed: int = 0
+    device: str = "cpu"
+    buffer_capacity: int = Field(100_000, gt=0)
+
+
+@dataclass
+class IterationStats:
+    iteration: int
+    robot_time_s: float  # cumulative, collection and resets
+    env_steps: int  # cumulative
+    mean_return: float
+    final_distance_m: float  # median over this iteration's rollouts
+    success_rate: float
+    model_val_loss: float  # mean over members after fitting
+    model_epochs: int
+    policy_stats: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+
+
+def make_improver(algo: str, horizon: int):
+    """The policy-improvement step of `algo`, imagining `horizon` steps (the task's)."""
+    from robot_app.learning import improvers
+
+    if algo == "mbmpo":
+        return improvers.MBMPO(improvers.MBMPOConfig(horizon=horizon))
+    if algo == "metrpo":
+        return improvers.METRPO(improvers.METRPOConfig(horizon=horizon))
+    if algo == "meppo":
+        return improvers.MEPPO(improvers.MEPPOConfig(horizon=horizon))
+    raise ValueError(f"unknown algorithm {algo!r}: use one of {ALGORITHMS}")
+
+
+def collect_rollout(env: PR2Env, act: Callable[[np.ndarray], np.ndarray], seed: int) -> dict:
+    """One episode through the control loop; actions are normalised (torque = a * limits)."""
+    scale = env.task.torque_limits
+    obs, info = env.reset(seed=seed)
+    observations, actions, next_observations, rewards = [], [], [], []
+    done = False
+    while not done:
+        a = np.clip(act(obs.astype(np.float64)), -1.0, 1.0)
+        next_obs, reward, terminated, truncated, info = env.step(a * scale)
+        observations.append(obs)
+        actions.append(a)
+        next_observations.append(next_obs)
+        rewards.append(reward)
+        obs, done = next_obs, terminated or truncated
+    return {"obs": np.asarray(observations, np.float32), "actions": np.asarray(actions, np.float32),
+            "next_obs": np.asarray(next_observations, np.float32),
+            "return": float(np.sum(rewards)), "final_distance": info["distance"],
+            "success": info["is_success"]}
+
+
+def train_sequential(config: SequentialConfig, *, task: Task | None = None,
+                     on_iteration: Callable[[IterationStats], None] | None = None
+                     ) -> list[IterationStats]:
+    """Run the sequential baseline; returns one IterationStats per iteration."""
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    task = task or load_task(config.task)
+    env = PR2Env(task, pacing="fast")
+    scale = task.torque_limits
+    horizon = task.control.horizon_steps
+    buffer = TransitionBuffer(config.buffer_capacity, seed=config.seed)
+    trainer = EnsembleTrainer(DynamicsConfig(seed=config.seed, device=config.device))
+    policy = GaussianMLPPolicy(OBS_DIM, 7)
+    improver = make_improver(config.algo, horizon)
+    history: list[IterationStats] = []
+    start_states: list[np.ndarray] = []
+    robot_time, env_steps = 0.0, 0
+    try:
+        for iteration in range(config.iterations):
+            started = time.monotonic()
+            # 1. Collect N rollouts through the control loop and the safety layer. MB-MPO
+            #    collects with the adapted policy of one member per rollout, chosen uniformly.
+            rollouts = []
+            for _ in range(config.rollouts_per_iteration):
+                params = None
+                if config.algo == "mbmpo" and iteration > 0:
+                    member = int(rng.integers(trainer.config.ensemble_size))
+                    params = improver.adapted_params(policy, trainer.model, member,
+                                                     _start_batch(start_states, rng),
+                                                     env.reward_fn, scale)
+                act = lambda obs, p=params: policy.act(obs, params=p)  # noqa: E731
+                rollout = collect_rollout(env, act, seed=int(rng.integers(2**31)))
+                buffer.add(rollout["obs"], rollout["actions"], rollout["next_obs"])
+                start_states.append(rollout["obs"][0])
+                rollouts.append(rollout)
+                robot_time += len(rollout["obs"]) * task.control_period_s
+                env_steps += len(rollout["obs"])
+            if iteration == 0:  # fixed once: a moving normaliser would shift the trust region
+                obs = buffer.all_arrays()[0]
+                policy.set_obs_normalizer(obs.mean(0), obs.std(0) + 1e-3)
+            # 2. Fit the ensemble one epoch at a time until every member has early-stopped.
+            trainer.notify_new_data(buffer)
+            losses, epochs = np.full(trainer.config.ensemble_size, np.nan), 0
+            for epochs in range(1, config.max_epochs + 1):
+                losses = trainer.fit_one_epoch()
+                if trainer.all_stopped:
+                    break
+            # 3. G policy steps on imagined rollouts from real start states.
+            stats: dict = {}
+            for _ in range(config.policy_steps):
+                stats = improver.step(policy, trainer.model, _start_batch(start_states, rng),
+                                      env.reward_fn, scale)
+            history.append(IterationStats(
+                iteration=iteration, robot_time_s=robot_time, env_steps=env_steps,
+                mean_return=float(np.mean([r["return"] for r in rollouts])),
+                final_distance_m=float(np.median([r["final_distance"] for r in rollouts])),
+                success_rate=float(np.mean([r["success"] for r in rollouts])),
+                model_val_loss=float(np.nanmean(losses)), model_epochs=epochs,
+                policy_stats={k: float(v) for k, v in stats.items()},
+                wall_s=time.monotonic() - started))
+            if on_iteration:
+                on_iteration(history[-1])
+            if robot_time >= config.robot_time_budget_s:
+                break
+            if config.stop_on_success and history[-1].success_rate >= config.success_rate:
+                break
+    finally:
+        env.close()
+    return history
+
+
+def _start_batch(start_states: list[np.ndarray], rng: np.random.Generator,
+                 size: int = 64) -> torch.Tensor:
+    """Imagined rollouts start from real initial states (the task's reset distribution)."""
+    rows = rng.integers(len(start_states), size=size)
+    return torch.as_tensor(np.asarray(start_states)[rows], dtype=torch.float32)
