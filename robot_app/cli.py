@@ -125,7 +125,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
           f"{config.policy_steps} policy steps; robot-time budget {config.robot_time_budget_s:g} s")
     print(f"run folder: {run_dir}")
     print(f"{'iter':>4s} {'robot s':>8s} {'return':>9s} {'final d (m)':>11s} {'success':>7s} "
-          f"{'model loss':>10s} {'epochs':>6s} {'imagined':>9s} {'wall s':>7s}", flush=True)
+          f"{'eval d (m)':>10s} {'eval ok':>7s} {'model loss':>10s} {'epochs':>6s} "
+          f"{'imagined':>9s} {'wall s':>7s}", flush=True)
     metrics = (run_dir / "metrics.csv").open("w", newline="")
     writer = None
 
@@ -140,6 +141,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         metrics.flush()
         print(f"{stats.iteration:4d} {stats.robot_time_s:8.1f} {stats.mean_return:9.2f} "
               f"{stats.final_distance_m:11.4f} {stats.success_rate:7.0%} "
+              f"{stats.eval_final_distance_m:10.4f} {stats.eval_success_rate:7.0%} "
               f"{stats.model_val_loss:10.4f} {stats.model_epochs:6d} "
               f"{stats.policy_stats.get('imagined_return', float('nan')):9.2f} "
               f"{stats.wall_s:7.1f}", flush=True)
@@ -149,9 +151,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     finally:
         metrics.close()
     last = history[-1]
-    verdict = "reached" if last.success_rate >= config.success_rate else "did not reach"
-    print(f"{verdict} the success rate {config.success_rate:.0%} after {last.robot_time_s:.1f} s "
-          f"of robot time ({last.env_steps} env steps); metrics in {run_dir / 'metrics.csv'}")
+    verdict = "reached" if last.eval_success_rate >= config.success_rate else "did not reach"
+    print(f"{verdict} an evaluation success rate of {config.success_rate:.0%} after "
+          f"{last.robot_time_s:.1f} s of training robot time ({last.env_steps} env steps; "
+          f"evaluation used {last.eval_robot_time_s:.1f} s more); "
+          f"metrics in {run_dir / 'metrics.csv'}")
     return 0
 
 

@@ -40,8 +40,9 @@ class SequentialConfig(FrozenModel):
     max_epochs: int = Field(50, gt=0)  # E, per iteration (early stopping usually ends sooner)
     policy_steps: int = Field(5, gt=0)  # G, per iteration
     robot_time_budget_s: float = Field(600.0, gt=0)  # stop when collection used this much
-    stop_on_success: bool = True  # stop once an evaluation batch meets the success rate
+    stop_on_success: bool = True  # stop once the evaluation meets the success rate
     success_rate: float = Field(0.8, gt=0, le=1)
+    eval_episodes: int = Field(5, ge=0)  # deterministic episodes after each iteration
     seed: int = 0
     device: str = "cpu"
     buffer_capacity: int = Field(100_000, gt=0)
@@ -59,6 +60,9 @@ class IterationStats:
     model_epochs: int
     policy_stats: dict = field(default_factory=dict)
     wall_s: float = 0.0
+    eval_success_rate: float = float("nan")  # deterministic policy, fresh reset noise
+    eval_final_distance_m: float = float("nan")  # median
+    eval_robot_time_s: float = 0.0  # cumulative, not part of robot_time_s
 
 
 def make_improver(algo: str, horizon: int):
@@ -110,7 +114,7 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
     improver = make_improver(config.algo, horizon)
     history: list[IterationStats] = []
     start_states: list[np.ndarray] = []
-    robot_time, env_steps = 0.0, 0
+    robot_time, env_steps, eval_time = 0.0, 0, 0.0
     try:
         for iteration in range(config.iterations):
             started = time.monotonic()
@@ -146,6 +150,11 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
             for _ in range(config.policy_steps):
                 stats = improver.step(policy, trainer.model, _start_batch(start_states, rng),
                                       env.reward_fn, scale)
+            # 4. Evaluate the deterministic policy (reported apart from the training robot time).
+            evaluation = [collect_rollout(env, lambda obs: policy.act(obs, deterministic=True),
+                                          seed=int(rng.integers(2**31)))
+                          for _ in range(config.eval_episodes)]
+            eval_time += sum(len(r["obs"]) for r in evaluation) * task.control_period_s
             history.append(IterationStats(
                 iteration=iteration, robot_time_s=robot_time, env_steps=env_steps,
                 mean_return=float(np.mean([r["return"] for r in rollouts])),
@@ -153,12 +162,17 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
                 success_rate=float(np.mean([r["success"] for r in rollouts])),
                 model_val_loss=float(np.nanmean(losses)), model_epochs=epochs,
                 policy_stats={k: float(v) for k, v in stats.items()},
-                wall_s=time.monotonic() - started))
+                wall_s=time.monotonic() - started,
+                eval_success_rate=(float(np.mean([r["success"] for r in evaluation]))
+                                   if evaluation else float("nan")),
+                eval_final_distance_m=(float(np.median([r["final_distance"] for r in evaluation]))
+                                       if evaluation else float("nan")),
+                eval_robot_time_s=eval_time))
             if on_iteration:
                 on_iteration(history[-1])
             if robot_time >= config.robot_time_budget_s:
                 break
-            if config.stop_on_success and history[-1].success_rate >= config.success_rate:
+            if config.stop_on_success and history[-1].eval_success_rate >= config.success_rate:
                 break
     finally:
         env.close()

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import mujoco
+import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -84,3 +85,24 @@ def test_models_build_writes_mjcf_files_that_compile(tmp_path):
     assert written == ["lego_stacking.xml", "pr2_left_arm.xml", "reach.xml", "shape_matching.xml"]
     for path in tmp_path.glob("*.xml"):
         assert mujoco.MjModel.from_xml_path(str(path)).nu == 7
+
+
+def test_run_sequential_with_a_tiny_budget_learns_nothing_much_but_writes_its_run_folder(tmp_path):
+    result = robot_app("run", "reach", "--mode", "sequential", "--algo", "metrpo", "--iterations", "2",
+                       "--rollouts", "2", "--epochs", "2", "--policy-steps", "1",
+                       "--runs-dir", str(tmp_path), timeout=300)
+    assert result.returncode == 0, result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    rows = (run_dir / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 3  # header + 2 iterations
+    header = rows[0].split(",")
+    assert {"robot_time_s", "mean_return", "final_distance_m", "model_val_loss",
+            "eval_success_rate"} <= set(header)
+    robot_time = float(rows[2].split(",")[header.index("robot_time_s")])
+    assert robot_time == pytest.approx(2 * 2 * 30 * 0.1)  # iterations x rollouts x horizon x period
+    assert json.loads((run_dir / "config.json").read_text())["algo"] == "metrpo"
+
+
+def test_run_async_is_refused_until_the_asynchronous_runtime_lands():
+    result = robot_app("run", "reach", "--mode", "async")
+    assert result.returncode == 2 and "sequential" in result.stderr
