@@ -28,3 +28,16 @@ def test_bench_kinematics_quick_reports_fk_and_real_time_factor_for_every_task(t
         for ratio in (kinematics["fk_batch_over_baseline"], simulation["scene_over_bare"]):
             assert math.isfinite(ratio) and ratio > 0
         assert simulation["steps_per_period"] == 50
+
+
+def test_bench_control_quick_reports_tick_overhead_can_round_trip_and_jitter(tmp_path):
+    out = tmp_path / "control.json"
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_control.py"), "--quick", "--json", str(out)],
+        capture_output=True, text=True, timeout=180, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(out.read_text())
+    assert {"tick", "can", "jitter"} <= set(report)
+    text = result.stdout
+    for heading in ("Per-tick overhead", "CAN round trip", "Loop pacing"):
+        assert heading in text

@@ -91,6 +91,14 @@ ARM_CONTROL_ID = _MESSAGES[ARM_CONTROL].frame_id  # 0x010
 HEARTBEAT_ID = _MESSAGES[HEARTBEAT].frame_id  # 0x011
 _PER_NODE = {JOINT_COMMAND_BASE_ID: JOINT_COMMAND, JOINT_STATE_BASE_ID: JOINT_STATE}
 _BROADCAST = {ARM_CONTROL_ID: ARM_CONTROL, HEARTBEAT_ID: HEARTBEAT}
+# Per message, read once from the DBC so the hot paths do not go through cantools' properties:
+# encode clamps to [minimum, maximum]; decode accepts a half-step margin beyond them (float
+# rounding of in-range raw values), and names the DBC range when it refuses a value.
+_ENCODE_RANGES = {m.name: tuple((s.name, float(s.minimum), float(s.maximum)) for s in m.signals)
+                  for m in DATABASE.messages}
+_DECODE_RANGES = {m.name: tuple((s.name, s.minimum - s.scale / 2, s.maximum + s.scale / 2,
+                                 s.minimum, s.maximum) for s in m.signals)
+                  for m in DATABASE.messages}
 
 
 def signal_step(message: str, signal: str) -> float:
@@ -153,17 +161,18 @@ def encode(message: str, values: Mapping[str, float], node_id: int = 0) -> Encod
     """
     msg = _MESSAGES[message]
     clamped, saturated = {}, []
-    for sig in msg.signals:
-        value = float(values[sig.name])
+    for name, low, high in _ENCODE_RANGES[message]:
+        value = float(values[name])
         if not math.isfinite(value):
-            raise FrameError(f"{message}.{sig.name} = {value} cannot be sent; check the value "
+            raise FrameError(f"{message}.{name} = {value} cannot be sent; check the value "
                              "source (the safety layer lets only finite values through)")
-        low, high = float(sig.minimum), float(sig.maximum)
         if value < low or value > high:
-            saturated.append(sig.name)
+            saturated.append(name)
             value = min(max(value, low), high)
-        clamped[sig.name] = value
-    data = msg.encode(clamped, scaling=True, strict=True)
+        clamped[name] = value
+    # strict=False: every signal is given and clamped to its DBC range just above, which is
+    # all cantools' strict check verifies (it cost ~40 % of this function's time, 3.5 µs).
+    data = msg.encode(clamped, scaling=True, strict=False)
     return EncodedFrame(frame_id(message, node_id), bytes(data), tuple(saturated))
 
 
@@ -188,24 +197,32 @@ def decode(arbitration_id: int, data: bytes, *, is_extended_id: bool = False,
         return None
     name, node_id = kind
     msg = _MESSAGES[name]
-    where = f"{name} frame 0x{arbitration_id:03X}"
-    if name in (JOINT_COMMAND, JOINT_STATE) and node_id == 0:
-        raise MalformedFrame(f"{where}: base id without a node id (node ids are 1..0x7F)")
+    if node_id == 0 and name in (JOINT_COMMAND, JOINT_STATE):
+        raise MalformedFrame(f"{_where(name, arbitration_id)}: base id without a node id (node "
+                             "ids are 1..0x7F)")
     if is_remote_frame:
-        raise MalformedFrame(f"{where}: remote frame, the protocol uses none")
+        raise MalformedFrame(f"{_where(name, arbitration_id)}: remote frame, the protocol uses "
+                             "none")
     if len(data) != msg.length:
-        raise MalformedFrame(f"{where}: {len(data)} data bytes, expected {msg.length}")
+        raise MalformedFrame(f"{_where(name, arbitration_id)}: {len(data)} data bytes, expected "
+                             f"{msg.length}")
     try:
         signals = msg.decode(bytes(data), decode_choices=False, scaling=True)
     except Exception as exc:  # noqa: BLE001 - cantools raises several types; all mean "malformed"
-        raise MalformedFrame(f"{where}: undecodable payload {bytes(data).hex()} ({exc})") from exc
-    for sig in msg.signals:
-        value = signals[sig.name]
-        # A half-step margin absorbs float rounding of in-range raw values.
-        if not sig.minimum - sig.scale / 2 <= value <= sig.maximum + sig.scale / 2:
-            raise MalformedFrame(f"{where}: {sig.name} = {value} outside its range "
-                                 f"[{sig.minimum}, {sig.maximum}]")
-    return DecodedFrame(name, node_id, {k: float(v) for k, v in signals.items()})
+        raise MalformedFrame(f"{_where(name, arbitration_id)}: undecodable payload "
+                             f"{bytes(data).hex()} ({exc})") from exc
+    physical = {}
+    for sig_name, low, high, minimum, maximum in _DECODE_RANGES[name]:
+        value = signals[sig_name]
+        if not low <= value <= high:
+            raise MalformedFrame(f"{_where(name, arbitration_id)}: {sig_name} = {value} outside "
+                                 f"its range [{minimum}, {maximum}]")
+        physical[sig_name] = float(value)
+    return DecodedFrame(name, node_id, physical)
+
+
+def _where(name: str, arbitration_id: int) -> str:
+    return f"{name} frame 0x{arbitration_id:03X}"
 
 
 def decode_message(message: can.Message) -> DecodedFrame | None:
