@@ -13,10 +13,13 @@ Early stopping follows the seed paper: per member, an exponential moving average
 validation loss; a member stops when the average rises after an epoch, and stays frozen until
 new data arrives (`notify_new_data`).
 
-Default hidden sizes (200, 200, 200), not the seed paper's (500, 500, 500): on this 2-core CPU
-an epoch on 20k transitions takes ~0.3-0.5 s instead of ~1.2-1.9 s and an imagined step is ~4x
-cheaper, while on PR2 arm data both reach about the same validation error per epoch, so the
-small net learns a task faster per wall-second. benchmarks/bench_dynamics.py measures both.
+Default hidden sizes (200, 200, 200), not the seed paper's (500, 500, 500), measured on PR2
+reach data (20k random-torque transitions, benchmarks/bench_dynamics.py, 2-core CPU, float32):
+an epoch costs ~3.9x less (0.60 s vs 2.34 s) and an imagined step ~2.7x less (370k vs 135k
+steps/s). Per epoch the big net learns more (validation MSE 0.126 vs 0.186 after 8 epochs), but
+per wall-second the small one is ahead: in the time of 8 big epochs it runs 31 and reaches
+0.112 (11 % lower). The big net's lower floor only pays after ~15-20 uninterrupted big epochs
+(~40 s) on one data set, longer than the asynchronous loop trains between data pushes.
 """
 
 from __future__ import annotations
@@ -105,7 +108,9 @@ class DynamicsEnsemble(nn.Module):
 
     Parameters: weights[i] (K, in_i, out_i), biases[i] (K, 1, out_i). input_normalizer covers
     the concatenated (obs, action) (obs_dim + act_dim); delta_normalizer the delta (obs_dim).
-    `bf16` (set by the trainer from the config) runs predict's matmuls under bfloat16 autocast.
+    obs in robot_app.types' layout (rad, rad/s, m), actions normalised (see robot_app.learning);
+    predictions are float32 on the model's device. `bf16` (set by the trainer from the config)
+    runs predict's matmuls in bfloat16.
     """
 
     def __init__(self, ensemble_size: int = 5, hidden_sizes=(200, 200, 200),
@@ -118,19 +123,21 @@ class DynamicsEnsemble(nn.Module):
         self.bf16 = False
         sizes = (obs_dim + act_dim, *self.hidden_sizes, obs_dim)
         self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-            bound = fan_in ** -0.5  # nn.Linear's default init, drawn for each member
-            draw = lambda *shape: (torch.rand(*shape, generator=generator) * 2 - 1) * bound  # noqa: E731
-            self.weights.append(nn.Parameter(draw(ensemble_size, fan_in, fan_out)))
-            self.biases.append(nn.Parameter(draw(ensemble_size, 1, fan_out)))
+        def uniform(*shape: int, bound: float) -> nn.Parameter:
+            return nn.Parameter((torch.rand(*shape, generator=generator) * 2 - 1) * bound)
+
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):  # nn.Linear's init, for each member
+            self.weights.append(uniform(ensemble_size, fan_in, fan_out, bound=fan_in ** -0.5))
+            self.biases.append(uniform(ensemble_size, 1, fan_out, bound=fan_in ** -0.5))
         self.input_normalizer = Normalizer(obs_dim + act_dim)
         self.delta_normalizer = Normalizer(obs_dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x (K, B, obs_dim + act_dim) normalised inputs -> (K, B, obs_dim) normalised deltas."""
-        if x.ndim != 3 or x.shape[0] != self.ensemble_size or x.shape[2] != self.weights[0].shape[1]:
-            raise ShapeError(f"forward needs (K={self.ensemble_size}, B, "
-                             f"{self.weights[0].shape[1]}), got {tuple(x.shape)}")
+        width = self.weights[0].shape[1]
+        if x.ndim != 3 or x.shape[0] != self.ensemble_size or x.shape[2] != width:
+            raise ShapeError(f"forward needs (K={self.ensemble_size}, B, {width}), got "
+                             f"{tuple(x.shape)}")
         last = len(self.weights) - 1
         for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
             x = torch.baddbmm(bias, x, weight)

@@ -336,3 +336,28 @@ def test_state_dict_round_trip_reproduces_predictions_and_training_exactly():
     np.testing.assert_array_equal(trainer.fit_one_epoch(), restored.fit_one_epoch())
     with pytest.raises(ConfigError, match="hidden_sizes"):
         EnsembleTrainer(DynamicsConfig(hidden_sizes=(8,))).load_state_dict(trainer.state_dict())
+
+
+def test_a_diverged_member_is_an_error_not_a_silent_nan():
+    trainer = EnsembleTrainer(DynamicsConfig(**SMALL))
+    trainer.set_data(LinearSystem().buffer(300))
+    with torch.no_grad():
+        trainer.model.weights[1][2].fill_(float("nan"))
+    with pytest.raises(DynamicsError, match=r"members \[2\].*learning_rate"):
+        trainer.fit_one_epoch()
+
+
+@pytest.mark.slow
+def test_the_compiled_training_step_learns_like_the_eager_one(request):
+    # The marker's meaning ("not in the default suite") is not enforced by the config, so the
+    # test skips itself unless slow tests were asked for: torch.compile costs ~15 s here.
+    if "slow" not in (request.config.getoption("markexpr") or ""):
+        pytest.skip("compiles for ~15 s: run with -m slow")
+    buffer = LinearSystem().buffer(1000)
+    losses = {}
+    for compiled in (False, True):
+        trainer = EnsembleTrainer(DynamicsConfig(**SMALL, compile=compiled))
+        trainer.set_data(buffer)
+        for _ in range(3):
+            losses[compiled] = trainer.fit_one_epoch()
+    np.testing.assert_allclose(losses[True], losses[False], rtol=1e-3)
