@@ -29,7 +29,6 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import gc  # noqa: E402
-import json  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
@@ -61,6 +60,7 @@ from robot_app.kinematics import ArmKinematics  # noqa: E402
 from robot_app.safety import SafetyLayer, SafetyLimits  # noqa: E402
 from robot_app.tasks import Task, load_task  # noqa: E402
 from robot_app.types import N_JOINTS, OBS_DIM, JointState, SafeCommand  # noqa: E402
+from _timing import write_json  # noqa: E402
 
 TICK_GOAL_MS = 0.2  # goal: observe + safety filter, median per tick
 CAN_MEDIAN_GOAL_MS = 0.5  # goal: one 7-joint exchange with cantools, median
@@ -893,9 +893,7 @@ def main(argv: list[str] | None = None) -> int:
                                                       "MKL_NUM_THREADS")},
     }
     print_report(Console(width=140), results)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+    write_json(args.json, results)
     return 0  # a benchmark reports; it does not fail on a missed goal
 
 

@@ -15,8 +15,6 @@ with PASS/MISS; the exit status is 0 either way. See benchmarks/README.md.
 from __future__ import annotations
 
 import argparse
-import gc
-import json
 import os
 import platform
 import statistics
@@ -37,6 +35,7 @@ from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
 from robot_app.sim import ArmSim
 from robot_app.tasks import load_task
+from _timing import summary, time_interleaved, write_json  # noqa: E402
 
 THREADS = 2
 SIZES = ((500, 500, 500), (200, 200, 200))
@@ -62,34 +61,6 @@ QUICK_COUNTS = Counts(transitions=2_220, epochs=3, matmul_repeats=3, imagine_ste
                       imagine_repeats=3, compile=False)
 
 
-def _summary(samples: list[float], scale: float = 1.0) -> dict:
-    scaled = [s * scale for s in samples]
-    return {"median": statistics.median(scaled), "min": min(scaled), "max": max(scaled),
-            "samples": scaled}
-
-
-def _time_interleaved(functions: list[Callable[[], object]], repeats: int,
-                      warm: bool = True) -> list[list[float]]:
-    """Wall seconds of each function, `repeats` times, run in turn (A, B, A, B, ...), with the
-    garbage collector off; each runs once untimed first when `warm`."""
-    if warm:
-        for function in functions:
-            function()
-    samples: list[list[float]] = [[] for _ in functions]
-    was_enabled = gc.isenabled()
-    gc.disable()
-    try:
-        for _ in range(repeats):
-            for function, out in zip(functions, samples):
-                start = time.perf_counter()
-                function()
-                out.append(time.perf_counter() - start)
-    finally:
-        if was_enabled:
-            gc.enable()
-    return samples
-
-
 # --- machine peak --------------------------------------------------------------------------------
 
 def bench_matmul(counts: Counts, n: int = 2048) -> dict:
@@ -100,10 +71,10 @@ def bench_matmul(counts: Counts, n: int = 2048) -> dict:
         with torch.autocast("cpu", dtype=torch.bfloat16):
             return torch.mm(a, b)
 
-    f32_s, bf16_s = _time_interleaved([lambda: torch.mm(a, b), bf16], counts.matmul_repeats)
+    f32_s, bf16_s = time_interleaved([lambda: torch.mm(a, b), bf16], counts.matmul_repeats)
     flop = 2.0 * n ** 3
-    return {"n": n, "float32_gflops": _summary([flop / s / 1e9 for s in f32_s]),
-            "bf16_gflops": _summary([flop / s / 1e9 for s in bf16_s])}
+    return {"n": n, "float32_gflops": summary([flop / s / 1e9 for s in f32_s]),
+            "bf16_gflops": summary([flop / s / 1e9 for s in bf16_s])}
 
 
 # --- data ----------------------------------------------------------------------------------------
@@ -193,14 +164,14 @@ def bench_training(buffer: TransitionBuffer, hidden: tuple[int, ...], counts: Co
             curves[name].append(float(np.mean(model.fit_one_epoch())))
         return run
 
-    samples = _time_interleaved([epoch(n, m) for n, m in variants.items()], counts.epochs,
+    samples = time_interleaved([epoch(n, m) for n, m in variants.items()], counts.epochs,
                                 warm=False)
     baseline = statistics.median(samples[0][1:])
     f32_loss = curves["batched float32"][-1]
     out = {"n_train": int(x.shape[0]), "n_validation": int(x_val.shape[0]),
            "epoch_flop": _epoch_flop(hidden, x.shape[0]), "variants": {}}
     for (name, _), walls in zip(variants.items(), samples):
-        timed = _summary(walls[1:])
+        timed = summary(walls[1:])
         out["variants"][name] = {
             "s_per_epoch": timed, "first_epoch_s": walls[0],
             "over_baseline": timed["median"] / baseline,
@@ -240,10 +211,10 @@ def bench_imagination(trainer: EnsembleTrainer, buffer: TransitionBuffer, counts
             finals["all"] = obs
 
         with torch.no_grad():
-            grouped_s, all_s = _time_interleaved([grouped, all_then_select],
+            grouped_s, all_s = time_interleaved([grouped, all_then_select],
                                                  counts.imagine_repeats)
         steps = TRAJECTORIES * counts.imagine_steps
-        g, a = _summary([steps / s for s in grouped_s]), _summary([steps / s for s in all_s])
+        g, a = summary([steps / s for s in grouped_s]), summary([steps / s for s in all_s])
         out[precision] = {"grouped_steps_per_s": g, "all_then_select_steps_per_s": a,
                           "grouped_over_baseline": g["median"] / a["median"],
                           "finite": bool(torch.isfinite(finals["grouped"]).all()),
@@ -394,9 +365,7 @@ def main(argv: list[str] | None = None) -> int:
     results["meta"]["goals"] = _goals(results)
     results["meta"]["wall_s"] = time.perf_counter() - started
     print_report(Console(width=130), results)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+    write_json(args.json, results)
     return 0  # a benchmark reports; it does not fail on a missed goal
 
 

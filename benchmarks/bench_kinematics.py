@@ -19,10 +19,7 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
 
 import argparse  # noqa: E402
-import gc  # noqa: E402
-import json  # noqa: E402
 import platform  # noqa: E402
-import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
@@ -41,6 +38,7 @@ from robot_app.kinematics import ArmKinematics  # noqa: E402
 from robot_app.scenes import load_scene_model  # noqa: E402
 from robot_app.tasks import Task, available_tasks, load_task  # noqa: E402
 from robot_app.types import ARM_JOINT_NAMES, N_POINTS  # noqa: E402
+from _timing import summary, time_interleaved, write_json  # noqa: E402
 
 FK_BATCH_SIZE = 10_000  # configurations per batch FK call
 FK_BATCH_GOAL_MS = 100.0  # goal: one batch of FK_BATCH_SIZE under this many ms
@@ -65,36 +63,6 @@ QUICK_COUNTS = Counts(single_calls=300, single_repeats=3, batch_repeats=3,
 
 
 # --- timing helpers ------------------------------------------------------------------------------
-
-def _summary(samples: list[float], scale: float = 1.0) -> dict:
-    """Median, min and max of `samples` times `scale`, with the scaled samples themselves."""
-    scaled = [s * scale for s in samples]
-    return {"median": statistics.median(scaled), "min": min(scaled), "max": max(scaled),
-            "samples": scaled}
-
-
-def _time_interleaved(functions: list[Callable[[], object]], repeats: int) -> list[list[float]]:
-    """Wall seconds of each function, `repeats` times, run in turn (A, B, A, B, ...).
-
-    Each function runs once untimed first (caches, lazy allocation); the garbage collector is
-    off while timing so that a collection does not land in one repeat only.
-    """
-    for function in functions:
-        function()
-    samples: list[list[float]] = [[] for _ in functions]
-    was_enabled = gc.isenabled()
-    gc.disable()
-    try:
-        for _ in range(repeats):
-            for function, out in zip(functions, samples):
-                start = time.perf_counter()
-                function()
-                out.append(time.perf_counter() - start)
-    finally:
-        if was_enabled:
-            gc.enable()
-    return samples
-
 
 # --- kinematics ----------------------------------------------------------------------------------
 
@@ -134,7 +102,7 @@ def bench_kinematics(task: Task, counts: Counts, rng: np.random.Generator) -> di
         for q in singles:
             kin.jacobian(q)
 
-    fk_s, jac_s = _time_interleaved([single_fk, single_jacobian], counts.single_repeats)
+    fk_s, jac_s = time_interleaved([single_fk, single_jacobian], counts.single_repeats)
 
     # 2. a batch of FK_BATCH_SIZE against a plain Python loop of Pinocchio calls that produces
     # the same (N, 9) array. The baseline's angle -> configuration conversion is done up front
@@ -154,14 +122,14 @@ def bench_kinematics(task: Task, counts: Counts, rng: np.random.Generator) -> di
                 baseline_out[row, 3 * k: 3 * k + 3] = (
                     pin.updateFramePlacement(model, data, frame_id).translation)
 
-    batch_s, loop_s = _time_interleaved([batch_fk, plain_loop], counts.batch_repeats)
+    batch_s, loop_s = time_interleaved([batch_fk, plain_loop], counts.batch_repeats)
     disagreement_m = float(np.max(np.abs(kin.fk_points(batch_q) - baseline_out)))
 
-    batch = _summary(batch_s, 1e3)
-    loop = _summary(loop_s, 1e3)
+    batch = summary(batch_s, 1e3)
+    loop = summary(loop_s, 1e3)
     return {
-        "fk_single_us": _summary(fk_s, 1e6 / counts.single_calls),
-        "jacobian_us": _summary(jac_s, 1e6 / counts.single_calls),
+        "fk_single_us": summary(fk_s, 1e6 / counts.single_calls),
+        "jacobian_us": summary(jac_s, 1e6 / counts.single_calls),
         "fk_batch_ms": batch,
         "baseline_loop_ms": loop,
         "fk_batch_over_baseline": batch["median"] / loop["median"],
@@ -233,8 +201,8 @@ def bench_scene(task: Task, bare: mujoco.MjModel, counts: Counts,
     for _ in range(counts.sim_repeats + 1):  # the first pair warms up and is dropped
         for name, rollout in (("scene", scene), ("bare", robot)):
             walls[name].append(rollout())
-    scene_rtf = _summary([scene.simulated_s / w for w in walls["scene"][1:]])
-    bare_rtf = _summary([robot.simulated_s / w for w in walls["bare"][1:]])
+    scene_rtf = summary([scene.simulated_s / w for w in walls["scene"][1:]])
+    bare_rtf = summary([robot.simulated_s / w for w in walls["bare"][1:]])
     return {
         "rate_hz": task.control.rate_hz,
         "steps_per_period": scene.nstep,
@@ -345,9 +313,7 @@ def main(argv: list[str] | None = None) -> int:
                                                       "MKL_NUM_THREADS")},
     }
     print_report(Console(width=120), results)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+    write_json(args.json, results)
     return 0  # a benchmark reports; it does not fail on a missed goal
 
 
