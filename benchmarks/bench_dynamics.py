@@ -4,7 +4,7 @@
 
 Data: random-torque episodes of the PR2 reach task in MuJoCo (robot_app.sim.ArmSim), so the
 losses are those of the real learning problem. For each hidden size, (500, 500, 500) (the seed
-paper's) and (200, 200, 200) (our default), it trains five variants side by side, one epoch of
+paper's) and (200, 200, 200) (our default), it trains four variants side by side, one epoch of
 each in turn (A, B, C, ..., A, B, C, ...) so that a burst of load from elsewhere hits all alike:
 a per-member loop of 5 nn.Sequential with their own Adam (the baseline), the batched ensemble in
 float32, in bf16 autocast, and in bf16 with torch.compile. Every figure is a median over repeats;
@@ -59,6 +59,24 @@ DEFAULT_COUNTS = Counts(transitions=22_200, epochs=8, matmul_repeats=7, imagine_
                         imagine_repeats=5, compile=True)
 QUICK_COUNTS = Counts(transitions=2_220, epochs=3, matmul_repeats=3, imagine_steps=20,
                       imagine_repeats=3, compile=False)
+
+
+# --- machine -----------------------------------------------------------------------------------
+
+def busy_cores(seconds: float = 1.0) -> float | None:
+    """Cores kept busy by other processes: /proc/stat sampled while this one sleeps (Linux)."""
+    def read() -> tuple[int, int]:
+        with open("/proc/stat", encoding="ascii") as stat:
+            ticks = [int(v) for v in stat.readline().split()[1:]]
+        return sum(ticks), ticks[3] + ticks[4]  # all, idle + iowait
+
+    try:
+        total0, idle0 = read()
+        time.sleep(seconds)
+        total1, idle1 = read()
+    except (OSError, ValueError, IndexError):
+        return None
+    return (1.0 - (idle1 - idle0) / max(total1 - total0, 1)) * (os.cpu_count() or 1)
 
 
 # --- machine peak --------------------------------------------------------------------------------
@@ -325,14 +343,15 @@ def print_report(console: Console, results: dict) -> None:
     meta = results["meta"]
     for goal, ok in meta["goals"].items():
         console.print(f"{_verdict(ok)}  {goal}")
-    load = meta["load_average_1min"]
+    busy = meta["busy_cores_other_processes"]
+    shown = " / ".join("?" if b is None else f"{b:.1f}" for b in (busy["before"], busy["after"]))
     console.print(f"goals met: {sum(meta['goals'].values())}/{len(meta['goals'])}   "
                   f"({'quick' if meta['quick'] else 'default'} run, {meta['wall_s']:.1f} s; "
-                  f"± is half the min-max range; 1-min load average {load['before']:.1f} before,"
-                  f" {load['after']:.1f} after, this run counting for up to {THREADS})")
-    if load["before"] > 0.5:
-        console.print("NOTE: the machine was busy before this run started; other processes "
-                      "slow 2-thread torch several-fold here, so read the ratios, or run again")
+                  f"± is half the min-max range; cores busy with other processes before / after: "
+                  f"{shown} of {os.cpu_count()})")
+    if max((b or 0.0) for b in busy.values()) > 0.3:
+        console.print("NOTE: other processes were using the CPU; they slow 2-thread torch "
+                      "several-fold here, so read the ratios, or run again on a quiet machine")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -343,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     counts = QUICK_COUNTS if args.quick else DEFAULT_COUNTS
     torch.set_num_threads(THREADS)
-    started, load_before = time.perf_counter(), os.getloadavg()[0]
+    started, busy_before = time.perf_counter(), busy_cores()
 
     results: dict = {"matmul": bench_matmul(counts), "sizes": {}}
     buffer, data_s = pr2_buffer(counts.transitions, args.seed)
@@ -359,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
     results["meta"] = {
         "quick": args.quick, "seed": args.seed, "counts": asdict(counts), "goals": {},
         "threads": THREADS,
-        "load_average_1min": {"before": load_before, "after": os.getloadavg()[0]},
+        "busy_cores_other_processes": {"before": busy_before, "after": busy_cores()},
         "python": sys.version.split()[0], "torch": torch.__version__,
         "numpy": np.__version__, "platform": platform.platform(), "cpu_count": os.cpu_count()}
     results["meta"]["goals"] = _goals(results)

@@ -13,13 +13,15 @@ Early stopping follows the seed paper: per member, an exponential moving average
 validation loss; a member stops when the average rises after an epoch, and stays frozen until
 new data arrives (`notify_new_data`).
 
-Default hidden sizes (200, 200, 200), not the seed paper's (500, 500, 500), measured on PR2
-reach data (20k random-torque transitions, benchmarks/bench_dynamics.py, 2-core CPU, float32):
-an epoch costs ~3.9x less (0.60 s vs 2.34 s) and an imagined step ~2.7x less (370k vs 135k
-steps/s). Per epoch the big net learns more (validation MSE 0.126 vs 0.186 after 8 epochs), but
-per wall-second the small one is ahead: in the time of 8 big epochs it runs 31 and reaches
-0.112 (11 % lower). The big net's lower floor only pays after ~15-20 uninterrupted big epochs
-(~40 s) on one data set, longer than the asynchronous loop trains between data pushes.
+Default hidden sizes (200, 200, 200), not the seed paper's (500, 500, 500). Measured on PR2 reach
+data (22k random-torque transitions, benchmarks/bench_dynamics.py, this 2-core CPU, float32): an
+epoch costs 4.0x less (0.62 s vs 2.47 s) and an imagined step 3.5x less (390k vs 111k steps/s).
+Per epoch the big net learns more (validation MSE 0.126 vs 0.186 after 8 epochs), but per
+wall-second the small one leads: in the time of 8 big epochs it runs 32 and reaches 0.111 (12 %
+lower). The big net's lower floor pays only after ~15 big epochs (~37 s) on one data set (then
+by a few %: 0.076 vs 0.079 at 25 vs 100 epochs; with bf16, epochs ~3.2x apart, after ~10 big
+epochs, ~13 s). New data arrive with every 3 s episode, so the small net is the default; use
+the big one with bf16 + compile for long fits on a fixed data set.
 """
 
 from __future__ import annotations
