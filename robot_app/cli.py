@@ -3,8 +3,11 @@
     robot-app models build [--out DIR]     export the PR2 model and every task scene as MJCF
     robot-app tasks list                   the tasks in tasks/
     robot-app tasks check FILE|NAME        validate a task; reachability and start distance
-    robot-app run TASK --mode sequential [--algo mbmpo|metrpo|meppo] [...]
-                                           learn a task headless on MuJoCo
+    robot-app run TASK [--mode async|sequential] [--algo mbmpo|metrpo|meppo]
+                  [--runtime local|ray] [--backend mujoco|can] [--trajectories N] [--budget-s S]
+                                           learn a task headless (async MB-MPO, MuJoCo, realtime)
+    robot-app resume RUN                   continue an async run; nothing collected is lost
+    robot-app eval RUN [--episodes N]      deterministic episodes, a video and the curves
     robot-app demo [TASK ...]              one scripted episode per task on MuJoCo (headless)
     robot-app hil [--task T] [--seconds S] [--inject SPEC] [--json]
                                            CAN driver <-> simulated drives session, with faults
@@ -98,28 +101,158 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from robot_app.paths import project_root
+    from robot_app.runs import new_run_dir, write_json
+    from robot_app.tasks import load_task
+
+    task = load_task(args.task)
+    runs_dir = Path(args.runs_dir or project_root() / "runs")
+    if args.mode == "sequential":
+        return _run_sequential(args, task, runs_dir)
+    config = _async_config(args, task)
+    run_dir = new_run_dir(runs_dir, task.name, "async")
+    write_json(run_dir / "config.json", {"mode": "async", "runtime": args.runtime,
+                                         "config": config.model_dump(mode="json")})
+    return _run_async(config, run_dir, args.runtime, args.address, resume=False)
+
+
+def _async_config(args: argparse.Namespace, task, base: dict | None = None):
+    from robot_app.config import validate_model
+    from robot_app.learning.workers import AsyncConfig
+
+    # A task from tasks/ is saved by name (the run folder stays valid in another checkout).
+    named = "/" not in args.task and not args.task.endswith(".toml")
+    values = dict(base or {"task": task.name if named else str(Path(args.task).resolve())})
+    given = {"algo": args.algo, "backend": getattr(args, "backend", None),
+             "calibration": getattr(args, "calibration", None),
+             "pacing": getattr(args, "pacing", None), "time_scale": getattr(args, "time_scale", None),
+             "total_trajectories": args.trajectories, "robot_time_budget_s": args.budget_s,
+             "data_workers": getattr(args, "data_workers", None),
+             "eval_episodes": getattr(args, "eval_episodes", None),
+             "seed": getattr(args, "seed", None), "device": getattr(args, "device", None)}
+    values.update({k: v for k, v in given.items() if v is not None})
+    if getattr(args, "no_stop_on_success", False):
+        values["stop_on_success"] = False
+    return validate_model(AsyncConfig, values, "command-line options")
+
+
+def _run_async(config, run_dir: Path, runtime: str, address: str | None, *, resume: bool) -> int:
+    from robot_app.learning.runtime import LocalRuntime
+
+    if runtime == "ray":
+        from robot_app.learning.runtime.ray_runtime import RayRuntime
+
+        run = RayRuntime(config, run_dir, resume=resume, address=address)
+    else:
+        run = LocalRuntime(config, run_dir, resume=resume)
+    pacing = "realtime" if config.backend == "can" or config.pacing == "realtime" else "fast"
+    print(f"{'resuming' if resume else 'async'} {config.algo} on {run.task.name} "
+          f"({config.backend}, {pacing}{f' x{config.time_scale:g}' if config.time_scale != 1 else ''}"
+          f", {runtime} runtime, {config.data_workers} data worker(s)): until "
+          f"{config.total_trajectories} trajectories or {config.robot_time_budget_s:g} s of robot "
+          f"time{', or evaluation success' if config.stop_on_success else ''}; Ctrl-C stops cleanly")
+    print(f"run folder: {run_dir}")
+    if resume:
+        print(f"already collected: {run.initial_counts.pushed} trajectories, "
+              f"{run.initial_counts.robot_time_s:.1f} s of robot time")
+    print(f"{'robot s':>8s} {'traj':>5s} {'return':>8s} {'final d':>8s} {'model v':>7s} "
+          f"{'loss':>6s} {'policy v':>8s} {'stale d/p':>9s} {'eval ok':>7s} {'eval d':>7s}",
+          flush=True)
+
+    def show(stream: str, record: dict, progress) -> None:
+        if stream != "data":
+            return
+        p = progress.snapshot()
+        print(f"{p['robot_time_s']:8.1f} {p['trajectories']:5d} {p['last_return']:8.2f} "
+              f"{p['last_final_distance_m']:8.4f} {p['model_version']:7d} "
+              f"{_shown(p['model_val_loss'], '6.3f')} {p['policy_version']:8d} "
+              f"{_shown(p['data_staleness'], '4.0f')}/{_shown(p['policy_staleness'], '<4.0f')} "
+              f"{_shown(p['eval_success_rate'], '7.0%')} "
+              f"{_shown(p['eval_final_distance_m'], '7.4f')}", flush=True)
+
+    progress = run.run(on_record=show)
+    p = progress.snapshot()
+    span = p["collection_ended"] - p["collection_started"]
+    print(f"{p['state']} ({p['reason']}): {p['trajectories']} trajectories, "
+          f"{p['robot_time_s']:.1f} s of robot time, {p['env_steps']} env steps")
+    if p["success_robot_time_s"] == p["success_robot_time_s"]:
+        print(f"evaluation success ({config.success_rate:.0%} of {config.eval_episodes} episodes "
+              f"below {run.task.success_threshold_m:g} m) after {p['success_robot_time_s']:.1f} s "
+              f"of training robot time")
+    elif config.eval_episodes and p["eval_success_rate"] != p["eval_success_rate"]:
+        print("no evaluation ran (no policy step finished before the run ended)")
+    elif config.eval_episodes:
+        print(f"no evaluation reached {config.success_rate:.0%} success (last: "
+              f"{p['eval_success_rate']:.0%}, median final distance {p['eval_final_distance_m']:.4f} m)")
+    if span == span:
+        print(f"wall time from the first episode to the end: {p['ended'] - p['collection_started']:.1f}"
+              f" s; episodes took {p['collection_s']:.1f} s")
+    print(f"metrics in {run_dir / 'metrics'}; evaluate with `robot-app eval {run_dir}`; "
+          f"continue with `robot-app resume {run_dir}`")
+    return 0
+
+
+def _shown(value: float, spec: str) -> str:
+    """value formatted by spec, or a dash of the same width while it is not known (NaN)."""
+    if value == value:
+        return format(value, spec)
+    width = int("".join(c for c in spec if c.isdigit())[:1] or 1)
+    return format("-", f">{width}")
+
+
+def _cmd_resume(args: argparse.Namespace) -> int:
+    from robot_app.config import validate_model
+    from robot_app.learning.workers import AsyncConfig
+    from robot_app.runs import RunError, read_run, write_json
+
+    run_dir = Path(args.run)
+    saved, status = read_run(run_dir)
+    if saved.get("mode") != "async":
+        raise RunError(f"{run_dir} is a {saved.get('mode')!r} run; only asynchronous runs can be "
+                       f"resumed (start a new sequential run instead)")
+    config = validate_model(AsyncConfig, saved["config"], str(run_dir / "config.json"))
+    updates = {"total_trajectories": args.trajectories, "robot_time_budget_s": args.budget_s}
+    updates = {k: v for k, v in updates.items() if v is not None}
+    if updates:
+        config = validate_model(AsyncConfig, {**config.model_dump(), **updates}, "command-line options")
+        write_json(run_dir / "config.json", {**saved, "config": config.model_dump(mode="json")})
+    runtime = args.runtime or saved.get("runtime", "local")
+    return _run_async(config, run_dir, runtime, args.address, resume=True)
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from robot_app.evaluation import evaluate_run
+
+    report = evaluate_run(Path(args.run), episodes=args.episodes, video=not args.no_video,
+                          plot=not args.no_plot)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(f"{report['task']}: policy version {report['policy_version']}, {args.episodes} "
+          f"deterministic episodes on the simulated arm")
+    print(f"  median final distance {report['median_final_distance_m']:.4f} m (threshold "
+          f"{report['success_threshold_m']:g} m), success {report['success_rate']:.0%}")
+    for key in ("video", "plot"):
+        if report.get(key):
+            print(f"  {key}: {report[key]}")
+    return 0
+
+
+def _run_sequential(args: argparse.Namespace, task, runs_dir: Path) -> int:
     import csv
-    import datetime
 
     from robot_app.config import validate_model
     from robot_app.learning.sequential import SequentialConfig, train_sequential
-    from robot_app.paths import project_root
-    from robot_app.tasks import load_task
+    from robot_app.runs import new_run_dir, write_json
 
-    if args.mode != "sequential":
-        print("error: --mode async arrives with the asynchronous runtime (issue 5); "
-              "use --mode sequential", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    task = load_task(args.task)
     config = validate_model(SequentialConfig, {
         "task": task.name, "algo": args.algo, "iterations": args.iterations,
         "rollouts_per_iteration": args.rollouts, "max_epochs": args.epochs,
-        "policy_steps": args.policy_steps, "robot_time_budget_s": args.budget_s,
-        "seed": args.seed, "device": args.device}, "command-line options")
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    run_dir = Path(args.runs_dir or project_root() / "runs") / f"{stamp}-{task.name}-sequential"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(config.model_dump_json(indent=2))
+        "policy_steps": args.policy_steps, "robot_time_budget_s": args.budget_s or 600.0,
+        "seed": args.seed, "device": args.device, "pacing": args.pacing or "fast",
+        "time_scale": args.time_scale or 1.0}, "command-line options")
+    run_dir = new_run_dir(runs_dir, task.name, "sequential")
+    write_json(run_dir / "config.json", {"mode": "sequential", "config": config.model_dump()})
     print(f"sequential {config.algo} on {task.name}: up to {config.iterations} iterations of "
           f"{config.rollouts_per_iteration} rollouts, {config.max_epochs} model epochs, "
           f"{config.policy_steps} policy steps; robot-time budget {config.robot_time_budget_s:g} s")
@@ -127,7 +260,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(f"{'iter':>4s} {'robot s':>8s} {'return':>9s} {'final d (m)':>11s} {'success':>7s} "
           f"{'eval d (m)':>10s} {'eval ok':>7s} {'model loss':>10s} {'epochs':>6s} "
           f"{'imagined':>9s} {'wall s':>7s}", flush=True)
-    metrics = (run_dir / "metrics.csv").open("w", newline="")
+    (run_dir / "metrics").mkdir()
+    metrics = (run_dir / "metrics" / "sequential.csv").open("w", newline="")
     writer = None
 
     def show(stats) -> None:
@@ -147,15 +281,19 @@ def _cmd_run(args: argparse.Namespace) -> int:
               f"{stats.wall_s:7.1f}", flush=True)
 
     try:
-        history = train_sequential(config, task=task, on_iteration=show)
+        history = train_sequential(config, task=task, on_iteration=show,
+                                   checkpoint_dir=run_dir / "checkpoints")
     finally:
         metrics.close()
     last = history[-1]
     verdict = "reached" if last.eval_success_rate >= config.success_rate else "did not reach"
+    write_json(run_dir / "status.json", {"state": "completed", "mode": "sequential",
+                                         "robot_time_s": last.robot_time_s,
+                                         "eval_success_rate": last.eval_success_rate})
     print(f"{verdict} an evaluation success rate of {config.success_rate:.0%} after "
           f"{last.robot_time_s:.1f} s of training robot time ({last.env_steps} env steps; "
           f"evaluation used {last.eval_robot_time_s:.1f} s more); "
-          f"metrics in {run_dir / 'metrics.csv'}")
+          f"metrics in {run_dir / 'metrics' / 'sequential.csv'}")
     return 0
 
 
@@ -189,6 +327,16 @@ def _cmd_sim_node(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
 def _positive_seconds(text: str) -> float:
     try:
         value = float(text)
@@ -220,19 +368,56 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--json", action="store_true", help="print the report as JSON")
     check.set_defaults(handler=_cmd_tasks_check)
 
-    run = commands.add_parser("run", help="learn a task (headless, MuJoCo backend)")
+    run = commands.add_parser("run", help="learn a task (asynchronous MB-MPO on MuJoCo by default)")
     run.add_argument("task", help="a task name in tasks/ or a path")
-    run.add_argument("--mode", choices=("sequential", "async"), default="sequential")
+    run.add_argument("--mode", choices=("async", "sequential"), default="async")
     run.add_argument("--algo", choices=("mbmpo", "metrpo", "meppo"), default="mbmpo")
-    run.add_argument("--iterations", type=int, default=30, help="collect/fit/improve rounds")
-    run.add_argument("--rollouts", type=int, default=5, help="N: rollouts per iteration")
-    run.add_argument("--epochs", type=int, default=50, help="E: max model epochs per iteration")
-    run.add_argument("--policy-steps", type=int, default=5, help="G: policy steps per iteration")
-    run.add_argument("--budget-s", type=float, default=600.0, help="robot-time budget (s)")
+    run.add_argument("--runtime", choices=("local", "ray"), default="local",
+                     help="async: worker processes on this machine, or Ray actors")
+    run.add_argument("--address", default=None,
+                     help="ray: 'auto' or HOST:PORT of a running cluster (default: start one)")
+    run.add_argument("--backend", choices=("mujoco", "can"), default=None,
+                     help="async: the arm (default mujoco; can needs --calibration)")
+    run.add_argument("--calibration", default=None, help="CAN backend calibration name or path")
+    run.add_argument("--pacing", choices=("realtime", "fast"), default=None,
+                     help="MuJoCo pacing (async default realtime, sequential default fast)")
+    run.add_argument("--time-scale", type=_positive_float, default=None,
+                     help="robot seconds per wall second in realtime pacing (default 1)")
+    run.add_argument("--trajectories", type=int, default=None,
+                     help="async: stop after this many trajectories (default 100)")
+    run.add_argument("--budget-s", type=_positive_float, default=None,
+                     help="stop after this much training robot time (s, default 600)")
+    run.add_argument("--data-workers", type=int, default=None, help="async: arms collecting")
+    run.add_argument("--eval-episodes", type=int, default=None,
+                     help="async: episodes per evaluation on a simulated arm (0: none)")
+    run.add_argument("--no-stop-on-success", action="store_true",
+                     help="keep learning after an evaluation meets the success rate")
+    run.add_argument("--iterations", type=int, default=30, help="sequential: rounds")
+    run.add_argument("--rollouts", type=int, default=5, help="sequential: N rollouts per round")
+    run.add_argument("--epochs", type=int, default=50, help="sequential: E max model epochs")
+    run.add_argument("--policy-steps", type=int, default=5, help="sequential: G policy steps")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
     run.add_argument("--runs-dir", default=None, help="where run folders go (default: runs/)")
     run.set_defaults(handler=_cmd_run)
+
+    resume = commands.add_parser("resume", help="continue an asynchronous run from its folder")
+    resume.add_argument("run", help="the run folder (runs/<time>-<task>-async)")
+    resume.add_argument("--trajectories", type=int, default=None,
+                        help="new total trajectory budget (default: the saved one)")
+    resume.add_argument("--budget-s", type=_positive_float, default=None,
+                        help="new total robot-time budget (s)")
+    resume.add_argument("--runtime", choices=("local", "ray"), default=None)
+    resume.add_argument("--address", default=None)
+    resume.set_defaults(handler=_cmd_resume)
+
+    evaluate = commands.add_parser("eval", help="evaluate a run's policy; video and plot")
+    evaluate.add_argument("run", help="the run folder")
+    evaluate.add_argument("--episodes", type=int, default=10)
+    evaluate.add_argument("--no-video", action="store_true", help="skip the episode video")
+    evaluate.add_argument("--no-plot", action="store_true", help="skip the learning-curve plot")
+    evaluate.add_argument("--json", action="store_true", help="print the report as JSON")
+    evaluate.set_defaults(handler=_cmd_eval)
 
     demo = commands.add_parser("demo", help="one scripted episode per task, headless on MuJoCo")
     demo.add_argument("tasks", nargs="*", help="task names or paths (default: all in tasks/)")

@@ -344,6 +344,20 @@ class MBMPO(_Improver):
         adapted, *_ = self._inner_loop(policy, ensemble, starts, members, reward_fn, action_scale)
         return adapted[k]
 
+    def adapted_params_all(self, policy: GaussianMLPPolicy, ensemble: Ensemble,
+                           start_obs: Tensor, reward_fn: RewardFn,
+                           action_scale: Tensor) -> dict[int, dict[str, Tensor]]:
+        """Every member's adapted parameters {k: theta_k'} (detached), from one batch of fresh
+        imagined rollouts (rollouts_per_member per member): what the asynchronous policy worker
+        publishes so that data workers collect with adapted policies without a model."""
+        n_members = ensemble.ensemble_size
+        starts = self.start_states(start_obs, n_members * self.config.rollouts_per_member)
+        members = torch.arange(n_members, device=starts.device).repeat_interleave(
+            self.config.rollouts_per_member)
+        adapted, *_ = self._inner_loop(policy, ensemble, starts, members, reward_fn, action_scale)
+        return {k: {name: t.detach() for name, t in params.items()}
+                for k, params in adapted.items()}
+
     def step(self, policy: GaussianMLPPolicy, ensemble: Ensemble, start_obs: Tensor,
              reward_fn: RewardFn, action_scale: Tensor) -> dict[str, float]:
         cfg, n_members = self.config, ensemble.ensemble_size

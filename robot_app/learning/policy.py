@@ -172,6 +172,16 @@ class GaussianMLPPolicy(nn.Module):
         flat = torch.cat([t.detach().reshape(-1) for t in self._flat_state()])
         return flat.cpu().double().numpy()
 
+    def flat_params_with(self, params: Params) -> np.ndarray:
+        """`get_flat_params()` with the trainable parameters taken from `params` (e.g. MB-MPO's
+        adapted parameters of one member) and this policy's normaliser."""
+        missing = [name for name, _ in self.named_parameters() if name not in params]
+        if missing:
+            raise ShapeError(f"params lack {missing}; give every trainable parameter")
+        parts = [torch.as_tensor(params[name]).detach().reshape(-1)
+                 for name, _ in self.named_parameters()] + [self.obs_mean, self.obs_std]
+        return torch.cat([t.reshape(-1).double() for t in parts]).cpu().numpy()
+
     def set_flat_params(self, flat: np.ndarray) -> None:
         """Inverse of `get_flat_params`. Raises ShapeError on a wrong length, ValueError on NaN."""
         flat = np.asarray(flat, dtype=np.float64)

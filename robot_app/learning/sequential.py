@@ -14,6 +14,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -24,6 +25,7 @@ from robot_app.env import PR2Env
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
 from robot_app.learning.policy import GaussianMLPPolicy
+from robot_app.runs import save_checkpoint
 from robot_app.tasks import Task, load_task
 from robot_app.types import OBS_DIM
 
@@ -46,6 +48,8 @@ class SequentialConfig(FrozenModel):
     seed: int = 0
     device: str = "cpu"
     buffer_capacity: int = Field(100_000, gt=0)
+    pacing: str = Field("fast", pattern="^(fast|realtime)$")  # of the training arm (MuJoCo)
+    time_scale: float = Field(1.0, gt=0)  # robot seconds per wall second when realtime
 
 
 @dataclass
@@ -63,6 +67,7 @@ class IterationStats:
     eval_success_rate: float = float("nan")  # deterministic policy, fresh reset noise
     eval_final_distance_m: float = float("nan")  # median
     eval_robot_time_s: float = 0.0  # cumulative, not part of robot_time_s
+    collection_wall_s: float = 0.0  # cumulative wall time spent collecting (s)
 
 
 def make_improver(algo: str, horizon: int):
@@ -78,13 +83,21 @@ def make_improver(algo: str, horizon: int):
     raise ValueError(f"unknown algorithm {algo!r}: use one of {ALGORITHMS}")
 
 
-def collect_rollout(env: PR2Env, act: Callable[[np.ndarray], np.ndarray], seed: int) -> dict:
-    """One episode through the control loop; actions are normalised (torque = a * limits)."""
+def collect_rollout(env: PR2Env, act: Callable[[np.ndarray], np.ndarray], seed: int,
+                    should_stop: Callable[[], bool] | None = None) -> dict | None:
+    """One episode through the control loop; actions are normalised (torque = a * limits).
+
+    should_stop: checked every step; when it turns true the episode is abandoned and None is
+    returned (the arm holds zero torque once the env's loop stops).
+    """
     scale = env.task.torque_limits
     obs, info = env.reset(seed=seed)
     observations, actions, next_observations, rewards = [], [], [], []
     done = False
     while not done:
+        if should_stop is not None and should_stop():
+            env.loop.stop()
+            return None
         a = np.clip(act(obs.astype(np.float64)), -1.0, 1.0)
         next_obs, reward, terminated, truncated, info = env.step(a * scale)
         observations.append(obs)
@@ -94,18 +107,25 @@ def collect_rollout(env: PR2Env, act: Callable[[np.ndarray], np.ndarray], seed: 
         obs, done = next_obs, terminated or truncated
     return {"obs": np.asarray(observations, np.float32), "actions": np.asarray(actions, np.float32),
             "next_obs": np.asarray(next_observations, np.float32),
-            "return": float(np.sum(rewards)), "final_distance": info["distance"],
+            "rewards": np.asarray(rewards, np.float32), "return": float(np.sum(rewards)), "final_distance": info["distance"],
             "success": info["is_success"]}
 
 
 def train_sequential(config: SequentialConfig, *, task: Task | None = None,
-                     on_iteration: Callable[[IterationStats], None] | None = None
-                     ) -> list[IterationStats]:
-    """Run the sequential baseline; returns one IterationStats per iteration."""
+                     on_iteration: Callable[[IterationStats], None] | None = None,
+                     checkpoint_dir: Path | None = None) -> list[IterationStats]:
+    """Run the sequential baseline; returns one IterationStats per iteration.
+
+    checkpoint_dir: where to save policy.pt after every iteration (the format of the
+    asynchronous policy worker, so `robot-app eval` reads either).
+    """
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     task = task or load_task(config.task)
-    env = PR2Env(task, pacing="fast")
+    env = PR2Env(task, pacing=config.pacing, time_scale=config.time_scale)
+    # Evaluation runs on its own simulated arm, as fast as it can: it measures the policy and
+    # costs neither the training arm's robot time nor its wall time.
+    eval_env = PR2Env(task, pacing="fast") if config.eval_episodes else None
     scale = task.torque_limits
     horizon = task.control.horizon_steps
     buffer = TransitionBuffer(config.buffer_capacity, seed=config.seed)
@@ -114,13 +134,14 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
     improver = make_improver(config.algo, horizon)
     history: list[IterationStats] = []
     start_states: list[np.ndarray] = []
-    robot_time, env_steps, eval_time = 0.0, 0, 0.0
+    robot_time, env_steps, eval_time, collection_wall = 0.0, 0, 0.0, 0.0
     try:
         for iteration in range(config.iterations):
             started = time.monotonic()
             # 1. Collect N rollouts through the control loop and the safety layer. MB-MPO
             #    collects with the adapted policy of one member per rollout, chosen uniformly.
             rollouts = []
+            collect_started = time.monotonic()
             for _ in range(config.rollouts_per_iteration):
                 params = None
                 if config.algo == "mbmpo" and iteration > 0:
@@ -135,6 +156,7 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
                 rollouts.append(rollout)
                 robot_time += len(rollout["obs"]) * task.control_period_s
                 env_steps += len(rollout["obs"])
+            collection_wall += time.monotonic() - collect_started
             if iteration == 0:  # fixed once: a moving normaliser would shift the trust region
                 obs = buffer.all_arrays()[0]
                 policy.set_obs_normalizer(obs.mean(0), obs.std(0) + 1e-3)
@@ -151,7 +173,8 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
                 stats = improver.step(policy, trainer.model, _start_batch(start_states, rng),
                                       env.reward_fn, scale)
             # 4. Evaluate the deterministic policy (reported apart from the training robot time).
-            evaluation = [collect_rollout(env, lambda obs: policy.act(obs, deterministic=True),
+            evaluation = [collect_rollout(eval_env,
+                                          lambda obs: policy.act(obs, deterministic=True),
                                           seed=int(rng.integers(2**31)))
                           for _ in range(config.eval_episodes)]
             eval_time += sum(len(r["obs"]) for r in evaluation) * task.control_period_s
@@ -167,7 +190,12 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
                                    if evaluation else float("nan")),
                 eval_final_distance_m=(float(np.median([r["final_distance"] for r in evaluation]))
                                        if evaluation else float("nan")),
-                eval_robot_time_s=eval_time))
+                eval_robot_time_s=eval_time, collection_wall_s=collection_wall))
+            if checkpoint_dir is not None:
+                save_checkpoint(Path(checkpoint_dir) / "policy.pt", {
+                    "theta": torch.as_tensor(policy.get_flat_params()), "hparams": policy.hparams,
+                    "version": iteration + 1, "steps": (iteration + 1) * config.policy_steps,
+                    "task": config.task})
             if on_iteration:
                 on_iteration(history[-1])
             if robot_time >= config.robot_time_budget_s:
@@ -176,6 +204,8 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
                 break
     finally:
         env.close()
+        if eval_env is not None:
+            eval_env.close()
     return history
 
 

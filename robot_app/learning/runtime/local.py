@@ -1,0 +1,98 @@
+"""The default runtime: one process per worker on this machine.
+
+Processes start with the `spawn` method (no forked torch or MuJoCo state). Each worker sets its
+own torch threads (AsyncConfig.torch_threads, 1 by default: a data worker that mostly sleeps in
+realtime pacing, a model worker and a policy worker fit two cores). Workers ignore SIGINT: a
+Ctrl-C reaches the supervisor, which asks every worker to stop; they finish their step, save
+their checkpoints and exit.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import signal
+import sys
+import time
+from pathlib import Path
+
+from robot_app.learning.runtime.base import Runtime, guarded, label, run_worker, worker_names
+from robot_app.learning.servers import (LocalDataServer, ParamLayout, SharedParamServer,
+                                        TrajectoryJournal)
+from robot_app.learning.workers import (AsyncConfig, Servers, WorkerContext,
+                                        model_payload_template, policy_payload_template)
+
+
+def _process_main(kind: str, index: int, config_json: str, servers: Servers, stop_event,
+                  telemetry, run_dir: str, resume: bool) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor decides when to stop
+    config = AsyncConfig.model_validate_json(config_json)
+
+    def emit(stream: str, record: dict) -> None:
+        telemetry.put((stream, {"wall_time": time.time(), **record}))
+
+    ctx = WorkerContext(Path(run_dir), stop_event.is_set, emit, resume)
+    clean = guarded(kind, index, lambda: run_worker(kind, index, config, servers, ctx), emit)
+    servers.data.release()
+    telemetry.close()
+    telemetry.join_thread()  # every record is in the pipe before the process ends
+    sys.exit(0 if clean else 1)
+
+
+class LocalRuntime(Runtime):
+    """Workers as processes on this machine; servers in shared memory-mapped blocks."""
+
+    def _launch(self) -> None:
+        ctx = mp.get_context("spawn")
+        self._stop_event = ctx.Event()
+        self._telemetry = ctx.Queue()
+        params_dir = self.run_dir / "params"
+        self._servers = Servers(
+            data=LocalDataServer(ctx, TrajectoryJournal(self.run_dir / "data"),
+                                 initial=self.initial_counts),
+            model=SharedParamServer(ctx, ParamLayout.of(model_payload_template(self.config)),
+                                    params_dir / "model.bin"),
+            policy=SharedParamServer(ctx, ParamLayout.of(policy_payload_template(self.config)),
+                                     params_dir / "policy.bin"))
+        self._processes: dict[str, mp.Process] = {}
+        for kind, index in worker_names(self.config):
+            process = ctx.Process(
+                target=_process_main, name=f"robot_app-{label(kind, index)}", daemon=True,
+                args=(kind, index, self.config.model_dump_json(), self._servers,
+                      self._stop_event, self._telemetry, str(self.run_dir), self.resume))
+            process.start()
+            self._processes[label(kind, index)] = process
+        if self._stop_reason:  # a stop requested while the workers were starting
+            self._stop_event.set()
+
+    def _records(self, timeout_s: float) -> list[tuple[str, dict]]:
+        got = []
+        try:
+            got.append(self._telemetry.get(timeout=timeout_s) if timeout_s > 0
+                       else self._telemetry.get_nowait())
+            while True:
+                got.append(self._telemetry.get_nowait())
+        except queue.Empty:
+            pass
+        return got
+
+    def _exit_codes(self) -> dict[str, int | None]:
+        return {name: process.exitcode for name, process in self._processes.items()}
+
+    def _signal_stop(self) -> None:
+        if hasattr(self, "_stop_event"):
+            self._stop_event.set()
+
+    def _terminate(self) -> None:
+        for process in self._processes.values():
+            if process.is_alive():
+                process.kill()
+        for process in self._processes.values():
+            process.join(5.0)
+
+    def _close(self) -> None:
+        if not hasattr(self, "_processes"):
+            return
+        for process in self._processes.values():
+            process.join(5.0)
+        self._servers.data.close()

@@ -1,0 +1,431 @@
+"""The asynchronous workers (Zhang et al. 2019, "Asynchronous Methods for Model-Based RL").
+
+Each worker loops pull -> step -> push and never waits for another worker's step:
+
+    DataWorker    pull the latest policy     -> one real trajectory (safety layer, control loop)
+                                             -> push it to the data server
+    ModelWorker   pull every new trajectory  -> one epoch of the ensemble (EMA early stopping)
+                                             -> push the ensemble (and the start states it saw)
+    PolicyWorker  pull the latest ensemble   -> one MB-MPO / ME-TRPO / ME-PPO step, imagined
+                                             -> push the policy (and, for MB-MPO, every
+                                                member's adapted policy)
+    EvalWorker    pull the latest policy     -> deterministic episodes on a simulated arm
+                  (optional; it measures the policy for the learning curves and the success
+                  stop, and never touches the training arm)
+
+Workers hold no reference to one another: only the servers of robot_app.learning.servers, a
+`should_stop()` callable and an `emit(stream, record)` telemetry sink, which the runtime
+(local processes or Ray actors) provides. Each one saves its own checkpoint in the run folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from pydantic import Field
+
+from robot_app import rewards
+from robot_app.config import FrozenModel
+from robot_app.learning.buffer import TransitionBuffer
+from robot_app.learning.dynamics import DynamicsConfig, DynamicsEnsemble, EnsembleTrainer
+from robot_app.learning.policy import GaussianMLPPolicy
+from robot_app.learning.sequential import collect_rollout, make_improver
+from robot_app.learning.servers import (DataServer, ParamServer, Params, Trajectory,
+                                        TrajectoryJournal)
+from robot_app.runs import load_checkpoint, save_checkpoint
+from robot_app.tasks import Task, load_task
+from robot_app.types import N_JOINTS, OBS_DIM
+
+
+class AsyncConfig(FrozenModel):
+    """Everything an asynchronous run needs; saved as the run folder's config.json."""
+
+    task: str = "reach"  # a name in tasks/ or a path
+    algo: Literal["mbmpo", "metrpo", "meppo"] = "mbmpo"
+    backend: Literal["mujoco", "can"] = "mujoco"
+    calibration: str | None = None  # for the CAN backend (a name in calibration/ or a path)
+    pacing: Literal["realtime", "fast"] = "realtime"  # MuJoCo; the CAN backend is always paced
+    time_scale: float = Field(1.0, gt=0)  # robot seconds per wall second when realtime
+    total_trajectories: int = Field(100, gt=0)  # the seed paper's stop criterion
+    robot_time_budget_s: float = Field(600.0, gt=0)  # or this much training robot time
+    data_workers: int = Field(1, gt=0)  # arms (or simulators) collecting at once
+    stop_on_success: bool = True  # stop once an evaluation reaches success_rate
+    success_rate: float = Field(0.8, gt=0, le=1)
+    eval_episodes: int = Field(5, ge=0)  # per evaluation, on a simulated arm; 0: none
+    eval_interval_s: float = Field(5.0, gt=0)  # wall seconds between evaluations, at least
+    seed: int = 0
+    device: Literal["cpu", "cuda", "auto"] = "cpu"
+    torch_threads: int = Field(1, gt=0)  # per worker: three workers and the loop share 2 cores
+    start_states: int = Field(256, gt=0)  # real start states published with each model
+    buffer_capacity: int = Field(100_000, gt=0)
+    checkpoint_interval_s: float = Field(10.0, gt=0)
+    dynamics: DynamicsConfig = DynamicsConfig()
+
+    def load_task(self) -> Task:
+        return load_task(self.task)
+
+
+@dataclass
+class WorkerContext:
+    """What the runtime gives every worker besides the servers."""
+
+    run_dir: Path
+    should_stop: Callable[[], bool]
+    emit: Callable[[str, dict], None]  # (stream, record): telemetry, one CSV per stream
+    resume: bool = False
+
+
+@dataclass
+class Servers:
+    data: DataServer
+    model: ParamServer
+    policy: ParamServer
+
+
+# --- payload layouts (fixed per config, so servers can hold them in fixed memory) --------------
+
+
+def _ensemble(config: AsyncConfig) -> DynamicsEnsemble:
+    d = config.dynamics
+    return DynamicsEnsemble(d.ensemble_size, d.hidden_sizes, d.activation)
+
+
+def model_payload_template(config: AsyncConfig) -> Params:
+    params = _ensemble(config).export_params()
+    params["start_obs"] = np.zeros((config.start_states, OBS_DIM), np.float32)
+    params["obs_mean"] = np.zeros(OBS_DIM, np.float64)
+    params["obs_std"] = np.ones(OBS_DIM, np.float64)
+    params["transitions"] = np.zeros(1, np.int64)
+    return params
+
+
+def policy_payload_template(config: AsyncConfig) -> Params:
+    size = GaussianMLPPolicy(OBS_DIM, N_JOINTS).num_flat_params
+    params = {"theta": np.zeros(size, np.float64), "model_version": np.zeros(1, np.int64)}
+    if config.algo == "mbmpo":
+        params["adapted"] = np.zeros((config.dynamics.ensemble_size, size), np.float64)
+    return params
+
+
+def _checkpoint_due(last: float, config: AsyncConfig) -> bool:
+    return time.monotonic() - last >= config.checkpoint_interval_s
+
+
+# --- data -------------------------------------------------------------------------------------
+
+
+class DataWorker:
+    """Owns one arm (a backend behind the control loop and the safety layer)."""
+
+    def __init__(self, config: AsyncConfig, index: int, servers: Servers, ctx: WorkerContext):
+        self.config, self.index, self.servers, self.ctx = config, index, servers, ctx
+        n = config.data_workers  # this arm's share of the budgets
+        self.quota = config.total_trajectories // n + (index < config.total_trajectories % n)
+        self.time_quota_s = config.robot_time_budget_s / n
+
+    def run(self) -> None:
+        config, task = self.config, self.config.load_task()
+        journal = TrajectoryJournal(self.ctx.run_dir / "data")
+        seq = journal.next_seq(self.index)
+        mine = [t for t in journal.load_all() if t.worker == self.index] if seq else []
+        robot_time = sum(t.robot_time_s for t in mine)
+        rng = np.random.default_rng([config.seed, self.index, seq])
+        policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
+        adapted = [GaussianMLPPolicy(OBS_DIM, N_JOINTS) for _ in range(config.dynamics.ensemble_size)]
+        version, has_adapted = 0, False
+        with self._env(task) as env:
+            while (not self.ctx.should_stop() and seq < self.quota
+                   and robot_time < self.time_quota_s):
+                got = self.servers.policy.pull(newer_than=version)  # pull
+                if got is not None:
+                    version, payload = got
+                    policy.set_flat_params(payload["theta"])
+                    has_adapted = "adapted" in payload and version > 0
+                    for k, member_policy in enumerate(adapted if has_adapted else ()):
+                        member_policy.set_flat_params(payload["adapted"][k])
+                member = int(rng.integers(len(adapted))) if has_adapted else -1
+                actor = adapted[member] if member >= 0 else policy
+                started = time.time()
+                rollout = collect_rollout(env, actor.act, seed=int(rng.integers(2**31)),
+                                          should_stop=self.ctx.should_stop)  # step
+                if rollout is None:
+                    break  # stopped mid-episode: a partial episode is not pushed
+                steps = len(rollout["obs"])
+                trajectory = Trajectory(
+                    rollout["obs"], rollout["actions"], rollout["next_obs"], rollout["rewards"],
+                    float(rollout["final_distance"]), bool(rollout["success"]),
+                    steps * task.control_period_s, version, member, self.index, seq,
+                    started, time.time())
+                self.servers.data.push(trajectory)  # push
+                seq += 1
+                robot_time += trajectory.robot_time_s
+                self.ctx.emit("data", {
+                    "worker": self.index, "seq": trajectory.seq, "steps": steps,
+                    "robot_time_s": robot_time, "return": trajectory.episode_return,
+                    "final_distance_m": trajectory.final_distance_m,
+                    "success": int(trajectory.success), "policy_version": version,
+                    "member": member, "wall_s": trajectory.wall_end - started,
+                    "wall_end": trajectory.wall_end,
+                    "staleness": self.servers.policy.version - version,
+                    "safety_events": int(rollout.get("safety_events", 0))})
+
+    @contextlib.contextmanager
+    def _env(self, task: Task):
+        from robot_app.env import PR2Env
+
+        config = self.config
+        if config.backend == "mujoco":
+            env = PR2Env(task, pacing=config.pacing, time_scale=config.time_scale)
+            try:
+                yield env
+            finally:
+                env.close()
+            return
+        from robot_app.calibration import load_calibration
+
+        calibration = load_calibration(config.calibration or "sim")
+        if calibration.bus.interface == "virtual":
+            # The virtual bus does not cross processes: the simulated drives (HIL) run here.
+            from robot_app.hil import simulated_can_arm
+
+            with simulated_can_arm(task, calibration, mode="realtime") as arm:
+                env = PR2Env(task, backend=arm.backend, reset_mode="physical",
+                             calibration=calibration)
+                yield env
+            return
+        env = PR2Env(task, backend="can", reset_mode="physical", calibration=calibration)
+        try:
+            yield env
+        finally:
+            env.close()
+
+
+# --- model ------------------------------------------------------------------------------------
+
+
+class ModelWorker:
+    """Trains the dynamics ensemble one epoch per step on everything collected so far."""
+
+    IDLE_WAIT_S = 0.2  # blocks on the data queue this long when there is nothing to train
+
+    def __init__(self, config: AsyncConfig, servers: Servers, ctx: WorkerContext) -> None:
+        self.config, self.servers, self.ctx = config, servers, ctx
+        self.checkpoint = ctx.run_dir / "checkpoints" / "model.pt"
+
+    def run(self) -> None:
+        config = self.config
+        trainer = EnsembleTrainer(config.dynamics.model_copy(update={"device": config.device}))
+        buffer = TransitionBuffer(config.buffer_capacity, seed=config.seed)
+        starts: list[np.ndarray] = []
+        rng = np.random.default_rng([config.seed, 1000])
+        version, obs_stats, ready = 0, None, False
+        seen: set[tuple[int, int]] = set()  # (worker, seq): a resumed run reads the journal
+        # and the queue, which can both hold a trajectory pushed just after the start
+
+        def add(trajectory: Trajectory) -> bool:
+            if (trajectory.worker, trajectory.seq) in seen:
+                return False
+            seen.add((trajectory.worker, trajectory.seq))
+            buffer.add(trajectory.obs, trajectory.actions, trajectory.next_obs)
+            starts.append(trajectory.obs[0])
+            return True
+
+        if self.ctx.resume:
+            for trajectory in TrajectoryJournal(self.ctx.run_dir / "data").load_all():
+                add(trajectory)
+            if self.checkpoint.exists():
+                state = load_checkpoint(self.checkpoint)
+                trainer.load_state_dict(state["trainer"])
+                version, obs_stats = int(state["version"]), tuple(state["obs_stats"].numpy())
+            ready = self._refresh(trainer, buffer)
+        last_checkpoint = time.monotonic()
+        while not self.ctx.should_stop():
+            training = ready and not trainer.all_stopped
+            new = self.servers.data.pull_all(wait_s=0.0 if training else self.IDLE_WAIT_S)
+            new = [t for t in new if add(t)]  # pull
+            if new:
+                ready = self._refresh(trainer, buffer)
+            if not ready or trainer.all_stopped:
+                continue  # idle: nothing to learn until new data arrives
+            began = time.monotonic()
+            losses = trainer.fit_one_epoch()  # step
+            if obs_stats is None:  # the policy's normaliser, fixed from the first data
+                obs = buffer.all_arrays()[0]
+                obs_stats = (obs.mean(0).astype(np.float64), obs.std(0).astype(np.float64) + 1e-3)
+            version += 1
+            self.servers.model.push(version, self._payload(trainer, starts, obs_stats, buffer,
+                                                           rng))  # push
+            self.ctx.emit("model", {
+                "version": version, "epoch": trainer.epochs, "val_loss": float(np.mean(losses)),
+                "members_stopped": int(trainer.stopped.sum()), "transitions": buffer.total_added,
+                "trajectories": len(starts), "pulled": len(new),
+                "step_s": time.monotonic() - began})
+            if _checkpoint_due(last_checkpoint, config):
+                self._save(trainer, version, obs_stats)
+                last_checkpoint = time.monotonic()
+        # Drain what the data workers pushed before the stop, so that every collected
+        # transition reaches the model side (and is counted) even when nothing trains on it.
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            counts = self.servers.data.counts()
+            if counts.pulled >= counts.pushed:
+                break
+            for trajectory in self.servers.data.pull_all(wait_s=0.1):
+                add(trajectory)
+        self.ctx.emit("model", {
+            "version": version, "epoch": trainer.epochs, "val_loss": float(np.mean(trainer.last_losses)),
+            "members_stopped": int(trainer.stopped.sum()), "transitions": buffer.total_added,
+            "trajectories": len(starts), "pulled": 0, "step_s": 0.0})
+        if obs_stats is not None:
+            self._save(trainer, version, obs_stats)
+
+    def _refresh(self, trainer: EnsembleTrainer, buffer: TransitionBuffer) -> bool:
+        """Give the trainer the new data; False until both splits hold a transition."""
+        if len(buffer) == 0 or buffer.n_validation == 0 or buffer.n_validation == len(buffer):
+            return False
+        trainer.notify_new_data(buffer)
+        return True
+
+    def _payload(self, trainer, starts, obs_stats, buffer, rng) -> Params:
+        params = trainer.export_params()
+        rows = rng.integers(len(starts), size=self.config.start_states)
+        params["start_obs"] = np.asarray(starts, np.float32)[rows]
+        params["obs_mean"], params["obs_std"] = obs_stats
+        params["transitions"] = np.array([buffer.total_added], np.int64)
+        return params
+
+    def _save(self, trainer: EnsembleTrainer, version: int, obs_stats) -> None:
+        save_checkpoint(self.checkpoint, {"trainer": trainer.state_dict(), "version": version,
+                                          "obs_stats": torch.as_tensor(np.stack(obs_stats))})
+
+
+# --- policy -----------------------------------------------------------------------------------
+
+
+class PolicyWorker:
+    """Improves the policy on rollouts imagined under the latest ensemble."""
+
+    IDLE_WAIT_S = 0.05  # polls for the first model this often
+
+    def __init__(self, config: AsyncConfig, servers: Servers, ctx: WorkerContext) -> None:
+        self.config, self.servers, self.ctx = config, servers, ctx
+        self.checkpoint = ctx.run_dir / "checkpoints" / "policy.pt"
+
+    def run(self) -> None:
+        config, task = self.config, self.config.load_task()
+        policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
+        ensemble = _ensemble(config).eval().requires_grad_(False)
+        improver = make_improver(config.algo, task.control.horizon_steps)
+        improver.config = improver.config.model_copy(update={"seed": config.seed})
+        scale = task.torque_limits
+
+        def reward_fn(obs, action, next_obs):
+            return rewards.reward(obs, action, next_obs, task)
+
+        version, model_version, steps, normalised, start_obs = 0, 0, 0, False, None
+        if self.ctx.resume and self.checkpoint.exists():
+            state = load_checkpoint(self.checkpoint)
+            policy.set_flat_params(state["theta"].numpy())
+            version, steps, normalised = int(state["version"]), int(state["steps"]), True
+            self.servers.policy.push(version, self._payload(policy, None, 0))
+        last_checkpoint = time.monotonic()
+        while not self.ctx.should_stop():
+            got = self.servers.model.pull(newer_than=model_version)  # pull
+            if got is not None:
+                model_version, payload = got
+                ensemble.import_params({k: v for k, v in payload.items()
+                                        if k not in ("start_obs", "obs_mean", "obs_std",
+                                                     "transitions")})
+                start_obs = torch.as_tensor(payload["start_obs"])
+                if not normalised:  # fixed once: a moving normaliser shifts the trust region
+                    policy.set_obs_normalizer(payload["obs_mean"], payload["obs_std"])
+                    normalised = True
+            if start_obs is None:
+                time.sleep(self.IDLE_WAIT_S)
+                continue
+            began = time.monotonic()
+            stats = improver.step(policy, ensemble, start_obs, reward_fn, scale)  # step
+            adapted = (improver.adapted_params_all(policy, ensemble, start_obs, reward_fn, scale)
+                       if config.algo == "mbmpo" else None)
+            version, steps = version + 1, steps + 1
+            self.servers.policy.push(version, self._payload(policy, adapted, model_version))
+            self.ctx.emit("policy", {
+                "version": version, "model_version": model_version,
+                "staleness": self.servers.model.version - model_version,
+                "step_s": time.monotonic() - began, **{k: float(v) for k, v in stats.items()}})
+            if _checkpoint_due(last_checkpoint, config):
+                self._save(policy, version, steps)
+                last_checkpoint = time.monotonic()
+        if normalised:
+            self._save(policy, version, steps)
+
+    def _payload(self, policy: GaussianMLPPolicy, adapted, model_version: int) -> Params:
+        theta = policy.get_flat_params()
+        payload = {"theta": theta, "model_version": np.array([model_version], np.int64)}
+        if self.config.algo == "mbmpo":
+            payload["adapted"] = (np.stack([policy.flat_params_with(adapted[k])
+                                            for k in sorted(adapted)])
+                                  if adapted else np.tile(theta, (self.config.dynamics.ensemble_size, 1)))
+        return payload
+
+    def _save(self, policy: GaussianMLPPolicy, version: int, steps: int) -> None:
+        save_checkpoint(self.checkpoint, {"theta": torch.as_tensor(policy.get_flat_params()),
+                                          "hparams": policy.hparams, "version": version,
+                                          "steps": steps, "task": self.config.task})
+
+
+# --- evaluation -------------------------------------------------------------------------------
+
+
+class EvalWorker:
+    """Runs the deterministic policy on its own simulated arm (fast pacing) whenever a new
+    version appears, at most every eval_interval_s; its robot time is not the run's."""
+
+    def __init__(self, config: AsyncConfig, servers: Servers, ctx: WorkerContext) -> None:
+        self.config, self.servers, self.ctx = config, servers, ctx
+
+    def run(self) -> None:
+        from robot_app.env import PR2Env
+
+        config, task = self.config, self.config.load_task()
+        policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
+        rng = np.random.default_rng([config.seed, 2000])
+        version, last = 0, -np.inf
+        env = PR2Env(task, pacing="fast")
+        try:
+            while not self.ctx.should_stop():
+                if time.monotonic() - last < config.eval_interval_s:
+                    time.sleep(0.05)
+                    continue
+                counts = self.servers.data.counts()  # the training robot time this policy had
+                got = self.servers.policy.pull(newer_than=version)
+                if got is None:
+                    time.sleep(0.05)
+                    continue
+                last = time.monotonic()
+                version, payload = got
+                policy.set_flat_params(payload["theta"])
+                episodes = []
+                for _ in range(config.eval_episodes):
+                    episode = collect_rollout(env, lambda o: policy.act(o, deterministic=True),
+                                              seed=int(rng.integers(2**31)),
+                                              should_stop=self.ctx.should_stop)
+                    if episode is None:
+                        return
+                    episodes.append(episode)
+                success = float(np.mean([e["success"] for e in episodes]))
+                self.ctx.emit("eval", {
+                    "policy_version": version, "robot_time_s": counts.robot_time_s,
+                    "trajectories": counts.pushed, "env_steps": counts.transitions_pushed,
+                    "success_rate": success,
+                    "final_distance_m": float(np.median([e["final_distance"] for e in episodes])),
+                    "return": float(np.mean([e["return"] for e in episodes]))})
+        finally:
+            env.close()

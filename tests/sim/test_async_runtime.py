@@ -1,0 +1,166 @@
+"""The asynchronous runtime end to end: workers in their own processes, talking only through
+the servers; a crashed or killed worker stops the run with everything saved; SIGKILL then
+resume loses no collected transition; Ctrl-C stops cleanly."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from robot_app.learning.runtime import LocalRuntime, WorkerCrashed
+from robot_app.learning.servers import TrajectoryJournal
+from robot_app.learning.workers import AsyncConfig
+from robot_app.paths import calibration_dir
+from robot_app.runs import load_checkpoint, read_json, read_metrics
+
+ROOT = Path(__file__).resolve().parents[2]
+HORIZON = 30  # reach: steps per episode
+
+
+def wait_until(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(0.1)
+
+
+def journal_files(run_dir: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in (run_dir / "data").glob("*.npz")}
+
+
+def test_an_async_run_learns_in_parallel_and_leaves_a_complete_run_folder(tmp_path):
+    config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=12,
+                         eval_episodes=1, eval_interval_s=0.5, stop_on_success=False,
+                         checkpoint_interval_s=1.0)
+    progress = LocalRuntime(config, tmp_path, tensorboard=True).run()
+
+    assert progress.state == "completed" and progress.reason == "budget reached"
+    journal = TrajectoryJournal(tmp_path / "data").load_all()
+    assert len(journal) == progress.trajectories == 12
+    assert sum(t.steps for t in journal) == progress.env_steps == 12 * HORIZON
+    # Every collected transition reached the model side.
+    assert read_metrics(tmp_path, "model")[-1]["transitions"] == 12 * HORIZON
+    # The three loops ran side by side: policies improved while the arm collected.
+    data = read_metrics(tmp_path, "data")
+    policy = read_metrics(tmp_path, "policy")
+    assert len(data) == 12 and len(policy) >= 2
+    assert [r["version"] for r in policy] == sorted({r["version"] for r in policy})
+    assert data[-1]["policy_version"] > 0, "the last trajectories were collected by a learned policy"
+    assert all(r["staleness"] >= 0 for r in data + policy)
+    assert read_metrics(tmp_path, "eval"), "the evaluator measured at least one policy"
+    # Checkpoints load without unpickling code, and match what was pushed last.
+    saved = load_checkpoint(tmp_path / "checkpoints" / "policy.pt")
+    assert saved["version"] == policy[-1]["version"]
+    assert np.isfinite(saved["theta"].numpy()).all()
+    model = load_checkpoint(tmp_path / "checkpoints" / "model.pt")
+    assert model["version"] >= 1 and "trainer" in model
+    status = read_json(tmp_path / "status.json")
+    assert status["state"] == "completed" and status["trajectories"] == 12
+    assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
+    # The run took about as long as the robot's collection.
+    span = progress.ended - progress.collection_started
+    assert progress.collection_s > 0 and span >= progress.collection_s
+
+
+def test_a_killed_worker_stops_the_run_with_a_clear_error_and_everything_saved(tmp_path):
+    config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=200,
+                         eval_episodes=0)
+    runtime = LocalRuntime(config, tmp_path, tensorboard=False)
+    outcome: dict = {}
+    thread = threading.Thread(target=lambda: outcome.setdefault("error", _run_catching(runtime)))
+    thread.start()
+    wait_until(lambda: len(read_metrics(tmp_path, "model")) > 3, 90, "model epochs")
+    os.kill(runtime._processes["model"].pid, signal.SIGKILL)
+    thread.join(90)
+    assert not thread.is_alive()
+    error = outcome["error"]
+    assert isinstance(error, WorkerCrashed)
+    assert "model exited with code -9" in str(error) and "robot-app resume" in str(error)
+    status = read_json(tmp_path / "status.json")
+    assert status["state"] == "crashed" and "model" in status["error"]
+    rows = read_metrics(tmp_path, "data")
+    assert len(journal_files(tmp_path)) >= len(rows) >= 1  # nothing collected was lost
+
+
+def _run_catching(runtime):
+    try:
+        runtime.run()
+    except Exception as exc:  # noqa: BLE001 - the test inspects it
+        return exc
+    return None
+
+
+def test_a_data_worker_that_cannot_open_its_can_bus_fails_the_run_with_the_reason(tmp_path):
+    text = (calibration_dir() / "sim.toml").read_text()
+    text = text.replace('interface = "virtual"', 'interface = "socketcan"')
+    text = text.replace('channel = "robot_app_sim"', 'channel = "robot_app_absent0"')
+    calibration = tmp_path / "absent_bus.toml"
+    calibration.write_text(text)
+    config = AsyncConfig(task="reach", backend="can", calibration=str(calibration),
+                         total_trajectories=2, eval_episodes=0)
+    with pytest.raises(WorkerCrashed, match="data0 raised"):
+        LocalRuntime(config, tmp_path / "run", tensorboard=False).run()
+    assert read_json(tmp_path / "run" / "status.json")["state"] == "crashed"
+
+
+def cli(*args: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "robot_app.cli", *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True, **kwargs)
+
+
+def only_run_dir(runs: Path) -> Path:
+    wait_until(lambda: runs.exists() and any(runs.iterdir()), 60, "the run folder")
+    (run_dir,) = runs.iterdir()
+    return run_dir
+
+
+def test_resume_after_sigkill_loses_no_collected_transition(tmp_path):
+    runs = tmp_path / "runs"
+    first = cli("run", "reach", "--time-scale", "5", "--trajectories", "14", "--eval-episodes",
+                "0", "--runs-dir", str(runs))
+    run_dir = only_run_dir(runs)
+    wait_until(lambda: len(journal_files(run_dir)) >= 6, 120, "6 trajectories")
+    os.killpg(first.pid, signal.SIGKILL)  # the whole run: supervisor and every worker
+    first.wait(30)
+    before = journal_files(run_dir)
+    assert 6 <= len(before) < 14
+
+    second = subprocess.run([sys.executable, "-m", "robot_app.cli", "resume", str(run_dir)],
+                            cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert f"already collected: {len(before)} trajectories" in second.stdout
+    after = journal_files(run_dir)
+    assert len(after) == 14
+    assert all(after[name] == digest for name, digest in before.items())  # untouched
+    # The resumed model worker trained on all of it: the journal from before and the new data.
+    assert read_metrics(run_dir, "model")[-1]["transitions"] == 14 * HORIZON
+    status = read_json(run_dir / "status.json")
+    assert status["state"] == "completed" and status["trajectories"] == 14
+    assert [s["resume"] for s in status["sessions"]][-1] is True
+
+
+def test_ctrl_c_stops_every_worker_cleanly_and_saves_the_checkpoints(tmp_path):
+    runs = tmp_path / "runs"
+    run = cli("run", "reach", "--time-scale", "4", "--trajectories", "500", "--eval-episodes",
+              "0", "--runs-dir", str(runs))
+    run_dir = only_run_dir(runs)
+    wait_until(lambda: len(read_metrics(run_dir, "policy")) >= 1, 120, "a policy step")
+    os.killpg(run.pid, signal.SIGINT)  # what a terminal sends on Ctrl-C
+    output, _ = run.communicate(timeout=90)
+    assert run.returncode == 0, output
+    assert "stopped (interrupted (Ctrl-C))" in output
+    assert read_json(run_dir / "status.json")["state"] == "stopped"
+    assert load_checkpoint(run_dir / "checkpoints" / "policy.pt")["version"] >= 1
+    assert load_checkpoint(run_dir / "checkpoints" / "model.pt")["version"] >= 1
