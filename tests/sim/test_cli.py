@@ -93,16 +93,39 @@ def test_run_sequential_with_a_tiny_budget_learns_nothing_much_but_writes_its_ru
                        "--runs-dir", str(tmp_path), timeout=300)
     assert result.returncode == 0, result.stderr
     (run_dir,) = tmp_path.iterdir()
-    rows = (run_dir / "metrics.csv").read_text().strip().splitlines()
+    assert run_dir.name.endswith("-reach-sequential")
+    rows = (run_dir / "metrics" / "sequential.csv").read_text().strip().splitlines()
     assert len(rows) == 3  # header + 2 iterations
     header = rows[0].split(",")
     assert {"robot_time_s", "mean_return", "final_distance_m", "model_val_loss",
             "eval_success_rate"} <= set(header)
     robot_time = float(rows[2].split(",")[header.index("robot_time_s")])
     assert robot_time == pytest.approx(2 * 2 * 30 * 0.1)  # iterations x rollouts x horizon x period
-    assert json.loads((run_dir / "config.json").read_text())["algo"] == "metrpo"
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["mode"] == "sequential" and saved["config"]["algo"] == "metrpo"
+    assert (run_dir / "checkpoints" / "policy.pt").exists()
 
 
-def test_run_async_is_refused_until_the_asynchronous_runtime_lands():
-    result = robot_app("run", "reach", "--mode", "async")
-    assert result.returncode == 2 and "sequential" in result.stderr
+def test_run_async_by_default_shows_progress_and_writes_its_run_folder(tmp_path):
+    result = robot_app("run", "reach", "--time-scale", "10", "--trajectories", "4",
+                       "--eval-episodes", "0", "--runs-dir", str(tmp_path), timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    assert run_dir.name.endswith("-reach-async")
+    assert "async mbmpo on reach (mujoco, realtime x10, local runtime" in result.stdout
+    progress_rows = [line for line in result.stdout.splitlines() if line.strip()[:1].isdigit()]
+    assert len(progress_rows) == 4  # one per trajectory
+    assert "completed (budget reached): 4 trajectories, 12.0 s of robot time" in result.stdout
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["mode"] == "async" and saved["config"]["pacing"] == "realtime"
+
+
+@pytest.mark.parametrize("args, message", [
+    (("resume", "no/such/run"), "not a folder"),
+    (("run", "reach", "--trajectories", "0"), "total_trajectories"),
+    (("run", "reach", "--budget-s", "nan"), "finite number"),
+])
+def test_bad_run_options_exit_with_code_2_and_say_what_is_wrong(args, message):
+    result = robot_app(*args)
+    assert result.returncode == 2
+    assert message in result.stderr
