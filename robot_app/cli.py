@@ -185,8 +185,9 @@ def _run_async(config, run_dir: Path, runtime: str, address: str | None, *, resu
         print(f"no evaluation reached {config.success_rate:.0%} success (last: "
               f"{p['eval_success_rate']:.0%}, median final distance {p['eval_final_distance_m']:.4f} m)")
     if span == span:
-        print(f"wall time from the first episode to the end: {p['ended'] - p['collection_started']:.1f}"
-              f" s; episodes took {p['collection_s']:.1f} s")
+        print(f"wall time from the first episode to the end of learning: "
+              f"{p['learning_ended'] - p['collection_started']:.1f} s; episodes took "
+              f"{p['collection_s']:.1f} s")
     print(f"metrics in {run_dir / 'metrics'}; evaluate with `robot-app eval {run_dir}`; "
           f"continue with `robot-app resume {run_dir}`")
     return 0
@@ -327,6 +328,16 @@ def _cmd_sim_node(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
+    return value
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -413,7 +424,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     evaluate = commands.add_parser("eval", help="evaluate a run's policy; video and plot")
     evaluate.add_argument("run", help="the run folder")
-    evaluate.add_argument("--episodes", type=int, default=10)
+    evaluate.add_argument("--episodes", type=_positive_int, default=10,
+                          help="deterministic episodes on the simulated arm (default 10)")
     evaluate.add_argument("--no-video", action="store_true", help="skip the episode video")
     evaluate.add_argument("--no-plot", action="store_true", help="skip the learning-curve plot")
     evaluate.add_argument("--json", action="store_true", help="print the report as JSON")

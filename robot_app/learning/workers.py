@@ -353,7 +353,7 @@ class PolicyWorker:
             began = time.monotonic()
             stats = improver.step(policy, ensemble, start_obs, reward_fn, scale)  # step
             adapted = (improver.adapted_params_all(policy, ensemble, start_obs, reward_fn, scale)
-                       if config.algo == "mbmpo" else None)
+                       if config.algo == "mbmpo" and not self.ctx.should_stop() else None)
             version, steps = version + 1, steps + 1
             self.servers.policy.push(version, self._payload(policy, adapted, model_version))
             self.ctx.emit("policy", {

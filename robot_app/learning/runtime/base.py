@@ -105,7 +105,8 @@ class Progress:
     collection_ended: float = float("nan")  # of the last pushed episode's end
     collection_s: float = 0.0  # sum of the episodes' wall durations (per arm, summed)
     started: float = field(default_factory=time.time)
-    ended: float = float("nan")
+    learning_ended: float = float("nan")  # the last worker finished its step and saved
+    ended: float = float("nan")  # every worker process has exited
     error: str = ""
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -193,6 +194,7 @@ class Runtime(ABC):
         self._write_status("running")
         crashed: list[str] = []
         stop_since = None
+        self._finished: set[str] = set()
         try:
             self._launch()
             self.progress.state = "running"
@@ -207,7 +209,8 @@ class Runtime(ABC):
                                            f"memory?)")
                     if crashed:
                         self.request_stop("crashed")
-                    data_done = all(codes[n] is not None for n in codes if n.startswith("data"))
+                    data_done = all(codes[n] is not None or n in self._finished
+                                    for n in codes if n.startswith("data"))
                     if data_done and not self._stop_reason:
                         self.request_stop("budget reached")
                     if self._stop_reason:
@@ -244,8 +247,11 @@ class Runtime(ABC):
     # -- helpers -----------------------------------------------------------------------------------
     def _handle(self, stream, record, writer, on_record) -> list[str]:
         if stream == "_error":
+            self._finished.add(record["worker"])
             return [f"{record['worker']} raised {record['error']}\n{record['traceback']}"]
-        if stream == "_exit":
+        if stream == "_exit":  # the worker finished and saved; its process is ending
+            self._finished.add(record["worker"])
+            self.progress.learning_ended = record["wall_time"]
             return []
         if stream == "data":  # the run's robot time, all arms together (s)
             self.progress.robot_time_s += record["steps"] * self.task.control_period_s
@@ -277,5 +283,5 @@ class Runtime(ABC):
                                                   "robot_time_s", "success_robot_time_s",
                                                   "eval_success_rate", "eval_final_distance_m",
                                                   "collection_started", "collection_ended",
-                                                  "collection_s", "error")},
+                                                  "collection_s", "learning_ended", "error")},
                           "sessions": sessions})

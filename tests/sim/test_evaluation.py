@@ -1,0 +1,255 @@
+"""robot_app.evaluation on a small but real run folder: real checkpoint, MuJoCo, rendering."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image, ImageSequence
+
+from robot_app.evaluation import (episode_seeds, evaluate_policy_checkpoint, evaluate_run,
+                                  plot_learning_curves, record_episode_video)
+from robot_app.learning.policy import GaussianMLPPolicy
+from robot_app.learning.workers import AsyncConfig
+from robot_app.runs import MetricsWriter, RunError, load_checkpoint, save_checkpoint, write_json
+from robot_app.tasks import load_task
+
+REPO = Path(__file__).resolve().parents[2]
+TASK = load_task("reach")
+HORIZON = TASK.control.horizon_steps  # 30 steps at 10 Hz
+
+
+def _policy_state(policy: GaussianMLPPolicy, version: int = 7) -> dict:
+    hparams = dict(policy.hparams, hidden_sizes=list(policy.hparams["hidden_sizes"]))
+    return {"theta": torch.as_tensor(policy.get_flat_params()), "hparams": hparams,
+            "version": version, "steps": version, "task": "reach"}
+
+
+def _write_metrics(run_dir: Path) -> None:
+    writer = MetricsWriter(run_dir, tensorboard=False)
+    rng = np.random.default_rng(0)
+    total = 0.0
+    for seq in range(12):
+        total += HORIZON * TASK.control_period_s
+        writer.write("data", {
+            "worker": 0, "seq": seq, "steps": HORIZON, "robot_time_s": total,
+            "return": float(-50 + 10 * seq + rng.normal()),
+            "final_distance_m": float(0.3 * 0.8 ** seq), "success": int(seq > 10),
+            "policy_version": seq // 2, "member": seq % 5, "wall_s": 3.0,
+            "wall_end": 1000.0 + 3 * seq, "staleness": seq % 3, "safety_events": 0,
+            "total_robot_time_s": total})
+    for version in range(1, 9):
+        writer.write("model", {"version": version, "epoch": version,
+                               "val_loss": 1.0 / version, "members_stopped": 0,
+                               "transitions": 30 * version, "trajectories": version,
+                               "pulled": 1, "step_s": 0.1})
+        writer.write("policy", {"version": version, "model_version": version,
+                                "staleness": version % 2, "step_s": 0.5})
+    for k in range(4):
+        writer.write("eval", {"policy_version": 2 * k, "robot_time_s": 9.0 * (k + 1),
+                              "trajectories": 3 * (k + 1), "env_steps": 90 * (k + 1),
+                              "success_rate": k / 4, "final_distance_m": 0.2 / (k + 1),
+                              "return": -40.0 + 10 * k})
+    writer.close()
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("runs") / "20250101-000000-reach-async"
+    run.mkdir()
+    write_json(run / "config.json",
+               {"mode": "async", "config": AsyncConfig(task="reach").model_dump(mode="json")})
+    write_json(run / "status.json", {"state": "completed", "mode": "async"})
+    torch.manual_seed(0)
+    save_checkpoint(run / "checkpoints" / "policy.pt", _policy_state(GaussianMLPPolicy()))
+    _write_metrics(run)
+    return run
+
+
+@pytest.fixture(scope="module")
+def report(run_dir):
+    return evaluate_policy_checkpoint(run_dir, episodes=3, seed=0)
+
+
+def test_the_report_has_one_finite_entry_per_episode_and_consistent_success(report):
+    assert report.episodes == 3 and report.task == "reach" and report.mode == "async"
+    assert report.policy_version == 7
+    assert report.success_threshold_m == TASK.success_threshold_m
+    assert report.seeds == episode_seeds(0, 3)
+    for values in (report.final_distances_m, report.successes, report.returns, report.steps):
+        assert len(values) == 3
+    assert all(math.isfinite(d) and d >= 0 for d in report.final_distances_m)
+    assert all(math.isfinite(r) for r in report.returns)
+    assert report.successes == [d < report.success_threshold_m for d in report.final_distances_m]
+    assert report.steps == [HORIZON] * 3
+    assert report.median_final_distance_m == pytest.approx(np.median(report.final_distances_m))
+    assert report.success_rate == pytest.approx(np.mean(report.successes))
+    json.dumps(report.to_dict())  # JSON-able
+
+
+def test_episodes_are_deterministic(run_dir, report):
+    again = evaluate_policy_checkpoint(run_dir, episodes=1, seed=0)
+    assert again.final_distances_m[0] == report.final_distances_m[0]
+
+
+def test_the_video_has_one_frame_per_control_step_plus_the_start(run_dir, report, tmp_path):
+    info = record_episode_video(run_dir, None, tmp_path / "episode.gif", width=160, height=120)
+    assert info.steps == HORIZON and info.frames == HORIZON + 1
+    # The video is episode 0 of the evaluation with the same seed.
+    assert info.final_distance_m == report.final_distances_m[0]
+    with Image.open(info.path) as gif:
+        assert gif.format == "GIF" and gif.size == (160, 120)
+        assert gif.n_frames == HORIZON + 1
+        frames = [np.asarray(f.convert("RGB"), dtype=np.int16)
+                  for f in ImageSequence.Iterator(gif)]
+    print(f"render {info.render_ms_per_frame:.1f} ms/frame at 160x120")
+    below_caption = [f[16:] for f in frames]  # rows under the time/distance caption
+    assert all(f.std() > 10 for f in below_caption)  # not blank: robot, floor, sky
+    assert np.abs(below_caption[-1] - below_caption[0]).max() > 30  # the arm moved
+    # Without ffmpeg (imageio-ffmpeg or PyAV) the GIF is all there is, and a note says so.
+    assert info.mp4_path is not None or any("MP4" in n for n in info.notes)
+
+
+def test_a_policy_can_be_filmed_without_a_run_folder(tmp_path):
+    info = record_episode_video(GaussianMLPPolicy(), "reach", tmp_path / "p.gif", width=64,
+                                height=48, annotate=False, mp4=False)
+    with Image.open(info.path) as gif:
+        assert gif.size == (64, 48)
+    with pytest.raises(ValueError, match="needs a task"):
+        record_episode_video(GaussianMLPPolicy(), None, tmp_path / "q.gif")
+
+
+def test_the_learning_curves_png_has_every_stream(run_dir, tmp_path):
+    plotted = plot_learning_curves(run_dir, tmp_path / "curves.png")
+    assert plotted["panels"] == ["final distance", "success rate", "return",
+                                 "model validation loss", "data staleness", "policy staleness"]
+    assert plotted["missing"] == []
+    with Image.open(plotted["path"]) as png:
+        assert png.format == "PNG"
+        assert 800 <= png.size[0] <= 2000 and 600 <= png.size[1] <= 2000
+
+
+def test_missing_streams_are_skipped_and_no_metrics_at_all_is_an_error(run_dir, tmp_path):
+    run = tmp_path / "partial"
+    (run / "metrics").mkdir(parents=True)
+    (run / "config.json").write_text((run_dir / "config.json").read_text())
+    (run / "metrics" / "model.csv").write_text((run_dir / "metrics" / "model.csv").read_text())
+    plotted = plot_learning_curves(run, tmp_path / "partial.png")
+    assert plotted["panels"] == ["model validation loss"]
+    assert set(plotted["missing"]) == {"data", "policy", "eval"}
+    (run / "metrics" / "model.csv").unlink()
+    with pytest.raises(RunError, match="no metrics"):
+        plot_learning_curves(run, tmp_path / "none.png")
+
+
+def test_a_sequential_run_folder_is_plotted(tmp_path):
+    run = tmp_path / "seq"
+    (run / "metrics").mkdir(parents=True)
+    write_json(run / "config.json", {"mode": "sequential", "config": {"task": "reach"}})
+    lines = ["iteration,robot_time_s,final_distance_m,eval_final_distance_m,mean_return,"
+             "model_val_loss,success_rate,eval_success_rate"]
+    lines += [f"{i},{15 * (i + 1)},{0.3 / (i + 1)},{0.25 / (i + 1)},{-30 + i},{1 / (i + 1)},"
+              f"0.0,{'nan' if i == 0 else i / 4}" for i in range(4)]
+    (run / "metrics" / "sequential.csv").write_text("\n".join(lines) + "\n")
+    plotted = plot_learning_curves(run, tmp_path / "seq.png")
+    assert plotted["panels"] == ["final distance", "success rate", "return",
+                                 "model validation loss"]
+    assert Image.open(plotted["path"]).size[0] > 0
+
+
+def test_evaluate_run_writes_the_eval_folder(run_dir):
+    result = evaluate_run(run_dir, episodes=2)
+    out = run_dir / "eval"
+    assert result["video"] == str(out / "episode.gif") and (out / "episode.gif").exists()
+    assert result["plot"] == str(out / "learning_curves.png")
+    assert (out / "learning_curves.png").exists()
+    saved = json.loads((out / "eval.json").read_text())
+    for key in ("task", "policy_version", "median_final_distance_m", "success_rate",
+                "success_threshold_m"):  # what `robot-app eval` prints
+        assert saved[key] == result[key]
+    assert len(saved["final_distances_m"]) == 2 and saved["video_info"]["frames"] == HORIZON + 1
+
+
+def test_a_folder_without_a_policy_checkpoint_says_what_to_do(run_dir, tmp_path):
+    run = tmp_path / "untrained"
+    run.mkdir()
+    (run / "config.json").write_text((run_dir / "config.json").read_text())
+    with pytest.raises(RunError, match=r"no policy checkpoint.*robot-app resume"):
+        evaluate_policy_checkpoint(run)
+    with pytest.raises(RunError, match="no policy checkpoint"):
+        evaluate_run(run, episodes=1)
+    with pytest.raises(RunError, match="config.json is missing"):
+        evaluate_policy_checkpoint(tmp_path)
+    # Its learning curves alone can still be had.
+    (run / "metrics").mkdir()
+    (run / "metrics" / "model.csv").write_text((run_dir / "metrics" / "model.csv").read_text())
+    result = evaluate_run(run, episodes=0, video=False)
+    assert result["policy_version"] is None and result["video"] is None
+    assert Path(result["plot"]).exists() and (run / "eval" / "eval.json").exists()
+
+
+class Payload:
+    """Unpickling this creates a file: what a malicious checkpoint could do."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_checkpoints_with_pickled_objects_are_refused(run_dir, tmp_path):
+    run = tmp_path / "evil"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.json").write_text((run_dir / "config.json").read_text())
+    marker = tmp_path / "code-ran"
+    state = _policy_state(GaussianMLPPolicy())
+    state["extra"] = Payload(marker)
+    torch.save(state, run / "checkpoints" / "policy.pt")
+    with pytest.raises(RunError, match="unreadable"):
+        load_checkpoint(run / "checkpoints" / "policy.pt")
+    with pytest.raises(RunError, match="unreadable"):
+        evaluate_policy_checkpoint(run, episodes=1)
+    assert not marker.exists()
+
+
+def _fresh_python(code: str) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY",
+                                                            "WAYLAND_DISPLAY")}
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="EGL default is Linux only")
+def test_rendering_works_in_a_fresh_interpreter_whatever_was_imported_first(tmp_path):
+    # mujoco imported first, MUJOCO_GL unset, no display: GLFW would fail; the module
+    # switches the renderer to EGL before making a context.
+    done = _fresh_python(f"""
+        import os, mujoco
+        assert "MUJOCO_GL" not in os.environ
+        from robot_app.evaluation import record_episode_video
+        from robot_app.learning.policy import GaussianMLPPolicy
+        assert os.environ["MUJOCO_GL"] == "egl"
+        info = record_episode_video(GaussianMLPPolicy(), "reach", {str(tmp_path / 'a.gif')!r},
+                                    width=32, height=24, mp4=False)
+        print("frames", info.frames)
+        """)
+    assert done.returncode == 0, done.stderr
+    assert f"frames {HORIZON + 1}" in done.stdout
+    # robot_app.evaluation imported first: mujoco itself starts on EGL.
+    done = _fresh_python("""
+        import os
+        import robot_app.evaluation
+        from mujoco.rendering.classic import gl_context
+        print(os.environ["MUJOCO_GL"], gl_context.GLContext.__module__)
+        """)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["egl", "mujoco.egl"]
