@@ -91,6 +91,10 @@ def main() -> None:
     parser.add_argument("--budget-s", type=float, default=600.0, help="part 2 robot-time budget")
     parser.add_argument("--quick", action="store_true", help="10 trajectories at time scale 10")
     parser.add_argument("--out", default=None, help="keep the run folders here")
+    parser.add_argument("--modes", nargs="+", default=["async", "sequential"],
+                        choices=("async", "sequential"),
+                        help="which to run (sequential's robot time to success does not depend "
+                             "on pacing: benchmarks/bench_learning.py measures it fast)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     if args.quick:
@@ -100,7 +104,7 @@ def main() -> None:
 
     results = []
     for seed in args.seeds:
-        for runner in (run_async, run_sequential):
+        for runner in [{"async": run_async, "sequential": run_sequential}[m] for m in args.modes]:
             r = runner(args.task, args.trajectories, seed, args.time_scale, out, args.success,
                        budget)
             report = evaluate_policy_checkpoint(r["run_dir"], episodes=10, seed=1000 + seed)
@@ -118,7 +122,7 @@ def main() -> None:
     print(f"\n{args.task}, time scale {args.time_scale:g}, run folders in {out}")
     print(f"{'mode':10s} {'wall/collection':>16s} {'final d (m)':>12s} {'eval ok':>8s} "
           f"{'robot s to success':>19s}")
-    for mode in ("async", "sequential"):
+    for mode in args.modes:
         rows = [r for r in results if r["mode"] == mode]
         ratio = statistics.median(r["ratio"] for r in rows)
         distance = statistics.median(r["eval_median_final_distance_m"] for r in rows)

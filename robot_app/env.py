@@ -123,12 +123,17 @@ class PR2Env(gym.Env):
                 self.backend.connect()
             self.backend.teleport(q0)
             observation = self.loop.start()
+            reset_time = 0.0
         else:
             observation = self.loop.start()
+            began = self.loop.last_state.robot_time
             observation = self._move_physically(q0, observation)
+            reset_time = float(self.loop.last_state.robot_time - began)
         self._steps = 0
         self._observation = observation
-        return observation.astype(np.float32), self._info(observation, None)
+        info = self._info(observation, None)
+        info["reset_robot_time_s"] = reset_time  # the physical move took this robot time (s)
+        return observation.astype(np.float32), info
 
     def step(self, action):
         if self._observation is None:

@@ -92,7 +92,9 @@ def collect_rollout(env: PR2Env, act: Callable[[np.ndarray], np.ndarray], seed: 
     """
     scale = env.task.torque_limits
     obs, info = env.reset(seed=seed)
+    reset_time = info["reset_robot_time_s"]
     observations, actions, next_observations, rewards = [], [], [], []
+    safety_events = safety_zeroed = 0
     done = False
     while not done:
         if should_stop is not None and should_stop():
@@ -100,6 +102,8 @@ def collect_rollout(env: PR2Env, act: Callable[[np.ndarray], np.ndarray], seed: 
             return None
         a = np.clip(act(obs.astype(np.float64)), -1.0, 1.0)
         next_obs, reward, terminated, truncated, info = env.step(a * scale)
+        safety_events += bool(info["safety"]["stages"])  # a stage changed the command
+        safety_zeroed += bool(info["safety"]["zero_reason"])  # zero torque (fault, e-stop, ...)
         observations.append(obs)
         actions.append(a)
         next_observations.append(next_obs)
@@ -108,7 +112,9 @@ def collect_rollout(env: PR2Env, act: Callable[[np.ndarray], np.ndarray], seed: 
     return {"obs": np.asarray(observations, np.float32), "actions": np.asarray(actions, np.float32),
             "next_obs": np.asarray(next_observations, np.float32),
             "rewards": np.asarray(rewards, np.float32), "return": float(np.sum(rewards)), "final_distance": info["distance"],
-            "success": info["is_success"]}
+            "success": info["is_success"], "reset_robot_time_s": reset_time,
+            "safety_events": safety_events,
+            "safety_zeroed": safety_zeroed}
 
 
 def train_sequential(config: SequentialConfig, *, task: Task | None = None,
@@ -154,7 +160,8 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
                 buffer.add(rollout["obs"], rollout["actions"], rollout["next_obs"])
                 start_states.append(rollout["obs"][0])
                 rollouts.append(rollout)
-                robot_time += len(rollout["obs"]) * task.control_period_s
+                robot_time += (len(rollout["obs"]) * task.control_period_s
+                               + rollout["reset_robot_time_s"])
                 env_steps += len(rollout["obs"])
             collection_wall += time.monotonic() - collect_started
             if iteration == 0:  # fixed once: a moving normaliser would shift the trust region

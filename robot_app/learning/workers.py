@@ -152,7 +152,7 @@ class DataWorker:
                         member_policy.set_flat_params(payload["adapted"][k])
                 member = int(rng.integers(len(adapted))) if has_adapted else -1
                 actor = adapted[member] if member >= 0 else policy
-                started = time.time()
+                started, overruns_before = time.time(), env.loop.rate.stats.overruns
                 rollout = collect_rollout(env, actor.act, seed=int(rng.integers(2**31)),
                                           should_stop=self.ctx.should_stop)  # step
                 if rollout is None:
@@ -161,20 +161,24 @@ class DataWorker:
                 trajectory = Trajectory(
                     rollout["obs"], rollout["actions"], rollout["next_obs"], rollout["rewards"],
                     float(rollout["final_distance"]), bool(rollout["success"]),
-                    steps * task.control_period_s, version, member, self.index, seq,
+                    steps * task.control_period_s + rollout["reset_robot_time_s"], version,
+                    member, self.index, seq,
                     started, time.time())
                 self.servers.data.push(trajectory)  # push
                 seq += 1
                 robot_time += trajectory.robot_time_s
+                overruns = env.loop.rate.stats.overruns - overruns_before
                 self.ctx.emit("data", {
                     "worker": self.index, "seq": trajectory.seq, "steps": steps,
-                    "robot_time_s": robot_time, "return": trajectory.episode_return,
+                    "robot_time_s": robot_time, "episode_robot_time_s": trajectory.robot_time_s,
+                    "return": trajectory.episode_return,
                     "final_distance_m": trajectory.final_distance_m,
                     "success": int(trajectory.success), "policy_version": version,
                     "member": member, "wall_s": trajectory.wall_end - started,
                     "wall_end": trajectory.wall_end,
                     "staleness": self.servers.policy.version - version,
-                    "safety_events": int(rollout.get("safety_events", 0))})
+                    "overruns": overruns, "safety_events": rollout["safety_events"],
+                    "safety_zeroed": rollout["safety_zeroed"]})
 
     @contextlib.contextmanager
     def _env(self, task: Task):

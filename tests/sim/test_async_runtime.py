@@ -164,3 +164,22 @@ def test_ctrl_c_stops_every_worker_cleanly_and_saves_the_checkpoints(tmp_path):
     assert read_json(run_dir / "status.json")["state"] == "stopped"
     assert load_checkpoint(run_dir / "checkpoints" / "policy.pt")["version"] >= 1
     assert load_checkpoint(run_dir / "checkpoints" / "model.pt")["version"] >= 1
+
+
+def test_the_can_backend_collects_the_same_way_against_simulated_drives(tmp_path):
+    # calibration "sim" has a virtual bus: the data worker runs the simulated drives (HIL)
+    # in its own process, resets physically (a PD move through the safety layer) and counts
+    # the move's robot time.
+    config = AsyncConfig(task="reach", backend="can", calibration="sim", total_trajectories=2,
+                         eval_episodes=0)
+    progress = LocalRuntime(config, tmp_path, tensorboard=False).run()
+    assert progress.state == "completed"
+    journal = TrajectoryJournal(tmp_path / "data").load_all()
+    rows = read_metrics(tmp_path, "data")
+    assert len(journal) == len(rows) == 2
+    for trajectory, row in zip(journal, rows):
+        assert trajectory.robot_time_s >= trajectory.steps * 0.1 + 0.1  # the reset took time
+        # An episode runs its full horizon unless the safety layer latched a fault (a stale
+        # joint when the CPU is starved, say): then it ends early, with the fault on record.
+        assert trajectory.steps == HORIZON or row["safety_zeroed"] > 0
+    assert progress.robot_time_s == pytest.approx(sum(t.robot_time_s for t in journal))

@@ -119,8 +119,12 @@ def test_a_physical_reset_moves_the_arm_back_through_the_safety_layer_taking_rob
         env.step(np.array([3.0, -3.0, 1.0, 1.0, 0.5, 0.5, 0.5]))
     moved_away = np.max(np.abs(env.loop.last_state.q - env.task.initial_q))
     writes_before, time_before = env.backend.writes, env.loop.last_state.robot_time
-    env.reset(options={"initial_q": env.task.initial_q})
+    _, info = env.reset(options={"initial_q": env.task.initial_q})
     assert moved_away > 0.05
+    # The move's robot time is reported, so learners can count resets in their robot time.
+    assert info["reset_robot_time_s"] == pytest.approx(env.loop.last_state.robot_time - time_before,
+                                                       abs=0.11)
+    assert info["reset_robot_time_s"] > 0.1
     assert np.max(np.abs(env.loop.last_state.q - env.task.initial_q)) < 0.02
     assert env.backend.writes > writes_before  # it moved under command, not by teleport
     assert env.loop.last_state.robot_time > time_before

@@ -12,6 +12,7 @@ turns a crashed worker into WorkerCrashed after every other worker has saved and
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 import traceback
@@ -30,6 +31,7 @@ from robot_app.learning.workers import (AsyncConfig, DataWorker, EvalWorker, Mod
 from robot_app.runs import MetricsWriter, read_json, write_json
 
 SHUTDOWN_TIMEOUT_S = 60.0  # after a stop, workers finish their step and save within this
+WORKER_NICENESS = {"model": 5, "policy": 5, "eval": 10}  # data workers keep the default 0
 
 
 class WorkerCrashed(RobotAppError):
@@ -49,6 +51,10 @@ def run_worker(kind: str, index: int, config: AsyncConfig, servers: Servers,
                ctx: WorkerContext) -> None:
     """The body of every worker process or actor: threads, seeds, then the worker's loop."""
     torch.set_num_threads(config.torch_threads)
+    # The arm comes first: learning yields the CPU to the control loop (a starved data worker
+    # overruns its ticks, and robot time is what the run is measured in).
+    if kind in WORKER_NICENESS and hasattr(os, "nice"):
+        os.nice(WORKER_NICENESS[kind])
     torch.manual_seed(config.seed * 1000 + hash(kind) % 1000 + index)
     if kind == "data":
         DataWorker(config, index, servers, ctx).run()
@@ -226,6 +232,11 @@ class Runtime(ABC):
                     self.request_stop("interrupted (Ctrl-C)")
             for stream, record in self._records(0.0):  # the last records
                 crashed += self._handle(stream, record, writer, on_record)
+        except BaseException as exc:  # the supervisor itself failed (e.g. a worker would not start)
+            crashed.append(f"the supervisor raised {type(exc).__name__}: {exc}")
+            self._stop_reason = self._stop_reason or "crashed"
+            self._signal_stop()
+            raise
         finally:
             writer.close()
             self._close()
@@ -254,7 +265,7 @@ class Runtime(ABC):
             self.progress.learning_ended = record["wall_time"]
             return []
         if stream == "data":  # the run's robot time, all arms together (s)
-            self.progress.robot_time_s += record["steps"] * self.task.control_period_s
+            self.progress.robot_time_s += record["episode_robot_time_s"]
             record = {**record, "total_robot_time_s": self.progress.robot_time_s}
         self.progress.update(stream, record)
         if stream == "eval" and record["success_rate"] >= self.config.success_rate:
