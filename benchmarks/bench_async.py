@@ -101,6 +101,8 @@ def main() -> None:
         args.trajectories, args.time_scale = 10, 10.0
     out = Path(args.out or tempfile.mkdtemp(prefix="bench_async-"))
     budget = args.budget_s if args.success else 10_000.0
+    if args.success:  # the robot-time budget or success ends these runs, not a count
+        args.trajectories = 100_000
 
     results = []
     for seed in args.seeds:

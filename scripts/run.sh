@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Set up robot_app and run the main job: a headless learning run on the MuJoCo backend.
-# Default: sequential MB-MPO on the reach task (about 5 min of robot time, a few minutes of
-# wall time on 2 cores). Arguments replace the defaults, e.g.
-#   scripts/run.sh shape_matching --mode sequential --algo metrpo --budget-s 300
+# Default: asynchronous MB-MPO on the reach task, the simulated arm in real time, until an
+# evaluation succeeds or 300 s of robot time are spent (about 5 minutes of wall time at most).
+# Arguments replace the defaults, e.g.
+#   scripts/run.sh shape_matching --budget-s 600
+#   scripts/run.sh reach --mode sequential --algo metrpo
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 if [[ $# -eq 0 ]]; then
-  set -- reach --mode sequential --algo mbmpo
+  set -- reach --budget-s 300
 fi
 exec .venv/bin/robot-app run "$@"
