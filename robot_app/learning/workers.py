@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 import torch
@@ -72,6 +72,14 @@ class AsyncConfig(FrozenModel):
         return load_task(self.task)
 
 
+class ArmSignals(Protocol):
+    """The operator's channel to the arms (the panel's E-STOP and Reset)."""
+
+    def estop_requested(self) -> bool: ...  # true from the E-STOP until the operator's reset
+    def reset_requested(self) -> bool: ...  # the operator asked to clear a latched e-stop
+    def reset_done(self) -> None: ...
+
+
 @dataclass
 class WorkerContext:
     """What the runtime gives every worker besides the servers."""
@@ -80,6 +88,7 @@ class WorkerContext:
     should_stop: Callable[[], bool]
     emit: Callable[[str, dict], None]  # (stream, record): telemetry, one CSV per stream
     resume: bool = False
+    arm: ArmSignals | None = None  # data workers only
 
 
 @dataclass
@@ -152,8 +161,15 @@ class DataWorker:
                         member_policy.set_flat_params(payload["adapted"][k])
                 member = int(rng.integers(len(adapted))) if has_adapted else -1
                 actor = adapted[member] if member >= 0 else policy
+                if self._hold_while_estopped(env):
+                    break  # stopped while e-stopped
+
+                def act(obs, actor=actor):
+                    self._watch(env)  # every tick: the operator's e-stop, the arm's state
+                    return actor.act(obs)
+
                 started, overruns_before = time.time(), env.loop.rate.stats.overruns
-                rollout = collect_rollout(env, actor.act, seed=int(rng.integers(2**31)),
+                rollout = collect_rollout(env, act, seed=int(rng.integers(2**31)),
                                           should_stop=self.ctx.should_stop)  # step
                 if rollout is None:
                     break  # stopped mid-episode: a partial episode is not pushed
@@ -179,6 +195,57 @@ class DataWorker:
                     "staleness": self.servers.policy.version - version,
                     "overruns": overruns, "safety_events": rollout["safety_events"],
                     "safety_zeroed": rollout["safety_zeroed"]})
+
+    def _watch(self, env) -> None:
+        """Latch an operator e-stop at once (zero torque now, not at the next tick) and publish
+        the arm's state for the panel."""
+        arm = self.ctx.arm
+        if arm is not None and arm.estop_requested() and not env.safety.estopped:
+            env.loop.estop("operator E-STOP")
+            self.ctx.emit("safety", {"worker": self.index, "event": "estop",
+                                     "robot_time_s": float(env.loop.last_state.robot_time)})
+        state, command = env.loop.last_state, env.loop.last_command
+        if state is None:
+            return
+        if env.safety.estopped:
+            status = "e-stop"
+        elif env.safety.faulted or env.backend.state.name == "FAULT":
+            status = "fault"
+        else:
+            status = env.backend.state.name.lower()
+        observation = env.loop.last_observation
+        self.ctx.emit("arm", {
+            "worker": self.index, "state": status, "q": [float(v) for v in state.q],
+            "points": [float(v) for v in observation[14:23]],
+            "targets": [float(v) for v in env.task.target_points.ravel()],
+            "torque_sent": [float(v) for v in (command.torques if command is not None
+                                               else np.zeros(N_JOINTS))],
+            "robot_time_s": float(state.robot_time)})
+
+    def _hold_while_estopped(self, env) -> bool:
+        """Between episodes: while the e-stop is latched, collect nothing and hold zero torque
+        until the operator's reset. Returns True when the run was stopped meanwhile."""
+        arm = self.ctx.arm
+        if arm is None:
+            return False
+        if arm.estop_requested() and not env.safety.estopped:
+            if env.loop.last_state is None:  # before the first episode: latch, nothing to send
+                env.safety.estop("operator E-STOP")
+                env.reset()  # connects (the latch holds: the arm starts at zero torque)
+            self._watch(env)
+        while env.safety.estopped:
+            if self.ctx.should_stop():
+                return True
+            if arm.reset_requested() and not arm.estop_requested():
+                env.clear_estop()
+                arm.reset_done()
+                self.ctx.emit("safety", {"worker": self.index, "event": "reset",
+                                         "robot_time_s": float(env.loop.last_state.robot_time)})
+                break
+            env.loop.sense()
+            self._watch(env)
+            time.sleep(env.loop.period_s)
+        return False
 
     @contextlib.contextmanager
     def _env(self, task: Task):

@@ -183,3 +183,38 @@ def test_the_can_backend_collects_the_same_way_against_simulated_drives(tmp_path
         # joint when the CPU is starved, say): then it ends early, with the fault on record.
         assert trajectory.steps == HORIZON or row["safety_zeroed"] > 0
     assert progress.robot_time_s == pytest.approx(sum(t.robot_time_s for t in journal))
+
+
+def test_an_operator_estop_latches_the_arm_within_a_control_period_until_reset(tmp_path):
+    config = AsyncConfig(task="reach", pacing="realtime", total_trajectories=500, eval_episodes=0)
+    runtime = LocalRuntime(config, tmp_path, tensorboard=False)
+    seen: list[dict] = []
+    runtime_thread = threading.Thread(
+        target=lambda: runtime.run(on_record=lambda s, r, p: s == "arm" and seen.append(r)))
+    runtime_thread.start()
+    try:
+        wait_until(lambda: any(r["state"] == "active" for r in seen[-3:]), 90, "an active arm")
+        pressed = time.time()
+        runtime.estop("test")
+        wait_until(lambda: seen[-1]["state"] == "e-stop", 5, "the e-stop state")
+        first = next(r for r in seen if r["state"] == "e-stop")
+        # Latched at the arm's next tick: within one control period (0.1 s) of the press,
+        # plus the telemetry's way back.
+        assert first["wall_time"] - pressed <= 0.1 + 0.05
+        assert first["torque_sent"] == [0.0] * 7
+        trajectories = len(read_metrics(tmp_path, "data"))
+        time.sleep(1.0)
+        assert all(r["state"] == "e-stop" and r["torque_sent"] == [0.0] * 7
+                   for r in seen if r["wall_time"] > first["wall_time"])
+        # No new episode starts while latched (at most the one that was cut short is pushed).
+        assert len(read_metrics(tmp_path, "data")) <= trajectories + 1
+        held = len(read_metrics(tmp_path, "data"))
+        runtime.reset_estop()
+        wait_until(lambda: seen[-1]["state"] == "active", 10, "the arm after the reset")
+        wait_until(lambda: len(read_metrics(tmp_path, "data")) > held, 30, "a new trajectory")
+        events = [r["event"] for r in read_metrics(tmp_path, "safety")]
+        assert events[:2] == ["estop", "reset"]
+    finally:
+        runtime.request_stop("operator")
+        runtime_thread.join(60)
+    assert read_json(tmp_path / "status.json")["state"] == "stopped"

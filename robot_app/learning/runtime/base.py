@@ -114,6 +114,8 @@ class Progress:
     learning_ended: float = float("nan")  # the last worker finished its step and saved
     ended: float = float("nan")  # every worker process has exited
     error: str = ""
+    estop_requested: str = ""  # the operator's reason while an e-stop is requested
+    arms: dict = field(default_factory=dict)  # worker -> its latest "arm" record
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def update(self, stream: str, record: dict) -> None:
@@ -138,8 +140,10 @@ class Progress:
 
     def snapshot(self) -> dict:
         with self._lock:
-            return {f.name: getattr(self, f.name) for f in fields(self)
+            snap = {f.name: getattr(self, f.name) for f in fields(self)
                     if not f.name.startswith("_")}
+            snap["arms"] = dict(self.arms)
+            return snap
 
 
 class Runtime(ABC):
@@ -183,6 +187,22 @@ class Runtime(ABC):
 
     def _close(self) -> None:
         """Release servers and connections."""
+
+    @abstractmethod
+    def _set_arm_signals(self, estop: bool, reset: bool) -> None:
+        """Set what every data worker's ArmSignals reads."""
+
+    # -- the operator's e-stop -------------------------------------------------------------------
+    def estop(self, reason: str = "operator") -> None:
+        """Latch every arm's safety layer within one control period (zero torque), until
+        reset_estop(). Posts the request; the data workers act on it at their next tick."""
+        self.progress.estop_requested = reason
+        self._set_arm_signals(estop=True, reset=False)
+
+    def reset_estop(self) -> None:
+        """The operator's explicit reset of a latched e-stop."""
+        self.progress.estop_requested = ""
+        self._set_arm_signals(estop=False, reset=True)
 
     # -- the run object ----------------------------------------------------------------------------
     def request_stop(self, reason: str = "requested") -> None:
@@ -260,6 +280,12 @@ class Runtime(ABC):
         if stream == "_error":
             self._finished.add(record["worker"])
             return [f"{record['worker']} raised {record['error']}\n{record['traceback']}"]
+        if stream == "arm":  # live state for the panel, ten a second per arm: not written
+            with self.progress._lock:
+                self.progress.arms[record["worker"]] = record
+            if on_record is not None:
+                on_record(stream, record, self.progress)
+            return []
         if stream == "_exit":  # the worker finished and saved; its process is ending
             self._finished.add(record["worker"])
             self.progress.learning_ended = record["wall_time"]

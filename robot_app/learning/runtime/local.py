@@ -23,15 +23,32 @@ from robot_app.learning.workers import (AsyncConfig, Servers, WorkerContext,
                                         model_payload_template, policy_payload_template)
 
 
+class EventArmSignals:
+    """ArmSignals from two multiprocessing events the supervisor sets."""
+
+    def __init__(self, estop_event, reset_event) -> None:
+        self._estop, self._reset = estop_event, reset_event
+
+    def estop_requested(self) -> bool:
+        return self._estop.is_set()
+
+    def reset_requested(self) -> bool:
+        return self._reset.is_set()
+
+    def reset_done(self) -> None:
+        self._reset.clear()
+
+
 def _process_main(kind: str, index: int, config_json: str, servers: Servers, stop_event,
-                  telemetry, run_dir: str, resume: bool) -> None:
+                  telemetry, run_dir: str, resume: bool, arm: EventArmSignals) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor decides when to stop
     config = AsyncConfig.model_validate_json(config_json)
 
     def emit(stream: str, record: dict) -> None:
         telemetry.put((stream, {"wall_time": time.time(), **record}))
 
-    ctx = WorkerContext(Path(run_dir), stop_event.is_set, emit, resume)
+    ctx = WorkerContext(Path(run_dir), stop_event.is_set, emit, resume,
+                        arm if kind == "data" else None)
     clean = guarded(kind, index, lambda: run_worker(kind, index, config, servers, ctx), emit)
     servers.data.release()
     telemetry.close()
@@ -45,6 +62,9 @@ class LocalRuntime(Runtime):
     def _launch(self) -> None:
         ctx = mp.get_context("spawn")
         self._stop_event = ctx.Event()
+        self._arm = EventArmSignals(ctx.Event(), ctx.Event())
+        if self.progress.estop_requested:  # an e-stop pressed while the run was starting
+            self._arm._estop.set()
         self._telemetry = ctx.Queue()
         params_dir = self.run_dir / "params"
         self._servers = Servers(
@@ -59,7 +79,8 @@ class LocalRuntime(Runtime):
             process = ctx.Process(
                 target=_process_main, name=f"robot_app-{label(kind, index)}", daemon=True,
                 args=(kind, index, self.config.model_dump_json(), self._servers,
-                      self._stop_event, self._telemetry, str(self.run_dir), self.resume))
+                      self._stop_event, self._telemetry, str(self.run_dir), self.resume,
+                      self._arm))
             process.start()
             self._processes[label(kind, index)] = process
         if self._stop_reason:  # a stop requested while the workers were starting
@@ -82,6 +103,12 @@ class LocalRuntime(Runtime):
     def _signal_stop(self) -> None:
         if hasattr(self, "_stop_event"):
             self._stop_event.set()
+
+    def _set_arm_signals(self, estop: bool, reset: bool) -> None:
+        if not hasattr(self, "_arm"):
+            return  # not launched yet: _launch reads progress.estop_requested
+        (self._arm._estop.set if estop else self._arm._estop.clear)()
+        (self._arm._reset.set if reset else self._arm._reset.clear)()
 
     def _terminate(self) -> None:
         for process in self._processes.values():

@@ -162,12 +162,50 @@ def make_servers(config: AsyncConfig, run_dir: Path,
 
 class _StopFlag:
     value = False
+    estop = False
+    reset = False
 
     def set(self) -> None:
         self.value = True
 
     def is_set(self) -> bool:
         return self.value
+
+    def set_arm(self, estop: bool, reset: bool) -> None:
+        self.estop, self.reset = estop, reset
+
+    def arm(self) -> tuple[bool, bool]:
+        return self.estop, self.reset
+
+    def reset_done(self) -> None:
+        self.reset = False
+
+
+class _ActorArmSignals:
+    """ArmSignals read from the flag actor on every call (an e-stop must not wait on a cache;
+    one actor call is about a millisecond)."""
+
+    def __init__(self, flag) -> None:
+        self.flag = flag
+
+    def _read(self) -> tuple[bool, bool]:
+        import ray
+
+        try:
+            return tuple(ray.get(self.flag.arm.remote()))
+        except ray.exceptions.RayError:  # the supervisor is gone: treat it as an e-stop
+            return True, False
+
+    def estop_requested(self) -> bool:
+        return self._read()[0]
+
+    def reset_requested(self) -> bool:
+        return self._read()[1]
+
+    def reset_done(self) -> None:
+        import ray
+
+        ray.get(self.flag.reset_done.remote())
 
 
 class _CachedStop:
@@ -198,7 +236,8 @@ class _WorkerActor:
         def emit(stream: str, record: dict) -> None:
             telemetry.put((stream, {"wall_time": time.time(), **record}))
 
-        ctx = WorkerContext(Path(run_dir), _CachedStop(flag), emit, resume)
+        ctx = WorkerContext(Path(run_dir), _CachedStop(flag), emit, resume,
+                            _ActorArmSignals(flag) if kind == "data" else None)
         return guarded(kind, index, lambda: run_worker(kind, index, config, servers, ctx), emit)
 
 
@@ -271,6 +310,12 @@ class RayRuntime(Runtime):
             self._codes[label(kind, index)] = None
         if self._stop_reason:  # a stop requested while the workers were starting
             self._signal_stop()
+        if self.progress.estop_requested:
+            self._set_arm_signals(estop=True, reset=False)
+
+    def _set_arm_signals(self, estop: bool, reset: bool) -> None:
+        if getattr(self, "_flag", None) is not None:
+            _get(self._flag.set_arm.remote(estop, reset))
 
     def _records(self, timeout_s: float) -> list[tuple[str, dict]]:
         from ray.util.queue import Empty
