@@ -8,6 +8,8 @@
                                            learn a task headless (async MB-MPO, MuJoCo, realtime)
     robot-app resume RUN                   continue an async run; nothing collected is lost
     robot-app eval RUN [--episodes N]      deterministic episodes, a video and the curves
+    robot-app panel [--host H] [--port P] [--token T]
+                                           the operator panel (loopback only without a token)
     robot-app demo [TASK ...]              one scripted episode per task on MuJoCo (headless)
     robot-app hil [--task T] [--seconds S] [--inject SPEC] [--json]
                                            CAN driver <-> simulated drives session, with faults
@@ -298,6 +300,33 @@ def _run_sequential(args: argparse.Namespace, task, runs_dir: Path) -> int:
     return 0
 
 
+def _cmd_panel(args: argparse.Namespace) -> int:
+    import time
+
+    from robot_app.panel.app import is_loopback, resolve_token, serve
+    from robot_app.panel.session import PanelSession
+    from robot_app.paths import project_root
+
+    token = resolve_token(args.host, args.token)
+    session = PanelSession(Path(args.runs_dir or project_root() / "runs"))
+    panel = serve(session, args.host, args.port, token)
+    print(f"robot_app panel on {panel.url}  (operator log: {session.log_path})", flush=True)
+    if not is_loopback(args.host):
+        print(f"warning: the panel listens on {args.host}, not only this machine; anyone who can "
+              f"reach port {panel.port} sees the page, and only the token opens it", flush=True)
+    if token is not None:
+        print(f"access token: {token}", flush=True)
+    print("Ctrl-C stops the panel (and any run it started, after it saved)", flush=True)
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        panel.close()
+    return 0
+
+
 def _cmd_hil(args: argparse.Namespace) -> int:
     from robot_app.hil import run_hil_session
 
@@ -436,6 +465,15 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=None, help="seed for the reset noise")
     demo.add_argument("--json", action="store_true", help="print results as JSON")
     demo.set_defaults(handler=_cmd_demo)
+
+    panel = commands.add_parser("panel", help="the operator panel in a browser (viser)")
+    panel.add_argument("--host", default="127.0.0.1",
+                       help="interface to bind (default loopback; any other needs a token)")
+    panel.add_argument("--port", type=int, default=8080)
+    panel.add_argument("--token", default=None,
+                       help="access token (default: none on loopback, else a random one)")
+    panel.add_argument("--runs-dir", default=None, help="run folders (default: runs/)")
+    panel.set_defaults(handler=_cmd_panel)
 
     hil = commands.add_parser("hil", help="run the CAN driver against simulated drives (HIL)")
     hil.add_argument("--task", default="reach", help="task name or path (default: reach)")

@@ -21,6 +21,7 @@ import torch
 from pydantic import Field
 
 from robot_app.config import FrozenModel
+from robot_app.control.operator import ArmSignals, ArmWatch
 from robot_app.env import PR2Env
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
@@ -119,12 +120,19 @@ def collect_rollout(env: PR2Env, act: Callable[[np.ndarray], np.ndarray], seed: 
 
 def train_sequential(config: SequentialConfig, *, task: Task | None = None,
                      on_iteration: Callable[[IterationStats], None] | None = None,
-                     checkpoint_dir: Path | None = None) -> list[IterationStats]:
+                     checkpoint_dir: Path | None = None,
+                     should_stop: Callable[[], bool] = lambda: False,
+                     arm: ArmSignals | None = None,
+                     emit: Callable[[str, dict], None] | None = None) -> list[IterationStats]:
     """Run the sequential baseline; returns one IterationStats per iteration.
 
     checkpoint_dir: where to save policy.pt after every iteration (the format of the
-    asynchronous policy worker, so `robot-app eval` reads either).
+    asynchronous policy worker, so `robot-app eval` reads either). should_stop: checked every
+    control tick; the run ends at once (an unfinished episode is dropped). arm, emit: the
+    operator's e-stop and the live telemetry ("arm", "data" and "safety" records), as a data
+    worker has them (robot_app.control.operator).
     """
+    emit = emit or (lambda stream, record: None)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     task = task or load_task(config.task)
@@ -141,6 +149,7 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
     history: list[IterationStats] = []
     start_states: list[np.ndarray] = []
     robot_time, env_steps, eval_time, collection_wall = 0.0, 0, 0.0, 0.0
+    watch = ArmWatch(env, arm, emit)
     try:
         for iteration in range(config.iterations):
             started = time.monotonic()
@@ -155,14 +164,35 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
                     params = improver.adapted_params(policy, trainer.model, member,
                                                      _start_batch(start_states, rng),
                                                      env.reward_fn, scale)
-                act = lambda obs, p=params: policy.act(obs, params=p)  # noqa: E731
-                rollout = collect_rollout(env, act, seed=int(rng.integers(2**31)))
+                if watch.hold_while_estopped(should_stop):
+                    return history
+
+                def act(obs, p=params):
+                    watch.tick()
+                    return policy.act(obs, params=p)
+
+                wall_start = time.time()
+                rollout = collect_rollout(env, act, seed=int(rng.integers(2**31)),
+                                          should_stop=should_stop)
+                if rollout is None:
+                    return history
                 buffer.add(rollout["obs"], rollout["actions"], rollout["next_obs"])
                 start_states.append(rollout["obs"][0])
                 rollouts.append(rollout)
                 robot_time += (len(rollout["obs"]) * task.control_period_s
                                + rollout["reset_robot_time_s"])
                 env_steps += len(rollout["obs"])
+                emit("data", {"worker": 0, "seq": env_steps, "steps": len(rollout["obs"]),
+                              "robot_time_s": robot_time, "episode_robot_time_s":
+                              len(rollout["obs"]) * task.control_period_s
+                              + rollout["reset_robot_time_s"],
+                              "return": rollout["return"],
+                              "final_distance_m": rollout["final_distance"],
+                              "success": int(rollout["success"]), "policy_version": iteration,
+                              "member": -1, "wall_s": time.time() - wall_start,
+                              "wall_end": time.time(), "staleness": 0, "overruns": 0,
+                              "safety_events": rollout["safety_events"],
+                              "safety_zeroed": rollout["safety_zeroed"]})
             collection_wall += time.monotonic() - collect_started
             if iteration == 0:  # fixed once: a moving normaliser would shift the trust region
                 obs = buffer.all_arrays()[0]
@@ -203,8 +233,21 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
                     "theta": torch.as_tensor(policy.get_flat_params()), "hparams": policy.hparams,
                     "version": iteration + 1, "steps": (iteration + 1) * config.policy_steps,
                     "task": config.task})
+            last = history[-1]
+            emit("model", {"version": iteration + 1, "epoch": trainer.epochs,
+                           "val_loss": last.model_val_loss, "transitions": buffer.total_added,
+                           "trajectories": len(start_states), "pulled": len(rollouts),
+                           "members_stopped": int(trainer.stopped.sum()), "step_s": 0.0})
+            emit("policy", {"version": iteration + 1, "model_version": iteration + 1,
+                            "staleness": 0, "step_s": 0.0, **last.policy_stats})
+            if evaluation:
+                emit("eval", {"policy_version": iteration + 1, "robot_time_s": robot_time,
+                              "trajectories": len(start_states), "env_steps": env_steps,
+                              "success_rate": last.eval_success_rate,
+                              "final_distance_m": last.eval_final_distance_m,
+                              "return": float(np.mean([r["return"] for r in evaluation]))})
             if on_iteration:
-                on_iteration(history[-1])
+                on_iteration(last)
             if robot_time >= config.robot_time_budget_s:
                 break
             if config.stop_on_success and history[-1].eval_success_rate >= config.success_rate:

@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Literal
 
 import numpy as np
 import torch
@@ -33,6 +33,7 @@ from pydantic import Field
 
 from robot_app import rewards
 from robot_app.config import FrozenModel
+from robot_app.control.operator import ArmSignals, ArmWatch  # noqa: F401 (ArmSignals: re-export)
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.dynamics import DynamicsConfig, DynamicsEnsemble, EnsembleTrainer
 from robot_app.learning.policy import GaussianMLPPolicy
@@ -70,14 +71,6 @@ class AsyncConfig(FrozenModel):
 
     def load_task(self) -> Task:
         return load_task(self.task)
-
-
-class ArmSignals(Protocol):
-    """The operator's channel to the arms (the panel's E-STOP and Reset)."""
-
-    def estop_requested(self) -> bool: ...  # true from the E-STOP until the operator's reset
-    def reset_requested(self) -> bool: ...  # the operator asked to clear a latched e-stop
-    def reset_done(self) -> None: ...
 
 
 @dataclass
@@ -150,6 +143,7 @@ class DataWorker:
         adapted = [GaussianMLPPolicy(OBS_DIM, N_JOINTS) for _ in range(config.dynamics.ensemble_size)]
         version, has_adapted = 0, False
         with self._env(task) as env:
+            watch = ArmWatch(env, self.ctx.arm, self.ctx.emit, self.index)
             while (not self.ctx.should_stop() and seq < self.quota
                    and robot_time < self.time_quota_s):
                 got = self.servers.policy.pull(newer_than=version)  # pull
@@ -161,11 +155,11 @@ class DataWorker:
                         member_policy.set_flat_params(payload["adapted"][k])
                 member = int(rng.integers(len(adapted))) if has_adapted else -1
                 actor = adapted[member] if member >= 0 else policy
-                if self._hold_while_estopped(env):
+                if watch.hold_while_estopped(self.ctx.should_stop):
                     break  # stopped while e-stopped
 
                 def act(obs, actor=actor):
-                    self._watch(env)  # every tick: the operator's e-stop, the arm's state
+                    watch.tick()  # every tick: the operator's e-stop, the arm's state
                     return actor.act(obs)
 
                 started, overruns_before = time.time(), env.loop.rate.stats.overruns
@@ -195,57 +189,6 @@ class DataWorker:
                     "staleness": self.servers.policy.version - version,
                     "overruns": overruns, "safety_events": rollout["safety_events"],
                     "safety_zeroed": rollout["safety_zeroed"]})
-
-    def _watch(self, env) -> None:
-        """Latch an operator e-stop at once (zero torque now, not at the next tick) and publish
-        the arm's state for the panel."""
-        arm = self.ctx.arm
-        if arm is not None and arm.estop_requested() and not env.safety.estopped:
-            env.loop.estop("operator E-STOP")
-            self.ctx.emit("safety", {"worker": self.index, "event": "estop",
-                                     "robot_time_s": float(env.loop.last_state.robot_time)})
-        state, command = env.loop.last_state, env.loop.last_command
-        if state is None:
-            return
-        if env.safety.estopped:
-            status = "e-stop"
-        elif env.safety.faulted or env.backend.state.name == "FAULT":
-            status = "fault"
-        else:
-            status = env.backend.state.name.lower()
-        observation = env.loop.last_observation
-        self.ctx.emit("arm", {
-            "worker": self.index, "state": status, "q": [float(v) for v in state.q],
-            "points": [float(v) for v in observation[14:23]],
-            "targets": [float(v) for v in env.task.target_points.ravel()],
-            "torque_sent": [float(v) for v in (command.torques if command is not None
-                                               else np.zeros(N_JOINTS))],
-            "robot_time_s": float(state.robot_time)})
-
-    def _hold_while_estopped(self, env) -> bool:
-        """Between episodes: while the e-stop is latched, collect nothing and hold zero torque
-        until the operator's reset. Returns True when the run was stopped meanwhile."""
-        arm = self.ctx.arm
-        if arm is None:
-            return False
-        if arm.estop_requested() and not env.safety.estopped:
-            if env.loop.last_state is None:  # before the first episode: latch, nothing to send
-                env.safety.estop("operator E-STOP")
-                env.reset()  # connects (the latch holds: the arm starts at zero torque)
-            self._watch(env)
-        while env.safety.estopped:
-            if self.ctx.should_stop():
-                return True
-            if arm.reset_requested() and not arm.estop_requested():
-                env.clear_estop()
-                arm.reset_done()
-                self.ctx.emit("safety", {"worker": self.index, "event": "reset",
-                                         "robot_time_s": float(env.loop.last_state.robot_time)})
-                break
-            env.loop.sense()
-            self._watch(env)
-            time.sleep(env.loop.period_s)
-        return False
 
     @contextlib.contextmanager
     def _env(self, task: Task):

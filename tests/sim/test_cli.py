@@ -129,3 +129,44 @@ def test_bad_run_options_exit_with_code_2_and_say_what_is_wrong(args, message):
     result = robot_app(*args)
     assert result.returncode == 2
     assert message in result.stderr
+
+
+def test_panel_off_loopback_prints_a_warning_and_a_generated_token_then_stops_on_ctrl_c():
+    import os
+    import signal
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    panel = subprocess.Popen([sys.executable, "-m", "robot_app.cli", "panel", "--host", "0.0.0.0",
+                              "--port", str(port)], cwd=ROOT, stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True)
+    lines = []
+    try:
+        for line in panel.stdout:
+            lines.append(line)
+            if line.startswith("Ctrl-C"):
+                break
+        text = "".join(lines)
+        assert f"panel on http://127.0.0.1:{port}" in text
+        assert "warning: the panel listens on 0.0.0.0" in text
+        token = next(line.split(": ", 1)[1].strip() for line in lines
+                     if line.startswith("access token: "))
+        assert len(token) >= 16
+    finally:
+        panel.send_signal(signal.SIGINT)
+        panel.wait(30)
+    assert panel.returncode == 0
+
+
+def test_panel_refuses_a_busy_port_instead_of_moving_to_another():
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        result = robot_app("panel", "--port", str(port), timeout=60)
+    assert result.returncode == 2
+    assert f"port {port} is busy" in result.stderr

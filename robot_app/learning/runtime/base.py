@@ -29,6 +29,7 @@ from robot_app.learning.servers import DataCounts, TrajectoryJournal
 from robot_app.learning.workers import (AsyncConfig, DataWorker, EvalWorker, ModelWorker,
                                         PolicyWorker, Servers, WorkerContext)
 from robot_app.runs import MetricsWriter, read_json, write_json
+from robot_app.tasks import load_task
 
 SHUTDOWN_TIMEOUT_S = 60.0  # after a stop, workers finish their step and save within this
 WORKER_NICENESS = {"model": 5, "policy": 5, "eval": 10}  # data workers keep the default 0
@@ -154,7 +155,7 @@ class Runtime(ABC):
     def __init__(self, config: AsyncConfig, run_dir: str | Path, *, resume: bool = False,
                  tensorboard: bool = True) -> None:
         self.config, self.run_dir, self.resume = config, Path(run_dir), resume
-        self.task = config.load_task()
+        self.task = load_task(config.task)
         self.progress = Progress()
         self._tensorboard = tensorboard
         self._stop_reason = ""

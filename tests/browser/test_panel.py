@@ -1,0 +1,146 @@
+"""The operator panel in a real browser: headless Chromium (Debian's package) driven by
+Playwright, against the real panel, the real asynchronous runtime and the simulated arm.
+
+Screenshots go to tests/browser/artifacts/ (kept for CI as test artifacts).
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from pathlib import Path
+
+import pytest
+from playwright.sync_api import expect, sync_playwright
+
+from robot_app.panel.app import Panel
+from robot_app.panel.session import PanelSession
+from robot_app.runs import read_metrics
+
+CHROMIUM = "/usr/bin/chromium"
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+ARTIFACTS = Path(__file__).parent / "artifacts"
+GUI_TIMEOUT_MS = 60_000  # software WebGL draws its first frames slowly (NOTES.md)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium package "
+                    f"(`apt-get install -y chromium`; .ci/run does it)")
+    ARTIFACTS.mkdir(exist_ok=True)
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        yield browser
+        browser.close()
+
+
+def new_page(browser, url: str, tmp_path: Path, name: str):
+    context = browser.new_context(viewport={"width": 1280, "height": 900})
+    page = context.new_page()
+    page.goto(url)
+    return page
+
+
+def button(page, name: str):
+    return page.get_by_role("button", name=name, exact=True)
+
+
+def wait_for(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(0.1)
+
+
+def test_an_operator_learns_reach_watches_it_and_stops_it_with_estop(browser, tmp_path):
+    session = PanelSession(tmp_path / "runs")
+    panel = Panel(session, host="127.0.0.1", port=free_port())
+    try:
+        page = new_page(browser, panel.url, tmp_path, "operator")
+        watcher = new_page(browser, panel.url, tmp_path, "watcher")
+        expect(button(page, "E-STOP")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        expect(page.get_by_text("Arm: DISCONNECTED")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+
+        button(page, "Take control").click()
+        wait_for(lambda: session.controller is not None, 20, "control")
+        operator_id = session.controller
+        page.get_by_label("Budget (robot s)").fill("600")
+        page.get_by_label("Time scale").fill("2")
+        button(page, "Start").click()
+        wait_for(lambda: session.running, 20, "the run to start")
+        expect(page.get_by_text("Arm: ACTIVE")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        # A plot updates: the learning-curve data reaches the client.
+        run_dir = Path(session.run_dir)
+        wait_for(lambda: len(read_metrics(run_dir, "data")) >= 2, 90, "two trajectories")
+        page.get_by_text("Learning curves").click()
+        expect(page.get_by_text("final distance (m) vs robot time (s)")).to_be_visible(
+            timeout=GUI_TIMEOUT_MS)
+        page.screenshot(path=str(ARTIFACTS / "panel_running.png"))
+
+        # The second browser sees the same state, and cannot start or stop anything.
+        expect(watcher.get_by_text("Arm: ACTIVE")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        expect(watcher.get_by_text("control: client")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        expect(button(watcher, "Start")).to_be_disabled()
+
+        # E-STOP, pressed from the watcher (every client may): zero torque, state e-stop.
+        pressed = time.time()
+        button(watcher, "E-STOP").click()
+        wait_for(lambda: session.snapshot()["arm_state"] == "e-stop", 10, "the e-stop")
+        arm = session.snapshot()["arms"][0]
+        assert arm["torque_sent"] == [0.0] * 7
+        assert arm["wall_time"] - pressed < 2.0  # click -> callback -> run -> arm, one tick
+        expect(page.get_by_text("Arm: E-STOP")).to_be_visible(timeout=10_000)
+        expect(watcher.get_by_text("Arm: E-STOP")).to_be_visible(timeout=10_000)
+        time.sleep(1.0)
+        later = session.snapshot()["arms"][0]
+        assert later["state"] == "e-stop" and later["torque_sent"] == [0.0] * 7
+        page.screenshot(path=str(ARTIFACTS / "panel_estop.png"))
+
+        # Reset needs control: the watcher's button is disabled; the operator resets.
+        expect(button(watcher, "Reset e-stop")).to_be_disabled()
+        button(page, "Reset e-stop").click()
+        expect(page.get_by_text("Arm: ACTIVE")).to_be_visible(timeout=30_000)
+        button(page, "Stop").click()
+        wait_for(lambda: not session.running, 90, "the run to stop")
+        assert session.run.progress.state == "stopped"
+        actions = [entry["action"] for entry in session.log]
+        assert actions[:1] == ["take control"] and "E-STOP" in actions
+        assert actions.index("E-STOP") < actions.index("reset e-stop") < actions.index("stop")
+        assert session.controller == operator_id
+        log = session.log_path.read_text()
+        assert "E-STOP" in log and "reset e-stop" in log
+    finally:
+        panel.close()
+
+
+def test_without_the_token_a_client_sees_nothing_and_can_do_nothing(browser, tmp_path):
+    session = PanelSession(tmp_path / "runs")
+    panel = Panel(session, host="0.0.0.0", port=free_port(), token="s3cret-token")
+    try:
+        page = new_page(browser, panel.url, tmp_path, "stranger")
+        expect(page.get_by_label("Access token")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        assert button(page, "E-STOP").count() == 0
+        assert button(page, "Start").count() == 0
+        page.get_by_label("Access token").fill("wrong")
+        button(page, "Enter").click()
+        expect(page.get_by_text("Wrong token.")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        assert button(page, "E-STOP").count() == 0
+        assert panel._views == {}  # nothing was built for this client
+        page.screenshot(path=str(ARTIFACTS / "panel_token.png"))
+
+        page.get_by_label("Access token").fill("s3cret-token")
+        button(page, "Enter").click()
+        expect(button(page, "E-STOP")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        assert len(panel._views) == 1
+        assert any(e["action"] == "connect refused" for e in session.log)
+    finally:
+        panel.close()
