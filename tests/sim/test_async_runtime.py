@@ -151,13 +151,17 @@ def test_resume_after_sigkill_loses_no_collected_transition(tmp_path):
     assert [s["resume"] for s in status["sessions"]][-1] is True
 
 
-def test_ctrl_c_stops_every_worker_cleanly_and_saves_the_checkpoints(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_or_sigterm_stops_every_worker_cleanly_and_saves_the_checkpoints(tmp_path, signum):
     runs = tmp_path / "runs"
     run = cli("run", "reach", "--time-scale", "4", "--trajectories", "500", "--eval-episodes",
               "0", "--runs-dir", str(runs))
     run_dir = only_run_dir(runs)
     wait_until(lambda: len(read_metrics(run_dir, "policy")) >= 1, 120, "a policy step")
-    os.killpg(run.pid, signal.SIGINT)  # what a terminal sends on Ctrl-C
+    if signum == signal.SIGINT:
+        os.killpg(run.pid, signal.SIGINT)  # what a terminal sends to the group on Ctrl-C
+    else:
+        os.kill(run.pid, signal.SIGTERM)  # what `kill` or a service manager sends
     output, _ = run.communicate(timeout=90)
     assert run.returncode == 0, output
     assert "stopped (interrupted (Ctrl-C))" in output
@@ -218,3 +222,23 @@ def test_an_operator_estop_latches_the_arm_within_a_control_period_until_reset(t
         runtime.request_stop("operator")
         runtime_thread.join(60)
     assert read_json(tmp_path / "status.json")["state"] == "stopped"
+
+
+def test_workers_stop_on_their_own_when_the_supervisor_is_killed(tmp_path):
+    runs = tmp_path / "runs"
+    run = cli("run", "reach", "--time-scale", "4", "--trajectories", "500", "--eval-episodes",
+              "1", "--runs-dir", str(runs))
+    run_dir = only_run_dir(runs)
+    wait_until(lambda: len(read_metrics(run_dir, "policy")) >= 1, 120, "a policy step")
+    os.kill(run.pid, signal.SIGKILL)  # the supervisor only: its workers are orphaned
+    run.wait(30)
+
+    def group_gone() -> bool:
+        try:
+            os.killpg(run.pid, 0)
+        except ProcessLookupError:
+            return True
+        return False
+
+    wait_until(group_gone, 60, "every worker process to exit")
+    assert load_checkpoint(run_dir / "checkpoints" / "policy.pt")["version"] >= 1

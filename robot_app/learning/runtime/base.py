@@ -13,6 +13,7 @@ turns a crashed worker into WorkerCrashed after every other worker has saved and
 from __future__ import annotations
 
 import os
+import signal
 import threading
 import time
 import traceback
@@ -219,6 +220,13 @@ class Runtime(ABC):
         """
         writer = MetricsWriter(self.run_dir, tensorboard=self._tensorboard)
         self._write_status("running")
+        previous_sigterm = None
+        if threading.current_thread() is threading.main_thread():
+            # SIGTERM (a service manager, `kill`) stops as cleanly as Ctrl-C does.
+            def on_sigterm(signum, frame):
+                raise KeyboardInterrupt
+
+            previous_sigterm = signal.signal(signal.SIGTERM, on_sigterm)
         crashed: list[str] = []
         stop_since = None
         self._finished: set[str] = set()
@@ -259,6 +267,8 @@ class Runtime(ABC):
             self._signal_stop()
             raise
         finally:
+            if previous_sigterm is not None:
+                signal.signal(signal.SIGTERM, previous_sigterm)
             writer.close()
             self._close()
             self.progress.ended = time.time()

@@ -47,7 +47,14 @@ def _process_main(kind: str, index: int, config_json: str, servers: Servers, sto
     def emit(stream: str, record: dict) -> None:
         telemetry.put((stream, {"wall_time": time.time(), **record}))
 
-    ctx = WorkerContext(Path(run_dir), stop_event.is_set, emit, resume,
+    parent = mp.parent_process()
+
+    def should_stop() -> bool:
+        # A supervisor that died (SIGKILL, a crash) cannot set the event: stop with it, or the
+        # learners would run on as orphans, and an orphaned arm would hold its last policy.
+        return stop_event.is_set() or (parent is not None and not parent.is_alive())
+
+    ctx = WorkerContext(Path(run_dir), should_stop, emit, resume,
                         arm if kind == "data" else None)
     clean = guarded(kind, index, lambda: run_worker(kind, index, config, servers, ctx), emit)
     servers.data.release()
