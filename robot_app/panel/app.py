@@ -181,6 +181,9 @@ class Panel:
             view.gui["refresh"].on_click(lambda _e: self._refresh_runs(view))
         view.gui["log"] = gui.add_markdown("")
         view.urdf = ViserUrdf(client, self._urdf_model, root_node_name="/pr2")
+        # Look at the left arm's workspace (base frame, m) from the front left, above.
+        client.camera.position = (1.6, 1.2, 1.5)
+        client.camera.look_at = (0.55, 0.2, 0.75)
         for i in range(3):
             view.points.append(client.scene.add_icosphere(f"/object/p{i}", radius=0.012,
                                                           color=POINT_COLORS[i]))
@@ -362,7 +365,8 @@ def _add_plots(gui) -> dict:
         series = (uplot.Series(label=x),) + tuple(
             uplot.Series(label=y, stroke=color, width=2)
             for y, color in zip(ys, ("#1f77b4", "#d62728")))
-        plots[name] = gui.add_uplot(data, series, title=title, aspect=2.0)
+        plots[name] = gui.add_uplot(data, series, title=title, aspect=2.0,
+                                    scales={"x": {"time": False}, "y": {"auto": True}})
     return plots
 
 

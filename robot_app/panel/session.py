@@ -185,8 +185,9 @@ class PanelSession:
         return list_runs(self.runs_dir)
 
     def _record(self, client: int | None, action: str, detail: str = "") -> None:
-        entry = {"time": time.strftime("%Y-%m-%d %H:%M:%S"), "client": client, "action": action,
-                 "detail": detail}
+        now = time.time()
+        entry = {"time": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(now)),
+                 "t": now, "client": client, "action": action, "detail": detail}
         self.log.append(entry)
         with self.log_path.open("a") as handle:
             handle.write(f"{entry['time']} client={client} {action}"

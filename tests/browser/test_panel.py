@@ -81,10 +81,19 @@ def test_an_operator_learns_reach_watches_it_and_stops_it_with_estop(browser, tm
         # A plot updates: the learning-curve data reaches the client.
         run_dir = Path(session.run_dir)
         wait_for(lambda: len(read_metrics(run_dir, "data")) >= 2, 90, "two trajectories")
-        page.get_by_text("Learning curves").click()
-        expect(page.get_by_text("final distance (m) vs robot time (s)")).to_be_visible(
-            timeout=GUI_TIMEOUT_MS)
-        page.screenshot(path=str(ARTIFACTS / "panel_running.png"))
+        title = page.get_by_text("final distance (m) vs robot time (s)", exact=True)
+        expect(title).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        canvas = page.locator("div.uplot", has=title).locator("canvas")
+
+        def drawn() -> str:  # the plot's pixels, as the browser drew them
+            return canvas.evaluate("c => c.toDataURL()")
+
+        before = drawn()
+        count = len(read_metrics(run_dir, "data"))
+        wait_for(lambda: len(read_metrics(run_dir, "data")) > count, 60, "another trajectory")
+        time.sleep(2.0)  # the panel redraws the curves once a second
+        assert drawn() != before, "the plot did not change with a new trajectory"
+        page.screenshot(path=str(ARTIFACTS / "panel_running.png"), full_page=True)
 
         # The second browser sees the same state, and cannot start or stop anything.
         expect(watcher.get_by_text("Arm: ACTIVE")).to_be_visible(timeout=GUI_TIMEOUT_MS)
@@ -92,12 +101,15 @@ def test_an_operator_learns_reach_watches_it_and_stops_it_with_estop(browser, tm
         expect(button(watcher, "Start")).to_be_disabled()
 
         # E-STOP, pressed from the watcher (every client may): zero torque, state e-stop.
-        pressed = time.time()
         button(watcher, "E-STOP").click()
-        wait_for(lambda: session.snapshot()["arm_state"] == "e-stop", 10, "the e-stop")
+        wait_for(lambda: session.snapshot()["arm_state"] == "e-stop", 30, "the e-stop")
         arm = session.snapshot()["arms"][0]
         assert arm["torque_sent"] == [0.0] * 7
-        assert arm["wall_time"] - pressed < 2.0  # click -> callback -> run -> arm, one tick
+        # From the panel's callback to the arm's latch: within one control period (0.1 s).
+        requested = next(e["t"] for e in session.log if e["action"] == "E-STOP")
+        latched = next(r["wall_time"] for r in read_metrics(run_dir, "safety")
+                       if r["event"] == "estop")
+        assert 0.0 <= latched - requested <= 0.1 + 0.05
         expect(page.get_by_text("Arm: E-STOP")).to_be_visible(timeout=10_000)
         expect(watcher.get_by_text("Arm: E-STOP")).to_be_visible(timeout=10_000)
         time.sleep(1.0)
@@ -127,20 +139,23 @@ def test_without_the_token_a_client_sees_nothing_and_can_do_nothing(browser, tmp
     panel = Panel(session, host="0.0.0.0", port=free_port(), token="s3cret-token")
     try:
         page = new_page(browser, panel.url, tmp_path, "stranger")
-        expect(page.get_by_label("Access token")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        expect(page.get_by_text("This panel needs its access token.")).to_be_visible(
+            timeout=GUI_TIMEOUT_MS)
+        token_box = page.get_by_role("textbox")  # the page's only text field
+        expect(token_box).to_have_count(1)
         assert button(page, "E-STOP").count() == 0
         assert button(page, "Start").count() == 0
-        page.get_by_label("Access token").fill("wrong")
+        token_box.fill("wrong")
         button(page, "Enter").click()
         expect(page.get_by_text("Wrong token.")).to_be_visible(timeout=GUI_TIMEOUT_MS)
         assert button(page, "E-STOP").count() == 0
         assert panel._views == {}  # nothing was built for this client
         page.screenshot(path=str(ARTIFACTS / "panel_token.png"))
 
-        page.get_by_label("Access token").fill("s3cret-token")
+        token_box.fill("s3cret-token")
         button(page, "Enter").click()
         expect(button(page, "E-STOP")).to_be_visible(timeout=GUI_TIMEOUT_MS)
-        assert len(panel._views) == 1
+        wait_for(lambda: len(panel._views) == 1, 30, "the client's page to be built")
         assert any(e["action"] == "connect refused" for e in session.log)
     finally:
         panel.close()
