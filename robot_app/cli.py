@@ -231,10 +231,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    print(f"{report['task']}: policy version {report['policy_version']}, {args.episodes} "
-          f"deterministic episodes on the simulated arm")
-    print(f"  median final distance {report['median_final_distance_m']:.4f} m (threshold "
-          f"{report['success_threshold_m']:g} m), success {report['success_rate']:.0%}")
+    if args.episodes:
+        print(f"{report['task']}: policy version {report['policy_version']}, {args.episodes} "
+              f"deterministic episodes on the simulated arm")
+        print(f"  median final distance {report['median_final_distance_m']:.4f} m (threshold "
+              f"{report['success_threshold_m']:g} m), success {report['success_rate']:.0%}")
+    else:
+        print(f"{report['task']}: learning curves only (--episodes 0)")
     for key in ("video", "plot"):
         if report.get(key):
             print(f"  {key}: {report[key]}")
@@ -357,13 +360,13 @@ def _cmd_sim_node(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
+def _nonnegative_int(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
     return value
 
 
@@ -453,8 +456,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     evaluate = commands.add_parser("eval", help="evaluate a run's policy; video and plot")
     evaluate.add_argument("run", help="the run folder")
-    evaluate.add_argument("--episodes", type=_positive_int, default=10,
-                          help="deterministic episodes on the simulated arm (default 10)")
+    evaluate.add_argument("--episodes", type=_nonnegative_int, default=10,
+                          help="deterministic episodes on the simulated arm (default 10; 0: "
+                               "only the learning curves)")
     evaluate.add_argument("--no-video", action="store_true", help="skip the episode video")
     evaluate.add_argument("--no-plot", action="store_true", help="skip the learning-curve plot")
     evaluate.add_argument("--json", action="store_true", help="print the report as JSON")

@@ -171,6 +171,7 @@ class Panel:
             view.gui["reset"].on_click(lambda _e: self._act(view, self.session.reset))
             view.gui["numbers"] = gui.add_markdown("")
         with gui.add_folder("Learning curves"):
+            view.gui["rates"] = gui.add_markdown("")
             view.plots = _add_plots(gui)
         with gui.add_folder("Runs", expand_by_default=False):
             runs = tuple(r["name"] for r in self.session.past_runs()) or ("(none)",)
@@ -179,6 +180,12 @@ class Panel:
             view.gui["open"].on_click(lambda _e: self._open_run(view))
             view.gui["refresh"] = gui.add_button("Refresh list")
             view.gui["refresh"].on_click(lambda _e: self._refresh_runs(view))
+            view.gui["replay"] = gui.add_button("Run its policy on the simulated arm")
+            view.gui["replay"].on_click(lambda _e: self._act(
+                view, lambda c: self.session.replay(c, view.gui["runs"].value)))
+            view.gui["play"] = gui.add_button("Play its evaluation video")
+            view.gui["play"].on_click(lambda _e: self._play_video(view))
+            view.gui["video"] = gui.add_image(np.zeros((240, 320, 3), np.uint8), visible=False)
         view.gui["log"] = gui.add_markdown("")
         view.urdf = ViserUrdf(client, self._urdf_model, root_node_name="/pr2")
         # Look at the left arm's workspace (base frame, m) from the front left, above.
@@ -215,6 +222,21 @@ class Panel:
         if name != "(none)":
             view.watched_run = self.session.runs_dir / name
             self.session._record(view.client.client_id, "open run", name)
+
+    def _play_video(self, view: ClientView) -> None:
+        """Show the run's evaluation episode (recorded first if it has none) at 10 frames/s."""
+        name = view.gui["runs"].value
+        try:
+            frames = self.session.video_frames(name)
+        except RobotAppError as exc:
+            view.message = str(exc).splitlines()[0]
+            return
+        self.session._record(view.client.client_id, "play video", name)
+        image = view.gui["video"]
+        image.visible = True
+        for frame in frames:
+            image.image = frame
+            time.sleep(0.1)
 
     def _refresh_runs(self, view: ClientView) -> None:
         runs = tuple(r["name"] for r in self.session.past_runs()) or ("(none)",)
@@ -253,7 +275,7 @@ class Panel:
             + (f"  \nrun error: {snap['run_error'].splitlines()[0]}" if snap["run_error"] else ""))
         mine = holder == cid
         view.gui["control"].disabled = mine
-        for key in ("start", "stop", "reset"):
+        for key in ("start", "stop", "reset", "replay"):
             view.gui[key].disabled = not mine
         if progress:
             view.gui["numbers"].content = _numbers(progress)
@@ -266,7 +288,7 @@ class Panel:
         if plot_now:
             folder = view.watched_run or (Path(snap["run_dir"]) if snap["run_dir"] else None)
             if folder is not None:
-                _update_plots(view.plots, folder)
+                view.gui["rates"].content = _update_plots(view.plots, folder)
 
     def _draw_arm(self, view: ClientView, arm: dict, progress: dict) -> None:
         names = self._urdf_model.actuated_joint_names
@@ -278,7 +300,10 @@ class Panel:
             handle.position = tuple(xyz)
         for handle, xyz in zip(view.targets, np.reshape(arm["targets"], (3, 3))):
             handle.position = tuple(xyz)
-        task = self.session.run.config.task if self.session.run is not None else None
+        run = self.session.run
+        task = run.config.task if run is not None and self.session.running else (
+            self.session.replay_task if self.session.replay_arm is arm else
+            run.config.task if run is not None else None)
         if task and view.fixture_task != task:
             _draw_fixture(view.client, task)
             view.fixture_task = task
@@ -370,7 +395,11 @@ def _add_plots(gui) -> dict:
     return plots
 
 
-def _update_plots(plots: dict, folder: Path) -> None:
+RATE_WINDOW_S = 30.0  # worker rates over the last half minute of records
+
+
+def _update_plots(plots: dict, folder: Path) -> str:
+    """Redraw the curves from the run folder's metrics; returns the worker-rates line."""
     cache: dict[str, list[dict]] = {}
     for name, (_, x, ys, stream) in PLOTS.items():
         rows = cache.setdefault(stream, read_metrics(folder, stream))
@@ -381,6 +410,15 @@ def _update_plots(plots: dict, folder: Path) -> None:
             np.array([r.get(y, np.nan) if isinstance(r.get(y), float) else np.nan for r in rows])
             for y in ys]
         plots[name].data = tuple(arrays)
+    now = time.time()
+
+    def rate(stream: str) -> float:
+        recent = [r for r in cache.get(stream) or read_metrics(folder, stream)
+                  if isinstance(r.get("wall_time"), float) and now - r["wall_time"] <= RATE_WINDOW_S]
+        return len(recent) / RATE_WINDOW_S
+
+    return (f"rates (last {RATE_WINDOW_S:.0f} s): data {60 * rate('data'):.1f} trajectories/min, "
+            f"model {rate('model'):.1f} epochs/s, policy {rate('policy'):.2f} steps/s")
 
 
 def serve(session: PanelSession, host: str, port: int, token: str | None) -> Panel:

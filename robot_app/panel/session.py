@@ -21,6 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
+
 from robot_app.errors import RobotAppError
 from robot_app.runs import list_runs, new_run_dir, write_json
 
@@ -41,6 +43,22 @@ class StartRequest:
     eval_episodes: int = 5
 
 
+class _SessionArmSignals:
+    """ArmSignals of a replay's arm, read from the session's latched e-stop."""
+
+    def __init__(self, session: PanelSession) -> None:
+        self.session = session
+
+    def estop_requested(self) -> bool:
+        return bool(self.session.estop_latched)
+
+    def reset_requested(self) -> bool:
+        return self.session._reset_pending
+
+    def reset_done(self) -> None:
+        self.session._reset_pending = False
+
+
 class PanelSession:
     """Owns the current run, who holds control, and the operator log."""
 
@@ -56,6 +74,12 @@ class PanelSession:
         self._thread: threading.Thread | None = None
         self.estop_latched = ""  # the reason, while the panel's e-stop is latched
         self.log: list[dict] = []
+        self._replay: threading.Thread | None = None
+        self._replay_stop = threading.Event()
+        self._reset_pending = False
+        self.replay_arm: dict | None = None
+        self.replay_task: str | None = None
+        self._signals = _SessionArmSignals(self)
 
     # -- control --------------------------------------------------------------------------------
     def take_control(self, client: int) -> None:
@@ -84,11 +108,17 @@ class PanelSession:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    @property
+    def replaying(self) -> bool:
+        return self._replay is not None and self._replay.is_alive()
+
     def start(self, client: int, request: StartRequest) -> Path:
         with self._lock:
             self._require_control(client, "start")
             if self.running:
                 raise PanelError("start: a run is going; stop it first")
+            if self.replaying:
+                raise PanelError("start: a replay is going on the arm; stop it first")
             run, run_dir = self._make_run(request)
             if self.estop_latched:  # a latched e-stop holds the new run's arm too
                 run.estop(self.estop_latched)
@@ -146,6 +176,7 @@ class PanelSession:
             self._require_control(client, "stop")
             if self.running:
                 self.run.request_stop("operator")
+            self._replay_stop.set()  # a replay ends too (the arm holds zero torque)
             self._record(client, "stop")
 
     # -- e-stop ---------------------------------------------------------------------------------
@@ -161,16 +192,87 @@ class PanelSession:
         with self._lock:
             self._require_control(client, "reset")
             self.estop_latched = ""
+            self._reset_pending = True  # for a replay's arm
             if self.run is not None and self.running:
                 self.run.reset_estop()
             self._record(client, "reset e-stop")
+
+    # -- past runs: replay a policy on the simulated arm, its evaluation video -----------------------
+    def replay(self, client: int, run_name: str) -> None:
+        """Run the run's deterministic policy for one episode on a simulated arm in real time,
+        through the control loop and the safety layer (E-STOP applies), shown in 3D."""
+        with self._lock:
+            self._require_control(client, "replay")
+            if self.running or self.replaying:
+                raise PanelError("replay: the arm is busy (a run or a replay is going)")
+            run_dir = self.runs_dir / run_name
+            if not (run_dir / "checkpoints" / "policy.pt").exists():
+                raise PanelError(f"replay: {run_name} has no policy checkpoint yet (pick a run "
+                                 f"that trained past its first policy step)")
+            self._replay_stop.clear()
+            self._replay = threading.Thread(target=self._replay_body, args=(run_dir,),
+                                            daemon=True, name="robot_app-panel-replay")
+            self._replay.start()
+            self._record(client, "replay policy", run_name)
+
+    def _replay_body(self, run_dir: Path) -> None:
+        from robot_app.control.operator import ArmWatch
+        from robot_app.env import PR2Env
+        from robot_app.evaluation import load_policy
+        from robot_app.learning.sequential import collect_rollout
+
+        try:
+            policy, info = load_policy(run_dir)
+            self.replay_task = info["task"]
+            env = PR2Env(info["task"], pacing="realtime")
+            try:
+                watch = ArmWatch(env, self._signals, self._on_replay_record)
+
+                def act(obs):
+                    watch.tick()
+                    return policy.act(obs, deterministic=True)
+
+                if not watch.hold_while_estopped(self._replay_stop.is_set):
+                    episode = collect_rollout(env, act, seed=0, should_stop=self._replay_stop.is_set)
+                    if episode is not None and env.safety.estopped:
+                        watch.tick()
+                        self._record(None, "replay ended by E-STOP", "torque held at zero")
+                    elif episode is not None:
+                        watch.tick()
+                        self._record(None, "replay done", f"final distance "
+                                     f"{episode['final_distance']:.4f} m, "
+                                     f"{'success' if episode['success'] else 'miss'}")
+            finally:
+                env.close()
+        except RobotAppError as exc:
+            self._record(None, "replay failed", str(exc).splitlines()[0])
+
+    def _on_replay_record(self, stream: str, record: dict) -> None:
+        if stream == "arm":
+            self.replay_arm = {**record, "wall_time": time.time()}
+
+    def video_frames(self, run_name: str):
+        """The frames of RUN/eval/episode.gif, recording it first if the run has none."""
+        from PIL import Image, ImageSequence
+
+        run_dir = self.runs_dir / run_name
+        path = run_dir / "eval" / "episode.gif"
+        if not path.exists():
+            from robot_app.evaluation import record_episode_video
+
+            record_episode_video(run_dir, None, path)
+        with Image.open(path) as gif:
+            return [np.asarray(frame.convert("RGB")) for frame in ImageSequence.Iterator(gif)]
 
     # -- what clients render --------------------------------------------------------------------
     def snapshot(self) -> dict:
         run = self.run
         progress = run.progress.snapshot() if run is not None else {}
         arms = progress.get("arms", {})
-        if not self.running:
+        if not self.running and self.replay_arm is not None:
+            arms = {0: self.replay_arm}
+            arm_state = self.replay_arm["state"] if self.replaying else "inactive"
+        elif not self.running:
             arm_state = "e-stop" if self.estop_latched else "disconnected"
         elif not arms:
             arm_state = "e-stop" if self.estop_latched else "inactive"

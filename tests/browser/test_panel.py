@@ -159,3 +159,47 @@ def test_without_the_token_a_client_sees_nothing_and_can_do_nothing(browser, tmp
         assert any(e["action"] == "connect refused" for e in session.log)
     finally:
         panel.close()
+
+
+def test_an_operator_replays_a_past_runs_policy_and_its_video(browser, tmp_path):
+    import torch
+
+    from robot_app.learning.policy import GaussianMLPPolicy
+    from robot_app.learning.workers import AsyncConfig
+    from robot_app.runs import save_checkpoint, write_json
+
+    runs = tmp_path / "runs"
+    run = runs / "20250101-000000-reach-async"
+    run.mkdir(parents=True)
+    write_json(run / "config.json",
+               {"mode": "async", "config": AsyncConfig(task="reach").model_dump(mode="json")})
+    write_json(run / "status.json", {"state": "completed", "mode": "async"})
+    torch.manual_seed(0)
+    policy = GaussianMLPPolicy()
+    save_checkpoint(run / "checkpoints" / "policy.pt", {
+        "theta": torch.as_tensor(policy.get_flat_params()),
+        "hparams": dict(policy.hparams, hidden_sizes=list(policy.hparams["hidden_sizes"])),
+        "version": 3, "steps": 3, "task": "reach"})
+    session = PanelSession(runs)
+    panel = Panel(session, host="127.0.0.1", port=free_port())
+    try:
+        page = new_page(browser, panel.url, tmp_path, "operator")
+        expect(button(page, "E-STOP")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        button(page, "Take control").click()
+        wait_for(lambda: session.controller is not None, 20, "control")
+        page.get_by_text("Runs", exact=True).click()  # the folder starts collapsed
+        button(page, "Run its policy on the simulated arm").click()
+        expect(page.get_by_text("Arm: ACTIVE")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        wait_for(lambda: any(e["action"] == "replay done" for e in session.log), 60,
+                 "the replayed episode to end")
+        expect(page.get_by_text("Arm: INACTIVE")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+
+        button(page, "Play its evaluation video").click()
+        wait_for(lambda: any(e["action"] == "play video" for e in session.log), 120,
+                 "the video to be recorded and played")
+        image = page.locator("img[src^='data:image'], img[src^='blob:']").last
+        expect(image).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        page.screenshot(path=str(ARTIFACTS / "panel_replay.png"), full_page=True)
+        assert (run / "eval" / "episode.gif").exists()
+    finally:
+        panel.close()

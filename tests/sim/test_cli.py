@@ -170,3 +170,17 @@ def test_panel_refuses_a_busy_port_instead_of_moving_to_another():
         result = robot_app("panel", "--port", str(port), timeout=60)
     assert result.returncode == 2
     assert f"port {port} is busy" in result.stderr
+
+
+def test_eval_of_an_async_run_prints_distance_and_success_and_writes_video_and_plot(tmp_path):
+    result = robot_app("run", "reach", "--time-scale", "10", "--trajectories", "12",
+                       "--eval-episodes", "0", "--runs-dir", str(tmp_path), timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    evaluated = robot_app("eval", str(run_dir), "--episodes", "2", timeout=300)
+    assert evaluated.returncode == 0, evaluated.stdout + evaluated.stderr
+    assert "median final distance" in evaluated.stdout and "success" in evaluated.stdout
+    assert (run_dir / "eval" / "episode.gif").stat().st_size > 0
+    assert (run_dir / "eval" / "learning_curves.png").stat().st_size > 0
+    curves = robot_app("eval", str(run_dir), "--episodes", "0", "--no-video", timeout=120)
+    assert curves.returncode == 0 and "learning curves only" in curves.stdout
