@@ -42,8 +42,21 @@ def browser():
         browser.close()
 
 
+_OPEN_CONTEXTS: list = []
+
+
+@pytest.fixture(autouse=True)
+def close_pages():
+    """Close every page a test opened: a page left open keeps rendering in software WebGL
+    and reconnecting to its closed panel, which starves the next test of CPU."""
+    yield
+    while _OPEN_CONTEXTS:
+        _OPEN_CONTEXTS.pop().close()
+
+
 def new_page(browser, url: str, tmp_path: Path, name: str):
     context = browser.new_context(viewport={"width": 1280, "height": 900})
+    _OPEN_CONTEXTS.append(context)
     page = context.new_page()
     page.goto(url)
     return page
