@@ -29,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from robot_app import rewards
 from robot_app.config import FrozenModel
@@ -67,7 +67,23 @@ class AsyncConfig(FrozenModel):
     start_states: int = Field(256, gt=0)  # real start states published with each model
     buffer_capacity: int = Field(100_000, gt=0)
     checkpoint_interval_s: float = Field(10.0, gt=0)
-    dynamics: DynamicsConfig = DynamicsConfig()
+    dynamics: DynamicsConfig = DynamicsConfig()  # its seed follows `seed` unless given
+
+    @model_validator(mode="before")
+    @classmethod
+    def _ensemble_seed_follows_the_run_seed(cls, data):
+        """Seeds differ in the ensemble's initial weights and shuffles too, not only in the
+        policy and the resets: without this every seed trained the same ensemble."""
+        if not isinstance(data, dict):
+            return data
+        seed, dynamics = data.get("seed", 0), data.get("dynamics")
+        if dynamics is None:
+            return {**data, "dynamics": {"seed": seed}}
+        if isinstance(dynamics, dict) and "seed" not in dynamics:
+            return {**data, "dynamics": {**dynamics, "seed": seed}}
+        if isinstance(dynamics, DynamicsConfig) and "seed" not in dynamics.model_fields_set:
+            return {**data, "dynamics": dynamics.model_copy(update={"seed": seed})}
+        return data
 
     def load_task(self) -> Task:
         return load_task(self.task)

@@ -114,10 +114,17 @@ def test_a_data_worker_that_cannot_open_its_can_bus_fails_the_run_with_the_reaso
     assert read_json(tmp_path / "run" / "status.json")["state"] == "crashed"
 
 
+def ctrl_c_reaches_python() -> None:
+    """preexec_fn: SIGINT at its default, as under a terminal. A shell that starts the tests in
+    the background (nohup, `&`) leaves SIGINT ignored, a child inherits that, and Python then
+    installs no KeyboardInterrupt handler: Ctrl-C would be lost before robot_app sees it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def cli(*args: str, **kwargs) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "robot_app.cli", *args], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True, **kwargs)
+                            start_new_session=True, preexec_fn=ctrl_c_reaches_python, **kwargs)
 
 
 def only_run_dir(runs: Path) -> Path:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +12,13 @@ import mujoco
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
+
+
+def ctrl_c_reaches_python() -> None:
+    """preexec_fn: SIGINT at its default, as under a terminal. A shell that starts the tests in
+    the background (nohup, `&`) leaves SIGINT ignored, a child inherits that, and Python then
+    installs no KeyboardInterrupt handler: Ctrl-C would be lost before robot_app sees it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def robot_app(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -133,7 +141,6 @@ def test_bad_run_options_exit_with_code_2_and_say_what_is_wrong(args, message):
 
 def test_panel_off_loopback_prints_a_warning_and_a_generated_token_then_stops_on_ctrl_c():
     import os
-    import signal
     import socket
 
     with socket.socket() as s:
@@ -141,7 +148,8 @@ def test_panel_off_loopback_prints_a_warning_and_a_generated_token_then_stops_on
         port = s.getsockname()[1]
     panel = subprocess.Popen([sys.executable, "-m", "robot_app.cli", "panel", "--host", "0.0.0.0",
                               "--port", str(port)], cwd=ROOT, stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT, text=True)
+                             stderr=subprocess.STDOUT, text=True,
+                             preexec_fn=ctrl_c_reaches_python)
     lines = []
     try:
         for line in panel.stdout:
