@@ -276,7 +276,7 @@ def first_success(rows: list[dict]) -> dict | None:
 
 def run_cell(cell: Cell) -> dict:
     """Run one cell from scratch into cell.folder and write its result.json; returns it."""
-    from robot_app.runs import read_metrics, write_json
+    from robot_app.runs import finite_or_null, read_metrics, write_json
 
     cell.folder.mkdir(parents=True)
     method = METHODS[cell.method]
@@ -301,20 +301,9 @@ def run_cell(cell: Cell) -> dict:
         "curve_columns": ["robot_time_s", "env_steps", "final_distance_m", "success_rate"],
         "config": outcome["config"], "settings": asdict(cell.settings),
         "machine": machine_info()}
-    result = _strict_json(result)
+    result = finite_or_null(result)  # strict JSON, and the same values in memory
     write_json(cell.folder / "result.json", result)  # written last: the cell's "done" mark
     return result
-
-
-def _strict_json(value):
-    """NaN and inf as null: result.json is strict JSON (json.dumps would write NaN)."""
-    if isinstance(value, dict):
-        return {k: _strict_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_strict_json(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def describe(r: dict) -> str:
@@ -505,8 +494,8 @@ def write_aggregate(out: Path) -> str:
     if not results:
         return f"no finished cell (result.json) under {out} yet"
     table = aggregate(results)
-    write_json(out / "aggregate.json", _strict_json({"success_rate": SUCCESS_RATE,
-                                                     "cells": len(results), "tasks": table}))
+    write_json(out / "aggregate.json", {"success_rate": SUCCESS_RATE, "cells": len(results),
+                                        "tasks": table})  # strict JSON: NaN/inf as null
     text = aggregate_markdown(table)
     (out / "aggregate.md").write_text(text + "\n")
     for task in table:

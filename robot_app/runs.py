@@ -72,16 +72,17 @@ def write_json(path: Path, value: dict) -> None:
     """Atomically, as strict JSON: NaN and infinities (e.g. a success time not reached yet)
     are written as null, which every JSON parser (jq, a browser's JSON.parse) accepts."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_finite_or_null(value), indent=2, default=_jsonable,
+    tmp.write_text(json.dumps(finite_or_null(value), indent=2, default=_jsonable,
                               allow_nan=False))
     os.replace(tmp, path)
 
 
-def _finite_or_null(value):
+def finite_or_null(value):
+    """value with every NaN and infinity (in dicts, lists, numpy scalars) replaced by None."""
     if isinstance(value, dict):
-        return {key: _finite_or_null(v) for key, v in value.items()}
+        return {key: finite_or_null(v) for key, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_finite_or_null(v) for v in value]
+        return [finite_or_null(v) for v in value]
     if hasattr(value, "item") and getattr(value, "ndim", 1) == 0:  # numpy scalars
         value = value.item()
     if isinstance(value, float) and not math.isfinite(value):

@@ -301,9 +301,10 @@ class Panel:
         for handle, xyz in zip(view.targets, np.reshape(arm["targets"], (3, 3))):
             handle.position = tuple(xyz)
         run = self.session.run
-        task = run.config.task if run is not None and self.session.running else (
-            self.session.replay_task if self.session.replay_arm is arm else
-            run.config.task if run is not None else None)
+        if arm is self.session.replay_arm:  # a replayed policy's arm, not a run's
+            task = self.session.replay_task
+        else:
+            task = run.config.task if run is not None else None
         if task and view.fixture_task != task:
             _draw_fixture(view.client, task)
             view.fixture_task = task

@@ -120,6 +120,7 @@ class PanelSession:
             if self.replaying:
                 raise PanelError("start: a replay is going on the arm; stop it first")
             run, run_dir = self._make_run(request)
+            self.replay_arm = None  # the run's arms are shown from now on
             if self.estop_latched:  # a latched e-stop holds the new run's arm too
                 run.estop(self.estop_latched)
             self.run, self.run_dir, self.run_error = run, run_dir, ""
@@ -205,15 +206,25 @@ class PanelSession:
             self._require_control(client, "replay")
             if self.running or self.replaying:
                 raise PanelError("replay: the arm is busy (a run or a replay is going)")
-            run_dir = self.runs_dir / run_name
+            run_dir = self._run_folder(run_name, "replay")
             if not (run_dir / "checkpoints" / "policy.pt").exists():
                 raise PanelError(f"replay: {run_name} has no policy checkpoint yet (pick a run "
                                  f"that trained past its first policy step)")
             self._replay_stop.clear()
+            self._reset_pending = False  # only a reset pressed during this replay counts
             self._replay = threading.Thread(target=self._replay_body, args=(run_dir,),
                                             daemon=True, name="robot_app-panel-replay")
             self._replay.start()
             self._record(client, "replay policy", run_name)
+
+    def _run_folder(self, run_name: str, action: str) -> Path:
+        """runs_dir/run_name, only for a folder directly in runs_dir (the names the client's
+        list offers): a client cannot point the panel at another path."""
+        folder = self.runs_dir / run_name
+        if Path(run_name).name != run_name or run_name in ("", ".", "..") or not folder.is_dir():
+            raise PanelError(f"{action}: {run_name!r} is not a run folder in {self.runs_dir} "
+                             f"(refresh the list and pick one)")
+        return folder
 
     def _replay_body(self, run_dir: Path) -> None:
         from robot_app.control.operator import ArmWatch
@@ -244,8 +255,9 @@ class PanelSession:
                                      f"{'success' if episode['success'] else 'miss'}")
             finally:
                 env.close()
-        except RobotAppError as exc:
-            self._record(None, "replay failed", str(exc).splitlines()[0])
+        except Exception as exc:  # noqa: BLE001 - shown to the operator in the log
+            what = str(exc) if isinstance(exc, RobotAppError) else f"{type(exc).__name__}: {exc}"
+            self._record(None, "replay failed", what.splitlines()[0])
 
     def _on_replay_record(self, stream: str, record: dict) -> None:
         if stream == "arm":
@@ -255,7 +267,7 @@ class PanelSession:
         """The frames of RUN/eval/episode.gif, recording it first if the run has none."""
         from PIL import Image, ImageSequence
 
-        run_dir = self.runs_dir / run_name
+        run_dir = self._run_folder(run_name, "video")
         path = run_dir / "eval" / "episode.gif"
         if not path.exists():
             from robot_app.evaluation import record_episode_video

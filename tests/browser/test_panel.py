@@ -174,25 +174,10 @@ def test_without_the_token_a_client_sees_nothing_and_can_do_nothing(browser, tmp
         panel.close()
 
 
-def test_an_operator_replays_a_past_runs_policy_and_its_video(browser, tmp_path):
-    import torch
-
-    from robot_app.learning.policy import GaussianMLPPolicy
-    from robot_app.learning.workers import AsyncConfig
-    from robot_app.runs import save_checkpoint, write_json
-
+def test_an_operator_replays_a_past_runs_policy_and_its_video(browser, tmp_path,
+                                                              make_policy_run):
     runs = tmp_path / "runs"
-    run = runs / "20250101-000000-reach-async"
-    run.mkdir(parents=True)
-    write_json(run / "config.json",
-               {"mode": "async", "config": AsyncConfig(task="reach").model_dump(mode="json")})
-    write_json(run / "status.json", {"state": "completed", "mode": "async"})
-    torch.manual_seed(0)
-    policy = GaussianMLPPolicy()
-    save_checkpoint(run / "checkpoints" / "policy.pt", {
-        "theta": torch.as_tensor(policy.get_flat_params()),
-        "hparams": dict(policy.hparams, hidden_sizes=list(policy.hparams["hidden_sizes"])),
-        "version": 3, "steps": 3, "task": "reach"})
+    run = make_policy_run(runs / "20250101-000000-reach-async")
     session = PanelSession(runs)
     panel = Panel(session, host="127.0.0.1", port=free_port())
     try:

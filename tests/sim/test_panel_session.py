@@ -8,12 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
-from robot_app.learning.policy import GaussianMLPPolicy
-from robot_app.learning.workers import AsyncConfig
 from robot_app.panel.session import PanelError, PanelSession, StartRequest
-from robot_app.runs import save_checkpoint, write_json
 
 CLIENT, WATCHER = 1, 2
 
@@ -27,18 +23,8 @@ def wait_for(predicate, timeout_s: float, what: str) -> None:
 
 
 @pytest.fixture
-def session(tmp_path) -> PanelSession:
-    run = tmp_path / "20250101-000000-reach-async"
-    run.mkdir()
-    write_json(run / "config.json",
-               {"mode": "async", "config": AsyncConfig(task="reach").model_dump(mode="json")})
-    write_json(run / "status.json", {"state": "completed", "mode": "async"})
-    torch.manual_seed(0)
-    policy = GaussianMLPPolicy()
-    save_checkpoint(run / "checkpoints" / "policy.pt", {
-        "theta": torch.as_tensor(policy.get_flat_params()),
-        "hparams": dict(policy.hparams, hidden_sizes=list(policy.hparams["hidden_sizes"])),
-        "version": 3, "steps": 3, "task": "reach"})
+def session(tmp_path, make_policy_run) -> PanelSession:
+    make_policy_run(tmp_path / "20250101-000000-reach-async")
     (tmp_path / "20250101-000001-reach-async").mkdir()  # a run with no policy yet
     session = PanelSession(tmp_path)
     session.take_control(CLIENT)
@@ -93,6 +79,15 @@ def test_estop_during_a_replay_zeroes_the_torques_at_once_and_latches(session):
 def test_replay_of_a_run_without_a_policy_is_refused_with_a_reason(session):
     with pytest.raises(PanelError, match="no policy checkpoint"):
         session.replay(CLIENT, "20250101-000001-reach-async")
+    assert not session.replaying
+
+
+@pytest.mark.parametrize("name", ["..", "../elsewhere", "/etc", "", "no-such-run"])
+def test_a_name_that_is_not_a_run_folder_of_the_panel_is_refused(session, name):
+    with pytest.raises(PanelError, match="is not a run folder"):
+        session.replay(CLIENT, name)
+    with pytest.raises(PanelError, match="is not a run folder"):
+        session.video_frames(name)
     assert not session.replaying
 
 
