@@ -11,6 +11,8 @@
     robot-app panel [--host H] [--port P] [--token T]
                                            the operator panel (loopback only without a token)
     robot-app demo [TASK ...]              one scripted episode per task on MuJoCo (headless)
+    robot-app gym ENV_ID [--reward MOD:FN] [--env-steps N] [--out DIR]
+                                           the same learner on any gymnasium env (Reacher-v5)
     robot-app hil [--task T] [--seconds S] [--inject SPEC] [--json]
                                            CAN driver <-> simulated drives session, with faults
     robot-app sim-node [--task T] [--calibration C] [--seconds S]
@@ -380,6 +382,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
 def _positive_seconds(text: str) -> float:
     try:
         value = float(text)
@@ -388,6 +400,31 @@ def _positive_seconds(text: str) -> float:
     if not value > 0 or value != value or value == float("inf"):
         raise argparse.ArgumentTypeError(f"seconds must be a finite number > 0, got {text!r}")
     return value
+
+
+def _cmd_gym(args: argparse.Namespace) -> int:
+    from robot_app.learning.dynamics import DynamicsConfig
+    from robot_app.learning.gym_learner import GymConfig, learn, resolve_reward_fn
+
+    reward_fn = resolve_reward_fn(args.env_id, args.reward)
+    config = GymConfig(algo=args.algo, env_steps=args.env_steps, seed=args.seed,
+                       eval_episodes=args.eval_episodes, dynamics=DynamicsConfig(seed=args.seed))
+    out = Path(args.out) if args.out else None
+
+    def show(it) -> None:
+        record = {"iteration": it.iteration, "env_steps": it.env_steps,
+                  "train_return": round(it.train_return, 3),
+                  "eval_return": round(it.eval_return, 3), "model_epochs": it.model_epochs,
+                  "wall_s": round(it.wall_s, 2)}
+        print(json.dumps(record) if args.json else
+              f"iteration {it.iteration:3d}  env steps {it.env_steps:6d}  "
+              f"return train {it.train_return:8.2f} eval {it.eval_return:8.2f}  "
+              f"model epochs {it.model_epochs:3d}  {it.wall_s:5.1f} s", flush=True)
+
+    learn(args.env_id, reward_fn, config, out=out, on_iteration=show)
+    if out is not None and not args.json:
+        print(f"policy and history in {out}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -478,6 +515,19 @@ def build_parser() -> argparse.ArgumentParser:
                        help="access token (default: none on loopback, else a random one)")
     panel.add_argument("--runs-dir", default=None, help="run folders (default: runs/)")
     panel.set_defaults(handler=_cmd_panel)
+
+    gym_cmd = commands.add_parser("gym", help="the model-based learner on a gymnasium env")
+    gym_cmd.add_argument("env_id", help="a registered gymnasium env id, e.g. Reacher-v5")
+    gym_cmd.add_argument("--reward", default=None, metavar="MODULE:FUNCTION",
+                         help="batched reward (obs, action, next_obs) -> reward of torch tensors "
+                              "(default: the built-in one of the env; Reacher-v5 has one)")
+    gym_cmd.add_argument("--algo", choices=("mbmpo", "metrpo", "meppo"), default="mbmpo")
+    gym_cmd.add_argument("--env-steps", type=_positive_int, default=5000, help="collection budget")
+    gym_cmd.add_argument("--eval-episodes", type=_positive_int, default=5)
+    gym_cmd.add_argument("--seed", type=int, default=0)
+    gym_cmd.add_argument("--out", default=None, help="folder for policy.pt and history.json")
+    gym_cmd.add_argument("--json", action="store_true", help="one JSON line per iteration")
+    gym_cmd.set_defaults(handler=_cmd_gym)
 
     hil = commands.add_parser("hil", help="run the CAN driver against simulated drives (HIL)")
     hil.add_argument("--task", default="reach", help="task name or path (default: reach)")

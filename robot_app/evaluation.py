@@ -118,7 +118,10 @@ def load_policy(run_dir: str | Path):
         hparams["hidden_sizes"] = tuple(int(h) for h in hparams["hidden_sizes"])
     try:
         policy = GaussianMLPPolicy(**hparams)
-        policy.set_flat_params(np.asarray(state["theta"], dtype=np.float64))
+        # MB-MPO checkpoints hold the adapted policy they were trained to act with as
+        # deployed_theta (robot_app.learning.workers.deployed_theta); older ones only theta.
+        policy.set_flat_params(np.asarray(state.get("deployed_theta", state["theta"]),
+                                          dtype=np.float64))
     except (TypeError, ValueError) as exc:  # ShapeError is a ValueError
         raise RunError(f"{path} does not fit a GaussianMLPPolicy({hparams}): {exc}; the "
                        f"checkpoint is damaged or from another version of robot_app") from exc

@@ -209,9 +209,17 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
             for _ in range(config.policy_steps):
                 stats = improver.step(policy, trainer.model, _start_batch(start_states, rng),
                                       env.reward_fn, scale)
-            # 4. Evaluate the deterministic policy (reported apart from the training robot time).
+            # 4. Evaluate the deterministic policy (reported apart from the training robot
+            #    time): for MB-MPO the meta-policy adapted to the whole ensemble, which is what
+            #    it is trained to act with (MBMPO.deployed_params), as the async evaluator does.
+            deployed = None
+            if config.algo == "mbmpo":
+                deployed = improver.deployed_params(improver.adapted_params_all(
+                    policy, trainer.model, _start_batch(start_states, rng), env.reward_fn,
+                    scale))
             evaluation = [collect_rollout(eval_env,
-                                          lambda obs: policy.act(obs, deterministic=True),
+                                          lambda obs: policy.act(obs, deterministic=True,
+                                                                 params=deployed),
                                           seed=int(rng.integers(2**31)))
                           for _ in range(config.eval_episodes)]
             eval_time += sum(len(r["obs"]) for r in evaluation) * task.control_period_s
@@ -229,8 +237,11 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
                                        if evaluation else float("nan")),
                 eval_robot_time_s=eval_time, collection_wall_s=collection_wall))
             if checkpoint_dir is not None:
+                theta = policy.get_flat_params()
                 save_checkpoint(Path(checkpoint_dir) / "policy.pt", {
-                    "theta": torch.as_tensor(policy.get_flat_params()), "hparams": policy.hparams,
+                    "theta": torch.as_tensor(theta), "hparams": policy.hparams,
+                    "deployed_theta": torch.as_tensor(
+                        theta if deployed is None else policy.flat_params_with(deployed)),
                     "version": iteration + 1, "steps": (iteration + 1) * config.policy_steps,
                     "task": config.task})
             last = history[-1]

@@ -67,6 +67,9 @@ class AsyncConfig(FrozenModel):
     start_states: int = Field(256, gt=0)  # real start states published with each model
     buffer_capacity: int = Field(100_000, gt=0)
     checkpoint_interval_s: float = Field(10.0, gt=0)
+    # The policy worker takes at most this many steps per trajectory the latest model was
+    # trained on (None: as many as the CPU allows, the seed paper's). See README "Results".
+    policy_steps_per_trajectory: float | None = Field(None, gt=0)
     dynamics: DynamicsConfig = DynamicsConfig()  # its seed follows `seed` unless given
 
     @model_validator(mode="before")
@@ -130,6 +133,13 @@ def policy_payload_template(config: AsyncConfig) -> Params:
     if config.algo == "mbmpo":
         params["adapted"] = np.zeros((config.dynamics.ensemble_size, size), np.float64)
     return params
+
+
+def deployed_theta(payload: Params) -> np.ndarray:
+    """The flat parameters to act with outside training (evaluation, replay): for MB-MPO the
+    mean of the published adapted parameters (robot_app.learning.improvers.MBMPO.deployed_params),
+    for ME-TRPO and ME-PPO the policy itself. The data workers act with one member's adaptation."""
+    return payload["adapted"].mean(0) if "adapted" in payload else payload["theta"]
 
 
 def _checkpoint_due(last: float, config: AsyncConfig) -> bool:
@@ -360,10 +370,14 @@ class PolicyWorker:
             return rewards.reward(obs, action, next_obs, task)
 
         version, model_version, steps, normalised, start_obs = 0, 0, 0, False, None
+        deployed = None  # what evaluation and replay act with (deployed_theta); None: theta
+        model_trajectories = 0.0  # trajectories' worth of transitions the model has seen
         if self.ctx.resume and self.checkpoint.exists():
             state = load_checkpoint(self.checkpoint)
             policy.set_flat_params(state["theta"].numpy())
             version, steps, normalised = int(state["version"]), int(state["steps"]), True
+            if "deployed_theta" in state:
+                deployed = state["deployed_theta"].numpy()
             self.servers.policy.push(version, self._payload(policy, None, 0))
         last_checkpoint = time.monotonic()
         while not self.ctx.should_stop():
@@ -374,27 +388,31 @@ class PolicyWorker:
                                         if k not in ("start_obs", "obs_mean", "obs_std",
                                                      "transitions")})
                 start_obs = torch.as_tensor(payload["start_obs"])
+                model_trajectories = float(payload["transitions"][0]) / task.control.horizon_steps
                 if not normalised:  # fixed once: a moving normaliser shifts the trust region
                     policy.set_obs_normalizer(payload["obs_mean"], payload["obs_std"])
                     normalised = True
-            if start_obs is None:
-                time.sleep(self.IDLE_WAIT_S)
+            cap = config.policy_steps_per_trajectory
+            if start_obs is None or (cap is not None and steps >= cap * model_trajectories):
+                time.sleep(self.IDLE_WAIT_S)  # no model yet, or ahead of the data: wait
                 continue
             began = time.monotonic()
             stats = improver.step(policy, ensemble, start_obs, reward_fn, scale)  # step
             adapted = (improver.adapted_params_all(policy, ensemble, start_obs, reward_fn, scale)
                        if config.algo == "mbmpo" and not self.ctx.should_stop() else None)
             version, steps = version + 1, steps + 1
-            self.servers.policy.push(version, self._payload(policy, adapted, model_version))
+            payload = self._payload(policy, adapted, model_version)
+            self.servers.policy.push(version, payload)
+            deployed = deployed_theta(payload)
             self.ctx.emit("policy", {
                 "version": version, "model_version": model_version,
                 "staleness": self.servers.model.version - model_version,
                 "step_s": time.monotonic() - began, **{k: float(v) for k, v in stats.items()}})
             if _checkpoint_due(last_checkpoint, config):
-                self._save(policy, version, steps)
+                self._save(policy, version, steps, deployed)
                 last_checkpoint = time.monotonic()
         if normalised:
-            self._save(policy, version, steps)
+            self._save(policy, version, steps, deployed)
 
     def _payload(self, policy: GaussianMLPPolicy, adapted, model_version: int) -> Params:
         theta = policy.get_flat_params()
@@ -405,10 +423,14 @@ class PolicyWorker:
                                   if adapted else np.tile(theta, (self.config.dynamics.ensemble_size, 1)))
         return payload
 
-    def _save(self, policy: GaussianMLPPolicy, version: int, steps: int) -> None:
-        save_checkpoint(self.checkpoint, {"theta": torch.as_tensor(policy.get_flat_params()),
-                                          "hparams": policy.hparams, "version": version,
-                                          "steps": steps, "task": self.config.task})
+    def _save(self, policy: GaussianMLPPolicy, version: int, steps: int,
+              deployed: np.ndarray | None) -> None:
+        theta = policy.get_flat_params()
+        save_checkpoint(self.checkpoint, {
+            "theta": torch.as_tensor(theta),  # what a resume trains on
+            "deployed_theta": torch.as_tensor(theta if deployed is None else deployed),
+            "hparams": policy.hparams, "version": version, "steps": steps,
+            "task": self.config.task})
 
 
 # --- evaluation -------------------------------------------------------------------------------
@@ -441,7 +463,7 @@ class EvalWorker:
                     continue
                 last = time.monotonic()
                 version, payload = got
-                policy.set_flat_params(payload["theta"])
+                policy.set_flat_params(deployed_theta(payload))
                 episodes = []
                 for _ in range(config.eval_episodes):
                     episode = collect_rollout(env, lambda o: policy.act(o, deterministic=True),
