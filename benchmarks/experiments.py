@@ -105,7 +105,8 @@ def _finished(progress):
     return progress
 
 
-def run_async(cell: Cell, algo: str, ema_weight: float | None = None) -> dict:
+def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
+              max_kl: float | None = None) -> dict:
     from robot_app.learning.dynamics import DynamicsConfig
     from robot_app.learning.runtime import LocalRuntime
     from robot_app.learning.workers import AsyncConfig
@@ -119,7 +120,8 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None) -> dict:
                          time_scale=s.time_scale, total_trajectories=1_000_000,
                          robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
                          success_rate=SUCCESS_RATE, eval_episodes=s.eval_episodes,
-                         eval_interval_s=EVAL_INTERVAL_ROBOT_S / s.time_scale, dynamics=dynamics)
+                         eval_interval_s=EVAL_INTERVAL_ROBOT_S / s.time_scale, dynamics=dynamics,
+                         policy_max_kl=max_kl)
     write_json(cell.folder / "config.json", {"mode": "async", "runtime": "local",
                                              "config": config.model_dump(mode="json")})
     progress = _finished(LocalRuntime(config, cell.folder, tensorboard=False).run())
@@ -166,6 +168,7 @@ def run_model_free(cell: Cell, algo: str) -> dict:
     from robot_app.tasks import load_task
 
     import stable_baselines3 as sb3  # optional: check_args has made sure it is there
+    from stable_baselines3.common.logger import Logger
 
     s = cell.settings
     task = load_task(cell.task)
@@ -179,6 +182,8 @@ def run_model_free(cell: Cell, algo: str) -> dict:
     if algo == "ppo":  # one rollout per update at most the budget, a multiple of the batch 64
         hyper["n_steps"] = max(64, min(2048, s.model_free_steps) // 64 * 64)
     model = {"sac": sb3.SAC, "ppo": sb3.PPO}[algo]("MlpPolicy", env, **hyper)
+    # A logger with no outputs: sb3's default one makes an empty /tmp/SB3-<date> folder per run.
+    model.set_logger(Logger(folder=None, output_formats=[]))
     config = {"algo": algo, "task": cell.task, "pacing": "fast", "action_scaling": "[-1, 1]",
               "total_env_steps": s.model_free_steps, "eval_every_steps": s.model_free_eval_every,
               "eval_episodes": s.eval_episodes, "stop_on_success": not s.full_budget,
@@ -248,6 +253,8 @@ METHODS: dict[str, Method] = {
                                  about="async MB-MPO, model early-stopping EMA weight 0.9"),
     "async-mbmpo-ema0.999": Method(run_async, {"algo": "mbmpo", "ema_weight": 0.999},
                                    about="async MB-MPO, model early-stopping EMA weight 0.999"),
+    "async-mbmpo-kl0.03": Method(run_async, {"algo": "mbmpo", "max_kl": 0.03},
+                                 about="async MB-MPO, trust region 0.03 (default 0.01)"),
     "seq-mbmpo": Method(run_sequential, {"algo": "mbmpo"},
                         about="sequential MB-MPO (N=5, E<=50, G=5), realtime pacing"),
     "sac": Method(run_model_free, {"algo": "sac"}, MODEL_FREE_KEYS, "SAC (stable-baselines3)"),

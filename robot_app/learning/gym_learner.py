@@ -16,7 +16,10 @@ normalised action times the bound of the action space). `check_reward_fn` compar
 env's reward on random transitions before any learning, so a wrong one fails at once, not as a
 mysteriously bad learning curve. Built-in reward functions: REWARD_FUNCTIONS.
 
-Needs a Box observation space and a Box action space symmetric about 0 (|low| = high).
+Needs a Box observation space and a Box action space symmetric about 0 (|low| = high), and a
+time limit (max_episode_steps: the imagined horizon). Imagined rollouts always run the whole
+horizon: an env that ends episodes early (Hopper falling over) would also need a termination
+function, which this learner does not take.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import torch
 from pydantic import Field
 
 from robot_app.config import FrozenModel
-from robot_app.errors import ConfigError, RobotAppError
+from robot_app.errors import RobotAppError
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
 from robot_app.learning.policy import GaussianMLPPolicy
@@ -92,7 +95,7 @@ class GymConfig(FrozenModel):
     max_epochs: int = Field(50, gt=0)  # E per iteration; early stopping usually ends sooner
     policy_steps: int = Field(5, gt=0)  # G per iteration
     eval_episodes: int = Field(5, ge=0)  # deterministic episodes on a second env
-    seed: int = 0
+    seed: int = 0  # policy, improver, resets and the ensemble (its dynamics.seed is replaced)
     buffer_capacity: int = Field(200_000, gt=0)
     dynamics: DynamicsConfig = DynamicsConfig()
 
@@ -242,8 +245,13 @@ def _learn(env, eval_env, reward_fn, config, out, on_iteration) -> list[GymItera
         stats: dict = {}
         for _ in range(config.policy_steps):
             stats = improver.step(policy, trainer.model, start_batch(), reward_fn, scale)
-        evaluation = [_episode(eval_env, lambda o: policy.act(o, deterministic=True), bound,
-                               int(rng.integers(2**31)))["return"]
+        deployed = None  # MB-MPO acts with theta adapted to the whole ensemble (as on the PR2)
+        if config.algo == "mbmpo":
+            deployed = improver.deployed_params(improver.adapted_params_all(
+                policy, trainer.model, start_batch(), reward_fn, scale))
+        evaluation = [_episode(eval_env,
+                               lambda o: policy.act(o, deterministic=True, params=deployed),
+                               bound, int(rng.integers(2**31)))["return"]
                       for _ in range(config.eval_episodes)]
         history.append(GymIteration(
             iteration=iteration, env_steps=env_steps,
@@ -253,30 +261,55 @@ def _learn(env, eval_env, reward_fn, config, out, on_iteration) -> list[GymItera
             imagined_return=float(stats.get("imagined_return", float("nan"))),
             wall_s=time.monotonic() - began))
         if out is not None:
-            _save(Path(out), policy, history, config, env.spec.id)
+            _save(Path(out), policy, deployed, history, config, env.spec.id)
         if on_iteration:
             on_iteration(history[-1])
         iteration += 1
     return history
 
 
-def _save(out: Path, policy: GaussianMLPPolicy, history: list[GymIteration], config: GymConfig,
-          env_id: str) -> None:
+def _save(out: Path, policy: GaussianMLPPolicy, deployed, history: list[GymIteration],
+          config: GymConfig, env_id: str) -> None:
     from robot_app.runs import write_json
 
     out.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(out / "policy.pt", {"theta": torch.as_tensor(policy.get_flat_params()),
-                                        "hparams": policy.hparams, "version": len(history),
-                                        "steps": len(history) * config.policy_steps,
-                                        "task": env_id})
+    theta = policy.get_flat_params()
+    save_checkpoint(out / "policy.pt", {
+        "theta": torch.as_tensor(theta),
+        "deployed_theta": torch.as_tensor(theta if deployed is None
+                                          else policy.flat_params_with(deployed)),
+        "hparams": policy.hparams, "version": len(history),
+        "steps": len(history) * config.policy_steps, "task": env_id})
     write_json(out / "history.json", {"env": env_id, "config": config.model_dump(mode="json"),
                                       "iterations": [asdict(h) for h in history]})
 
 
-def parse_env_id(env_id: str) -> str:
-    """A clear error for an env gymnasium does not know, listing near names."""
+def evaluate_saved(out: Path, episodes: int = 20, seed: int = 1000) -> list[float]:
+    """Returns of `episodes` deterministic episodes of the policy saved in `out` by learn
+    (its deployed parameters), on fresh envs seeded seed, seed + 1, ..."""
+    from robot_app.runs import load_checkpoint
+
+    state = load_checkpoint(Path(out) / "policy.pt")
+    hparams = dict(state["hparams"])
+    if "hidden_sizes" in hparams:  # a list after the checkpoint round trip
+        hparams["hidden_sizes"] = tuple(int(h) for h in hparams["hidden_sizes"])
+    policy = GaussianMLPPolicy(**hparams)
+    policy.set_flat_params(state["deployed_theta"].numpy())
+    env = gym.make(str(state["task"]))
+    try:
+        bound = action_bound(env)
+        return [_episode(env, lambda o: policy.act(o, deterministic=True), bound, seed + i)["return"]
+                for i in range(episodes)]
+    finally:
+        env.close()
+
+
+def check_env_id(env_id: str) -> str:
+    """env_id, or a clear error for an env gymnasium does not know, listing its versions."""
     if env_id in gym.registry:
         return env_id
-    near = [name for name in gym.registry if name.split("-")[0].lower() == env_id.split("-")[0].lower()]
-    raise ConfigError(f"unknown gymnasium env {env_id!r}"
-                      + (f"; did you mean {', '.join(near)}?" if near else ""))
+    base = env_id.split("-")[0].lower()
+    near = sorted(name for name in gym.registry if name.split("-")[0].lower() == base)
+    raise GymEnvError(f"unknown gymnasium env {env_id!r}"
+                      + (f"; did you mean {', '.join(near)}?" if near else
+                         "; `python -c \"import gymnasium; gymnasium.pprint_registry()\"` lists them"))

@@ -70,6 +70,8 @@ class AsyncConfig(FrozenModel):
     # The policy worker takes at most this many steps per trajectory the latest model was
     # trained on (None: as many as the CPU allows, the seed paper's). See README "Results".
     policy_steps_per_trajectory: float | None = Field(None, gt=0)
+    # Trust region (mean KL per policy step) of MB-MPO and ME-TRPO; None: TRPOConfig's 0.01.
+    policy_max_kl: float | None = Field(None, gt=0)
     dynamics: DynamicsConfig = DynamicsConfig()  # its seed follows `seed` unless given
 
     @model_validator(mode="before")
@@ -87,6 +89,13 @@ class AsyncConfig(FrozenModel):
         if isinstance(dynamics, DynamicsConfig) and "seed" not in dynamics.model_fields_set:
             return {**data, "dynamics": dynamics.model_copy(update={"seed": seed})}
         return data
+
+    @model_validator(mode="after")
+    def _trust_region_needs_trpo(self):
+        if self.policy_max_kl is not None and self.algo == "meppo":
+            raise ValueError("policy_max_kl is the trust region of mbmpo and metrpo; meppo has "
+                             "none (leave it unset)")
+        return self
 
     def load_task(self) -> Task:
         return load_task(self.task)
@@ -363,7 +372,10 @@ class PolicyWorker:
         policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
         ensemble = _ensemble(config).eval().requires_grad_(False)
         improver = make_improver(config.algo, task.control.horizon_steps)
-        improver.config = improver.config.model_copy(update={"seed": config.seed})
+        update: dict = {"seed": config.seed}
+        if config.policy_max_kl is not None:  # mbmpo or metrpo (the config validator)
+            update["max_kl"] = config.policy_max_kl
+        improver.config = improver.config.model_copy(update=update)
         scale = task.torque_limits
 
         def reward_fn(obs, action, next_obs):

@@ -63,6 +63,9 @@ def test_an_async_run_learns_in_parallel_and_leaves_a_complete_run_folder(tmp_pa
     saved = load_checkpoint(tmp_path / "checkpoints" / "policy.pt")
     assert saved["version"] == policy[-1]["version"]
     assert np.isfinite(saved["theta"].numpy()).all()
+    # MB-MPO acts outside training with its adaptation to the ensemble, saved beside theta.
+    assert saved["deployed_theta"].shape == saved["theta"].shape
+    assert not np.allclose(saved["deployed_theta"].numpy(), saved["theta"].numpy())
     model = load_checkpoint(tmp_path / "checkpoints" / "model.pt")
     assert model["version"] >= 1 and "trainer" in model
     status = read_json(tmp_path / "status.json")
@@ -71,6 +74,22 @@ def test_an_async_run_learns_in_parallel_and_leaves_a_complete_run_folder(tmp_pa
     # The run took about as long as the robot's collection.
     span = progress.ended - progress.collection_started
     assert progress.collection_s > 0 and span >= progress.collection_s
+
+
+def test_policy_steps_per_trajectory_bounds_the_policy_worker(tmp_path):
+    config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=8,
+                         eval_episodes=0, stop_on_success=False, policy_steps_per_trajectory=0.5)
+    LocalRuntime(config, tmp_path, tensorboard=False).run()
+    policy = read_metrics(tmp_path, "policy")
+    # at most 0.5 steps per trajectory the model had seen: 8 trajectories, 4 steps
+    assert 1 <= len(policy) <= 4, len(policy)
+    assert policy[-1]["version"] == len(policy)
+
+
+def test_a_trust_region_is_refused_for_ppo():
+    assert AsyncConfig(algo="metrpo", policy_max_kl=0.03).policy_max_kl == 0.03
+    with pytest.raises(ValueError, match="meppo has none"):
+        AsyncConfig(algo="meppo", policy_max_kl=0.03)
 
 
 def test_a_killed_worker_stops_the_run_with_a_clear_error_and_everything_saved(tmp_path):

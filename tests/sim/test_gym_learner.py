@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from robot_app import cli
 from robot_app.learning.gym_learner import (GymConfig, GymEnvError, action_bound,
-                                            check_reward_fn, learn, reacher_v5_reward,
-                                            resolve_reward_fn)
+                                            check_reward_fn, evaluate_saved, learn,
+                                            reacher_v5_reward, resolve_reward_fn)
 from robot_app.learning.dynamics import DynamicsConfig
 
 
@@ -79,7 +80,32 @@ def test_a_short_run_learns_and_saves(tmp_path):
     saved = json.loads((tmp_path / "history.json").read_text())
     assert saved["env"] == "Reacher-v5" and len(saved["iterations"]) == 2
     checkpoint = torch.load(tmp_path / "policy.pt", weights_only=True)
-    assert checkpoint["theta"].numel() > 0 and checkpoint["task"] == "Reacher-v5"
+    assert checkpoint["task"] == "Reacher-v5"
+    # MB-MPO saves the adaptation it acts with next to the meta-policy, and they differ
+    assert checkpoint["deployed_theta"].shape == checkpoint["theta"].shape
+    assert not torch.equal(checkpoint["deployed_theta"], checkpoint["theta"])
+    returns = evaluate_saved(tmp_path, episodes=3)
+    assert len(returns) == 3 and all(-200 < r < 0 for r in returns)
+    assert evaluate_saved(tmp_path, episodes=3) == returns  # fixed reset seeds
+
+
+def test_cli_refuses_bad_input_clearly(capsys):
+    assert cli.main(["gym", "Hopper-v5"]) == cli.EXIT_BAD_INPUT
+    assert "no built-in reward function for 'Hopper-v5'" in capsys.readouterr().err
+    assert cli.main(["gym", "Reacher-v99"]) == cli.EXIT_BAD_INPUT
+    assert "unknown gymnasium env 'Reacher-v99'; did you mean Reacher-v2, Reacher-v4, Reacher-v5" \
+        in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["gym", "Reacher-v5", "--env-steps", "0"])
+    assert "must be > 0" in capsys.readouterr().err
+
+
+def test_cli_runs_reacher(tmp_path, capsys):
+    assert cli.main(["gym", "Reacher-v5", "--env-steps", "250", "--eval-episodes", "1",
+                     "--out", str(tmp_path), "--json"]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [line["env_steps"] for line in lines] == [250]
+    assert (tmp_path / "policy.pt").exists()
 
 
 @pytest.mark.slow
