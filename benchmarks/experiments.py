@@ -253,8 +253,9 @@ METHODS: dict[str, Method] = {
                                  about="async MB-MPO, model early-stopping EMA weight 0.9"),
     "async-mbmpo-ema0.999": Method(run_async, {"algo": "mbmpo", "ema_weight": 0.999},
                                    about="async MB-MPO, model early-stopping EMA weight 0.999"),
-    "async-mbmpo-kl0.03": Method(run_async, {"algo": "mbmpo", "max_kl": 0.03},
-                                 about="async MB-MPO, trust region 0.03 (default 0.01)"),
+    "async-mbmpo-kl0.01": Method(run_async, {"algo": "mbmpo", "max_kl": 0.01},
+                                 about="async MB-MPO, the seed paper's trust region 0.01 "
+                                       "(default 0.03)"),
     "seq-mbmpo": Method(run_sequential, {"algo": "mbmpo"},
                         about="sequential MB-MPO (N=5, E<=50, G=5), realtime pacing"),
     "sac": Method(run_model_free, {"algo": "sac"}, MODEL_FREE_KEYS, "SAC (stable-baselines3)"),

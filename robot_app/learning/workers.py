@@ -70,7 +70,8 @@ class AsyncConfig(FrozenModel):
     # The policy worker takes at most this many steps per trajectory the latest model was
     # trained on (None: as many as the CPU allows, the seed paper's). See README "Results".
     policy_steps_per_trajectory: float | None = Field(None, gt=0)
-    # Trust region (mean KL per policy step) of MB-MPO and ME-TRPO; None: TRPOConfig's 0.01.
+    # Trust region (mean KL per policy step) of MB-MPO and ME-TRPO; None: the improver's
+    # default (MB-MPO 0.03, ME-TRPO 0.01).
     policy_max_kl: float | None = Field(None, gt=0)
     dynamics: DynamicsConfig = DynamicsConfig()  # its seed follows `seed` unless given
 

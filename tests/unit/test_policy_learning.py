@@ -358,7 +358,7 @@ def test_mbmpo_with_two_inner_steps_on_three_members_takes_a_step_inside_the_tru
 
 def test_improver_configs_have_the_reference_defaults_and_refuse_nonsense():
     mbmpo, ppo = MBMPOConfig(), MEPPOConfig()
-    assert (mbmpo.inner_lr, mbmpo.inner_steps, mbmpo.max_kl) == (1e-3, 1, 0.01)
+    assert (mbmpo.inner_lr, mbmpo.inner_steps, mbmpo.max_kl) == (1e-3, 1, 0.03)  # tuned KL
     assert (mbmpo.gamma, mbmpo.gae_lambda, METRPOConfig().gae_lambda) == (0.99, 1.0, 1.0)
     assert (ppo.clip, ppo.gae_lambda) == (0.2, 0.95)
     for bad in ({"inner_lr": 0.0}, {"max_kl": -0.01}, {"gamma": 1.5}, {"inner_stpes": 2}):
