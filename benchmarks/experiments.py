@@ -22,11 +22,9 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import math
 import os
 import platform
 import shutil
-import statistics
 import sys
 import time
 import traceback
@@ -35,6 +33,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from experiments_report import write_aggregate  # the scripts' folder is on sys.path
 
 SUCCESS_RATE = 0.8  # of one evaluation's deterministic episodes: the cell has succeeded
 FINAL_EPISODES = 10  # the final evaluation of every cell, reset seeds episode_seeds(1000 + seed)
@@ -324,194 +323,6 @@ def describe(r: dict) -> str:
             f"final success {r['final_success_rate'] or 0:.0%}; wall {r['wall_s']:.0f} s")
 
 
-# --- the aggregate ------------------------------------------------------------------------------
-
-
-def load_results(out: Path) -> list[dict]:
-    from robot_app.runs import read_json
-
-    return [read_json(p) for p in sorted(out.glob("*/*/seed*/result.json"))]
-
-
-def _median_or_none(values: list[float]) -> float | None:
-    """Median with failures as inf: None ("not reached") when half or more are inf."""
-    if not values:
-        return None
-    m = statistics.median(values)
-    return None if math.isinf(m) else float(m)
-
-
-def method_order(names) -> list[str]:
-    """The registry's order, then any other method found in OUT."""
-    names = set(names)
-    return [m for m in METHODS if m in names] + sorted(names - set(METHODS))
-
-
-def aggregate(results: list[dict]) -> dict:
-    order = method_order(r["method"] for r in results)
-    table: dict = {}
-    for task in sorted({r["task"] for r in results}):
-        table[task] = {}
-        for method in order:
-            rows = sorted((r for r in results if r["task"] == task and r["method"] == method),
-                          key=lambda r: r["seed"])
-            if not rows:
-                continue
-            inf = math.inf
-            times = [r["robot_time_to_success_s"] for r in rows]
-            steps = [r["env_steps_to_success"] for r in rows]
-            distances = [r["final_median_distance_m"] for r in rows
-                         if r["final_median_distance_m"] is not None]
-            table[task][method] = {
-                "seeds": [r["seed"] for r in rows], "succeeded": sum(t is not None for t in times),
-                "median_robot_time_to_success_s": _median_or_none(
-                    [inf if t is None else t for t in times]),
-                "median_env_steps_to_success": _median_or_none(
-                    [inf if n is None else n for n in steps]),
-                "median_final_distance_m": statistics.median(distances) if distances else None,
-                "robot_time_to_success_s": times, "env_steps_to_success": steps,
-                "final_median_distance_m": [r["final_median_distance_m"] for r in rows],
-                "budget_robot_time_s": [r["budget_robot_time_s"] for r in rows]}
-    return table
-
-
-def aggregate_markdown(table: dict) -> str:
-    def show(value, fmt: str) -> str:
-        return "not reached" if value is None else format(value, fmt)
-
-    lines = ["# Experiment grid", "",
-             f"Success: an evaluation with a success rate >= {SUCCESS_RATE:.0%}. Medians over "
-             "seeds; a seed that never succeeded counts as infinite (\"not reached\" when half "
-             "or more did not). Final distance: median over 10 deterministic episodes of the "
-             "final policy, then over seeds.", ""]
-    for task, methods in table.items():
-        lines += [f"## {task}", "", "| method | seeds succeeded / seeds | median robot s to "
-                  "success | median env steps to success | median final distance (m) |",
-                  "|---|---|---|---|---|"]
-        for method, a in methods.items():
-            d = a["median_final_distance_m"]
-            lines.append(f"| {method} | {a['succeeded']} / {len(a['seeds'])} | "
-                         f"{show(a['median_robot_time_to_success_s'], '.0f')} | "
-                         f"{show(a['median_env_steps_to_success'], '.0f')} | "
-                         f"{'-' if d is None else f'{d:.4f}'} |")
-        lines.append("")
-    return "\n".join(lines)
-
-
-def _colours(methods) -> dict[str, tuple]:
-    import matplotlib
-
-    palette = matplotlib.colormaps["tab10"]
-    known = list(METHODS)
-    return {m: palette((known.index(m) if m in known else len(known) + i) % 10)
-            for i, m in enumerate(methods)}
-
-
-def _step_values(curve: list, grid: np.ndarray) -> np.ndarray:
-    """The distance the latest evaluation at or before each grid time saw (NaN before the first;
-    after the last, a stopped seed keeps its last value)."""
-    times = np.array([p[0] for p in curve])
-    values = np.array([p[2] for p in curve])
-    index = np.searchsorted(times, grid, side="right") - 1
-    return np.where(index >= 0, values[np.clip(index, 0, None)], np.nan)
-
-
-def plot_curves(results: list[dict], task: str, path: Path) -> None:
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import LogFormatter
-
-    from robot_app.tasks import load_task
-
-    rows = [r for r in results if r["task"] == task and r["curve"]]
-    methods = method_order(r["method"] for r in results if r["task"] == task)
-    colours = _colours(methods)
-    fig, ax = plt.subplots(figsize=(8, 5), dpi=100)
-    for method in methods:
-        curves = [r["curve"] for r in rows if r["method"] == method]
-        if not curves:
-            continue
-        start = max(min(c[0][0] for c in curves), 1e-2)
-        grid = np.geomspace(start, max(max(c[-1][0] for c in curves), start * 1.01), 200)
-        values = np.array([_step_values(c, grid) for c in curves])
-        known = ~np.isnan(values).all(axis=0)
-        grid, values = grid[known], np.maximum(values[:, known], 1e-6)
-        ax.fill_between(grid, np.nanmin(values, 0), np.nanmax(values, 0), step="post",
-                        color=colours[method], alpha=0.2, linewidth=0)
-        ax.step(grid, np.nanmedian(values, 0), where="post", color=colours[method],
-                label=f"{method} ({len(curves)} seeds)")
-    ax.axhline(load_task(task).success_threshold_m, color="k", linestyle="--", linewidth=1,
-               label="success threshold")
-    ax.set(xscale="log", yscale="log", xlabel="training robot time (s)",
-           ylabel="evaluation: median final distance (m)",
-           title=f"{task}: median over seeds, band min-max")
-    for which in (ax.xaxis.set_major_formatter, ax.xaxis.set_minor_formatter):
-        which(LogFormatter(labelOnlyBase=False, minor_thresholds=(1, 0.4)))  # 30, not 3x10^1
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-
-
-def plot_time_to_success(table: dict, path: Path) -> None:
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import LogFormatter
-
-    methods = list(dict.fromkeys(m for task in table.values() for m in task))
-    colours = _colours(methods)
-    width = 0.8 / max(1, len(methods))
-    fig, ax = plt.subplots(figsize=(8, 5), dpi=100)
-    labelled: set[str] = set()
-    for t, (task, cells) in enumerate(table.items()):
-        for k, method in enumerate(methods):
-            if method not in cells:
-                continue
-            a, x = cells[method], t - 0.4 + (k + 0.5) * width
-            median = a["median_robot_time_to_success_s"]
-            label = None if method in labelled else method
-            labelled.add(method)
-            if median is not None:
-                ax.bar(x, median, width * 0.9, color=colours[method], label=label)
-            else:  # not reached: an empty hatched bar up to the budget
-                ax.bar(x, max(a["budget_robot_time_s"]), width * 0.9, fill=False, hatch="//",
-                       edgecolor=colours[method], label=label)
-            for time_s, budget in zip(a["robot_time_to_success_s"], a["budget_robot_time_s"]):
-                ax.plot(x, budget if time_s is None else time_s, "x" if time_s is None else "o",
-                        color="k", markersize=4)
-    ax.set_xticks(range(len(table)), list(table))
-    ax.set(yscale="log", ylabel="training robot time to success (s)")
-    ax.set_title("median over seeds (hatched: not reached, up to the budget)\n"
-                 "seeds: o reached, x not reached (drawn at the budget)", fontsize=10)
-    for which in (ax.yaxis.set_major_formatter, ax.yaxis.set_minor_formatter):
-        which(LogFormatter(labelOnlyBase=False, minor_thresholds=(1, 0.4)))
-    ax.grid(True, axis="y", which="both", alpha=0.3)
-    if labelled:
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-
-
-def write_aggregate(out: Path) -> str:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from robot_app.runs import write_json
-
-    results = load_results(out)
-    if not results:
-        return f"no finished cell (result.json) under {out} yet"
-    table = aggregate(results)
-    write_json(out / "aggregate.json", {"success_rate": SUCCESS_RATE, "cells": len(results),
-                                        "tasks": table})  # strict JSON: NaN/inf as null
-    text = aggregate_markdown(table)
-    (out / "aggregate.md").write_text(text + "\n")
-    for task in table:
-        plot_curves(results, task, out / f"curves_{task}.png")
-    plot_time_to_success(table, out / "time_to_success.png")
-    return text
-
-
 # --- the command line ---------------------------------------------------------------------------
 
 
@@ -634,7 +445,8 @@ def main(argv: list[str] | None = None) -> int:
         print("\ninterrupted: the cell that was running has no result.json; run the same "
               "command again to go on (that cell restarts from scratch)", file=sys.stderr)
         return 130
-    print(f"\n{write_aggregate(args.out)}\naggregate in {args.out}", flush=True)
+    table = write_aggregate(args.out, list(METHODS), SUCCESS_RATE)
+    print(f"\n{table}\naggregate in {args.out}", flush=True)
     if failed:
         print(f"{len(failed)} cell(s) failed: {'; '.join(failed)}", file=sys.stderr)
         return 1

@@ -82,7 +82,7 @@ class TRPOConfig(ImaginationConfig):
 class MBMPOConfig(TRPOConfig):
     max_kl: Annotated[float, Field(gt=0.0)] = 0.03
     """Trust region of the outer step. 0.03, three times MB-MPO's 0.01: on reach at realtime
-    (async, 4 seeds) it took the robot time to success from a median of 148 s to MEDIAN_KL s;
+    (async, 4 seeds) it took the median robot time to success from 148 s to 96 s;
     docs/results.md has the runs. ME-TRPO keeps TRPO's 0.01 (not tuned here)."""
     rollouts_per_member: PositiveInt = 50
     """Imagined trajectories per member, for each of the pre- and post-adaptation phases (the
