@@ -8,4 +8,6 @@ Shapes and conventions shared by every module here:
     a to [-1, 1] before scaling, so rewards are computed on the same torques everywhere;
   - rewards come from robot_app.rewards (one batched implementation, numpy and torch);
   - K = ensemble size (default 5), members indexed 0..K-1.
+The pieces take other dimensions too: gym_learner runs them on any gymnasium env given a
+batched reward function (e.g. Reacher-v5: 10 observations, 2 actions).
 """

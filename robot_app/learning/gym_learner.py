@@ -97,6 +97,9 @@ class GymConfig(FrozenModel):
     eval_episodes: int = Field(5, ge=0)  # deterministic episodes on a second env
     seed: int = 0  # policy, improver, resets and the ensemble (its dynamics.seed is replaced)
     buffer_capacity: int = Field(200_000, gt=0)
+    # torch threads while learning (restored after): on a 2-core machine with anything else
+    # busy, two OpenMP threads make the TRPO step tens of times slower than one.
+    torch_threads: int = Field(1, gt=0)
     dynamics: DynamicsConfig = DynamicsConfig()
 
 
@@ -182,9 +185,12 @@ def learn(env_id: str, reward_fn: RewardFn, config: GymConfig = GymConfig(), *,
         env, eval_env = gym.make(env_id), gym.make(env_id)
     except gym.error.Error as exc:
         raise GymEnvError(f"cannot make gymnasium env {env_id!r}: {exc}") from exc
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.torch_threads)
     try:
         return _learn(env, eval_env, reward_fn, config, out, on_iteration)
     finally:
+        torch.set_num_threads(threads)
         env.close()
         eval_env.close()
 
