@@ -411,8 +411,10 @@ class PolicyWorker:
                 continue
             began = time.monotonic()
             stats = improver.step(policy, ensemble, start_obs, reward_fn, scale)  # step
+            # Also when a stop came during the step (about 0.1 s more): the last checkpoint's
+            # deployed_theta must be this theta's adaptation, not theta itself.
             adapted = (improver.adapted_params_all(policy, ensemble, start_obs, reward_fn, scale)
-                       if config.algo == "mbmpo" and not self.ctx.should_stop() else None)
+                       if config.algo == "mbmpo" else None)
             version, steps = version + 1, steps + 1
             payload = self._payload(policy, adapted, model_version)
             self.servers.policy.push(version, payload)
