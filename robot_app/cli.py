@@ -403,12 +403,11 @@ def _positive_seconds(text: str) -> float:
 
 
 def _cmd_gym(args: argparse.Namespace) -> int:
-    from robot_app.learning.dynamics import DynamicsConfig
     from robot_app.learning.gym_learner import GymConfig, check_env_id, learn, resolve_reward_fn
 
     reward_fn = resolve_reward_fn(check_env_id(args.env_id), args.reward)
     config = GymConfig(algo=args.algo, env_steps=args.env_steps, seed=args.seed,
-                       eval_episodes=args.eval_episodes, dynamics=DynamicsConfig(seed=args.seed))
+                       eval_episodes=args.eval_episodes)  # the ensemble's seed follows it
     out = Path(args.out) if args.out else None
 
     def show(it) -> None:

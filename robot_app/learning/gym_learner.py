@@ -41,7 +41,7 @@ from robot_app.errors import RobotAppError
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
 from robot_app.learning.policy import GaussianMLPPolicy
-from robot_app.learning.sequential import make_improver
+from robot_app.learning.sequential import fit_until_stopped, make_improver
 from robot_app.runs import save_checkpoint
 
 RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -242,19 +242,12 @@ def _learn(env, eval_env, reward_fn, config, out, on_iteration) -> list[GymItera
         if iteration == 0:  # fixed once: a moving normaliser would shift the trust region
             seen = buffer.all_arrays()[0]
             policy.set_obs_normalizer(seen.mean(0), seen.std(0) + 1e-3)
-        trainer.notify_new_data(buffer)
-        losses, epochs = np.full(trainer.config.ensemble_size, np.nan), 0
-        for epochs in range(1, config.max_epochs + 1):
-            losses = trainer.fit_one_epoch()
-            if trainer.all_stopped:
-                break
+        losses, epochs = fit_until_stopped(trainer, buffer, config.max_epochs)
         stats: dict = {}
         for _ in range(config.policy_steps):
             stats = improver.step(policy, trainer.model, start_batch(), reward_fn, scale)
-        deployed = None  # MB-MPO acts with theta adapted to the whole ensemble (as on the PR2)
-        if config.algo == "mbmpo":
-            deployed = improver.deployed_params(improver.adapted_params_all(
-                policy, trainer.model, start_batch(), reward_fn, scale))
+        # MB-MPO acts with theta adapted to the whole ensemble, as on the PR2
+        deployed = improver.acting_params(policy, trainer.model, start_batch(), reward_fn, scale)
         evaluation = [_episode(eval_env,
                                lambda o: policy.act(o, deterministic=True, params=deployed),
                                bound, int(rng.integers(2**31)))["return"]

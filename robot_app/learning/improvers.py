@@ -298,6 +298,12 @@ class _Improver:
         return start_obs[torch.randint(start_obs.shape[0], (count,), generator=gen,
                                        device=start_obs.device)]
 
+    def acting_params(self, policy: GaussianMLPPolicy, ensemble: Ensemble, start_obs: Tensor,
+                      reward_fn: RewardFn, action_scale: Tensor) -> Params | None:
+        """The parameters to act with outside training (evaluation, replay); None: the policy's
+        own. Only MB-MPO adapts first (MBMPO.deployed_params)."""
+        return None
+
 
 def _entropy(policy: GaussianMLPPolicy, batch: Batch) -> float:
     with torch.no_grad():
@@ -371,6 +377,11 @@ class MBMPO(_Improver):
         target where theta itself ends 0.029 m (10 episodes, the same run)."""
         return {name: torch.stack([adapted[k][name] for k in adapted]).mean(0)
                 for name in adapted[next(iter(adapted))]}
+
+    def acting_params(self, policy: GaussianMLPPolicy, ensemble: Ensemble, start_obs: Tensor,
+                      reward_fn: RewardFn, action_scale: Tensor) -> Params:
+        return self.deployed_params(
+            self.adapted_params_all(policy, ensemble, start_obs, reward_fn, action_scale))
 
     def step(self, policy: GaussianMLPPolicy, ensemble: Ensemble, start_obs: Tensor,
              reward_fn: RewardFn, action_scale: Tensor) -> dict[str, float]:

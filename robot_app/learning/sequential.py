@@ -84,6 +84,19 @@ def make_improver(algo: str, horizon: int):
     raise ValueError(f"unknown algorithm {algo!r}: use one of {ALGORITHMS}")
 
 
+def fit_until_stopped(trainer: EnsembleTrainer, buffer: TransitionBuffer,
+                      max_epochs: int) -> tuple[np.ndarray, int]:
+    """Fit on everything in buffer one epoch at a time until every member has early-stopped
+    (at most max_epochs); (the last per-member validation losses, the epochs run)."""
+    trainer.notify_new_data(buffer)
+    losses, epochs = np.full(trainer.config.ensemble_size, np.nan), 0
+    for epochs in range(1, max_epochs + 1):
+        losses = trainer.fit_one_epoch()
+        if trainer.all_stopped:
+            break
+    return losses, epochs
+
+
 def collect_rollout(env: PR2Env, act: Callable[[np.ndarray], np.ndarray], seed: int,
                     should_stop: Callable[[], bool] | None = None) -> dict | None:
     """One episode through the control loop; actions are normalised (torque = a * limits).
@@ -198,12 +211,7 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
                 obs = buffer.all_arrays()[0]
                 policy.set_obs_normalizer(obs.mean(0), obs.std(0) + 1e-3)
             # 2. Fit the ensemble one epoch at a time until every member has early-stopped.
-            trainer.notify_new_data(buffer)
-            losses, epochs = np.full(trainer.config.ensemble_size, np.nan), 0
-            for epochs in range(1, config.max_epochs + 1):
-                losses = trainer.fit_one_epoch()
-                if trainer.all_stopped:
-                    break
+            losses, epochs = fit_until_stopped(trainer, buffer, config.max_epochs)
             # 3. G policy steps on imagined rollouts from real start states.
             stats: dict = {}
             for _ in range(config.policy_steps):
@@ -212,11 +220,9 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
             # 4. Evaluate the deterministic policy (reported apart from the training robot
             #    time): for MB-MPO the meta-policy adapted to the whole ensemble, which is what
             #    it is trained to act with (MBMPO.deployed_params), as the async evaluator does.
-            deployed = None
-            if config.algo == "mbmpo":
-                deployed = improver.deployed_params(improver.adapted_params_all(
-                    policy, trainer.model, _start_batch(start_states, rng), env.reward_fn,
-                    scale))
+            deployed = improver.acting_params(policy, trainer.model,
+                                              _start_batch(start_states, rng), env.reward_fn,
+                                              scale)
             evaluation = [collect_rollout(eval_env,
                                           lambda obs: policy.act(obs, deterministic=True,
                                                                  params=deployed),
