@@ -330,6 +330,12 @@ class ModelWorker:
                 break
             for trajectory in self.servers.data.pull_all(wait_s=0.1):
                 add(trajectory)
+        counts = self.servers.data.counts()
+        if counts.pulled < counts.pushed:
+            # A data worker that exits right after its last push may take that trajectory out
+            # of the queue with it (its feeder thread is not waited for); the journal has it.
+            for trajectory in TrajectoryJournal(self.ctx.run_dir / "data").load_all():
+                add(trajectory)
         self.ctx.emit("model", {
             "version": version, "epoch": trainer.epochs, "val_loss": float(np.mean(trainer.last_losses)),
             "members_stopped": int(trainer.stopped.sum()), "transitions": buffer.total_added,
