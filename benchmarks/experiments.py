@@ -105,7 +105,8 @@ def _finished(progress):
 
 
 def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
-              max_kl: float | None = None) -> dict:
+              max_kl: float | None = None, learning_order: str = "interleaved",
+              collection_batch: int = 1) -> dict:
     from robot_app.learning.dynamics import DynamicsConfig
     from robot_app.learning.runtime import LocalRuntime
     from robot_app.learning.workers import AsyncConfig
@@ -120,7 +121,8 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
                          robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
                          success_rate=SUCCESS_RATE, eval_episodes=s.eval_episodes,
                          eval_interval_s=EVAL_INTERVAL_ROBOT_S / s.time_scale, dynamics=dynamics,
-                         policy_max_kl=max_kl)
+                         policy_max_kl=max_kl, learning_order=learning_order,
+                         collection_batch=collection_batch)
     write_json(cell.folder / "config.json", {"mode": "async", "runtime": "local",
                                              "config": config.model_dump(mode="json")})
     progress = _finished(LocalRuntime(config, cell.folder, tensorboard=False).run())
@@ -255,6 +257,15 @@ METHODS: dict[str, Method] = {
     "async-mbmpo-kl0.01": Method(run_async, {"algo": "mbmpo", "max_kl": 0.01},
                                  about="async MB-MPO, the seed paper's trust region 0.01 "
                                        "(default 0.03)"),
+    # The seed paper's ablations: model and policy learning in turns while the arm collects
+    # (section 5.2, "partially asynchronous"), a new policy once per N = 5 trajectories (5.3).
+    "partial-async-metrpo": Method(run_async, {"algo": "metrpo", "learning_order": "in_order"},
+                                   about="ME-TRPO, model and policy learning in turns "
+                                         "(E=50, G=5), collection asynchronous"),
+    "partial-async-mbmpo": Method(run_async, {"algo": "mbmpo", "learning_order": "in_order"},
+                                  about="MB-MPO, model and policy learning in turns (E=50, G=5)"),
+    "batch-async-mbmpo": Method(run_async, {"algo": "mbmpo", "collection_batch": 5},
+                                about="MB-MPO, a new policy once per 5 trajectories"),
     "seq-mbmpo": Method(run_sequential, {"algo": "mbmpo"},
                         about="sequential MB-MPO (N=5, E<=50, G=5), realtime pacing"),
     "sac": Method(run_model_free, {"algo": "sac"}, MODEL_FREE_KEYS, "SAC (stable-baselines3)"),

@@ -133,7 +133,11 @@ def _async_config(args: argparse.Namespace, task, base: dict | None = None):
              "total_trajectories": args.trajectories, "robot_time_budget_s": args.budget_s,
              "data_workers": getattr(args, "data_workers", None),
              "eval_episodes": getattr(args, "eval_episodes", None),
-             "seed": getattr(args, "seed", None), "device": getattr(args, "device", None)}
+             "seed": getattr(args, "seed", None), "device": getattr(args, "device", None),
+             "learning_order": getattr(args, "learning_order", None),
+             "collection_batch": getattr(args, "collection_batch", None),
+             "model_max_epochs": getattr(args, "epochs", None),
+             "policy_steps_per_model": getattr(args, "policy_steps", None)}
     values.update({k: v for k, v in given.items() if v is not None})
     if getattr(args, "no_stop_on_success", False):
         values["stop_on_success"] = False
@@ -471,10 +475,19 @@ def build_parser() -> argparse.ArgumentParser:
                      help="async: episodes per evaluation on a simulated arm (0: none)")
     run.add_argument("--no-stop-on-success", action="store_true",
                      help="keep learning after an evaluation meets the success rate")
+    run.add_argument("--learning-order", choices=("interleaved", "in_order"), default=None,
+                     help="async: in_order fits the model to early stopping, then takes "
+                          "--policy-steps policy steps on it, in turns, while the arm collects "
+                          "(the seed paper's partially asynchronous mode; default interleaved)")
+    run.add_argument("--collection-batch", type=_positive_int, default=None,
+                     help="async: the arm takes a new policy at most every N trajectories "
+                          "(default 1, the latest before each one)")
     run.add_argument("--iterations", type=int, default=30, help="sequential: rounds")
     run.add_argument("--rollouts", type=int, default=5, help="sequential: N rollouts per round")
-    run.add_argument("--epochs", type=int, default=50, help="sequential: E max model epochs")
-    run.add_argument("--policy-steps", type=int, default=5, help="sequential: G policy steps")
+    run.add_argument("--epochs", type=_positive_int, default=50,
+                     help="sequential and async in_order: E max model epochs per fit")
+    run.add_argument("--policy-steps", type=_positive_int, default=5,
+                     help="sequential and async in_order: G policy steps per fit")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
     run.add_argument("--runs-dir", default=None, help="where run folders go (default: runs/)")

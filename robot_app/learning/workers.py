@@ -74,6 +74,19 @@ class AsyncConfig(FrozenModel):
     # Trust region (mean KL per policy step) of MB-MPO and ME-TRPO; None: the improver's
     # default (MB-MPO 0.03, ME-TRPO 0.01).
     policy_max_kl: float | None = Field(None, gt=0)
+    # The seed paper's ablations of the framework (its sections 5.2 and 5.3); the defaults are
+    # the fully asynchronous framework.
+    # "in_order" (the paper's "partially asynchronous" mode): the model worker fits to early
+    # stopping (at most model_max_epochs epochs) on the data it has, publishes that one model
+    # and waits while the policy worker takes policy_steps_per_model steps on it; then it fits
+    # again on everything collected meanwhile. Model and policy learning take turns; data
+    # collection still runs beside them. Defaults: the sequential mode's E and G.
+    learning_order: Literal["interleaved", "in_order"] = "interleaved"
+    model_max_epochs: int = Field(50, gt=0)  # in_order: E, per fit
+    policy_steps_per_model: int = Field(5, gt=0)  # in_order: G, per published model
+    # The data worker takes a new policy at most once per this many trajectories (1: before
+    # every trajectory; 5, the sequential mode's N: the paper's batch collection, section 5.3).
+    collection_batch: int = Field(1, gt=0)
     dynamics: DynamicsConfig = DynamicsConfig()  # its seed follows `seed` unless given
 
     @model_validator(mode="before")
@@ -140,7 +153,9 @@ def model_payload_template(config: AsyncConfig) -> Params:
 
 def policy_payload_template(config: AsyncConfig) -> Params:
     size = GaussianMLPPolicy(OBS_DIM, N_JOINTS).num_flat_params
-    params = {"theta": np.zeros(size, np.float64), "model_version": np.zeros(1, np.int64)}
+    # model_steps: policy steps taken on the model of model_version (in_order waits on it)
+    params = {"theta": np.zeros(size, np.float64), "model_version": np.zeros(1, np.int64),
+              "model_steps": np.zeros(1, np.int64)}
     if config.algo == "mbmpo":
         params["adapted"] = np.zeros((config.dynamics.ensemble_size, size), np.float64)
     return params
@@ -179,13 +194,16 @@ class DataWorker:
         policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
         adapted = [GaussianMLPPolicy(OBS_DIM, N_JOINTS) for _ in range(config.dynamics.ensemble_size)]
         version, has_adapted = 0, False
+        with_this_policy = config.collection_batch  # trajectories collected with `version`
         with self._env(task) as env:
             watch = ArmWatch(env, self.ctx.arm, self.ctx.emit, self.index)
             while (not self.ctx.should_stop() and seq < self.quota
                    and robot_time < self.time_quota_s):
-                got = self.servers.policy.pull(newer_than=version)  # pull
+                got = (self.servers.policy.pull(newer_than=version)  # pull
+                       if with_this_policy >= config.collection_batch else None)
                 if got is not None:
                     version, payload = got
+                    with_this_policy = 0
                     policy.set_flat_params(payload["theta"])
                     has_adapted = "adapted" in payload and version > 0
                     for k, member_policy in enumerate(adapted if has_adapted else ()):
@@ -212,7 +230,7 @@ class DataWorker:
                     member, self.index, seq,
                     started, time.time())
                 self.servers.data.push(trajectory)  # push
-                seq += 1
+                seq, with_this_policy = seq + 1, with_this_policy + 1
                 robot_time += trajectory.robot_time_s
                 overruns = env.loop.rate.stats.overruns - overruns_before
                 self.ctx.emit("data", {
@@ -265,102 +283,162 @@ class ModelWorker:
     """Trains the dynamics ensemble one epoch per step on everything collected so far."""
 
     IDLE_WAIT_S = 0.2  # blocks on the data queue this long when there is nothing to train
+    TURN_WAIT_S = 0.05  # in_order: polls the policy server this often while it is its turn
 
     def __init__(self, config: AsyncConfig, servers: Servers, ctx: WorkerContext) -> None:
         self.config, self.servers, self.ctx = config, servers, ctx
         self.checkpoint = ctx.run_dir / "checkpoints" / "model.pt"
+        self._last_pulled = 0  # trajectories the last pull took (telemetry)
 
     def run(self) -> None:
         config = self.config
-        trainer = EnsembleTrainer(config.dynamics.model_copy(update={"device": config.device}))
-        buffer = TransitionBuffer(config.buffer_capacity, seed=config.seed)
-        starts: list[np.ndarray] = []
-        rng = np.random.default_rng([config.seed, 1000])
-        version, obs_stats, ready = 0, None, False
-        seen: set[tuple[int, int]] = set()  # (worker, seq): a resumed run reads the journal
-        # and the queue, which can both hold a trajectory pushed just after the start
-
-        def add(trajectory: Trajectory) -> bool:
-            if (trajectory.worker, trajectory.seq) in seen:
-                return False
-            seen.add((trajectory.worker, trajectory.seq))
-            buffer.add(trajectory.obs, trajectory.actions, trajectory.next_obs)
-            starts.append(trajectory.obs[0])
-            return True
-
+        self.trainer = EnsembleTrainer(config.dynamics.model_copy(update={"device": config.device}))
+        self.buffer = TransitionBuffer(config.buffer_capacity, seed=config.seed)
+        self.starts: list[np.ndarray] = []
+        self.rng = np.random.default_rng([config.seed, 1000])
+        self.version, self.obs_stats = 0, None
+        # (worker, seq): a resumed run reads the journal and the queue, which can both hold a
+        # trajectory pushed just after the start
+        self.seen: set[tuple[int, int]] = set()
+        ready = False
         if self.ctx.resume:
             for trajectory in TrajectoryJournal(self.ctx.run_dir / "data").load_all():
-                add(trajectory)
+                self._add(trajectory)
             if self.checkpoint.exists():
                 state = load_checkpoint(self.checkpoint)
-                trainer.load_state_dict(state["trainer"])
-                version, obs_stats = int(state["version"]), tuple(state["obs_stats"].numpy())
-            ready = self._refresh(trainer, buffer)
-        last_checkpoint = time.monotonic()
+                self.trainer.load_state_dict(state["trainer"])
+                self.version = int(state["version"])
+                self.obs_stats = tuple(state["obs_stats"].numpy())
+            ready = self._refresh()
+        if config.learning_order == "in_order":
+            self._learn_in_order()
+        else:
+            self._learn_interleaved(ready)
+        self._drain()
+        trainer = self.trainer
+        self.ctx.emit("model", {
+            "version": self.version, "epoch": trainer.epochs,
+            "val_loss": float(np.mean(trainer.last_losses)),
+            "members_stopped": int(trainer.stopped.sum()), "transitions": self.buffer.total_added,
+            "trajectories": len(self.starts), "pulled": 0, "step_s": 0.0})
+        if self.obs_stats is not None:
+            self._save()
+
+    def _learn_interleaved(self, ready: bool) -> None:
+        """The asynchronous framework: one epoch per step, each one published, new data taken
+        in between epochs."""
+        trainer, last_checkpoint = self.trainer, time.monotonic()
         while not self.ctx.should_stop():
             training = ready and not trainer.all_stopped
-            new = self.servers.data.pull_all(wait_s=0.0 if training else self.IDLE_WAIT_S)
-            new = [t for t in new if add(t)]  # pull
-            if new:
-                ready = self._refresh(trainer, buffer)
+            if self._pull(wait_s=0.0 if training else self.IDLE_WAIT_S):  # pull
+                ready = self._refresh()
             if not ready or trainer.all_stopped:
                 continue  # idle: nothing to learn until new data arrives
-            began = time.monotonic()
-            losses = trainer.fit_one_epoch()  # step
-            if obs_stats is None:  # the policy's normaliser, fixed from the first data
-                obs = buffer.all_arrays()[0]
-                obs_stats = (obs.mean(0).astype(np.float64), obs.std(0).astype(np.float64) + 1e-3)
-            version += 1
-            self.servers.model.push(version, self._payload(trainer, starts, obs_stats, buffer,
-                                                           rng))  # push
-            self.ctx.emit("model", {
-                "version": version, "epoch": trainer.epochs, "val_loss": float(np.mean(losses)),
-                "members_stopped": int(trainer.stopped.sum()), "transitions": buffer.total_added,
-                "trajectories": len(starts), "pulled": len(new),
-                "step_s": time.monotonic() - began})
-            if _checkpoint_due(last_checkpoint, config):
-                self._save(trainer, version, obs_stats)
+            self._epoch(publish=True)  # step, push
+            if _checkpoint_due(last_checkpoint, self.config):
+                self._save()
                 last_checkpoint = time.monotonic()
-        # Drain what the data workers pushed before the stop, so that every collected
-        # transition reaches the model side (and is counted) even when nothing trains on it.
+
+    def _learn_in_order(self) -> None:
+        """The paper's partially asynchronous mode: fit to early stopping on the data there is,
+        publish once, wait for the policy worker's policy_steps_per_model steps on it."""
+        config, trainer = self.config, self.trainer
+        fitted_on = -1  # transitions the last fit had (buffer.total_added)
+        while not self.ctx.should_stop():
+            self._pull(wait_s=0.0)
+            if self.buffer.total_added == fitted_on or not self._refresh():
+                self._pull(wait_s=self.IDLE_WAIT_S)  # no new data since the last fit: wait
+                continue
+            fitted_on = self.buffer.total_added
+            for _ in range(config.model_max_epochs):  # data arriving meanwhile waits its turn
+                self._epoch(publish=False)
+                self._pull(wait_s=0.0)
+                if trainer.all_stopped or self.ctx.should_stop():
+                    break
+            if self.ctx.should_stop():
+                break
+            self._publish()
+            self._save()
+            while not self.ctx.should_stop() and not self._policy_done_with(self.version):
+                self._pull(wait_s=self.TURN_WAIT_S)  # the policy's turn; data still comes in
+
+    def _policy_done_with(self, version: int) -> bool:
+        got = self.servers.policy.pull()
+        if got is None:
+            return False
+        payload = got[1]
+        return (int(payload["model_version"][0]) == version
+                and int(payload["model_steps"][0]) >= self.config.policy_steps_per_model)
+
+    def _epoch(self, *, publish: bool) -> None:
+        began = time.monotonic()
+        losses = self.trainer.fit_one_epoch()
+        if self.obs_stats is None:  # the policy's normaliser, fixed from the first data
+            obs = self.buffer.all_arrays()[0]
+            self.obs_stats = (obs.mean(0).astype(np.float64), obs.std(0).astype(np.float64) + 1e-3)
+        if publish:
+            self._publish()
+        self.ctx.emit("model", {
+            "version": self.version, "epoch": self.trainer.epochs,
+            "val_loss": float(np.mean(losses)),
+            "members_stopped": int(self.trainer.stopped.sum()),
+            "transitions": self.buffer.total_added, "trajectories": len(self.starts),
+            "pulled": self._last_pulled, "step_s": time.monotonic() - began})
+
+    def _publish(self) -> None:
+        self.version += 1
+        self.servers.model.push(self.version, self._payload())  # push
+
+    def _pull(self, wait_s: float) -> int:
+        """Every new trajectory into the buffer; how many there were."""
+        new = [t for t in self.servers.data.pull_all(wait_s=wait_s) if self._add(t)]
+        self._last_pulled = len(new)
+        return len(new)
+
+    def _add(self, trajectory: Trajectory) -> bool:
+        if (trajectory.worker, trajectory.seq) in self.seen:
+            return False
+        self.seen.add((trajectory.worker, trajectory.seq))
+        self.buffer.add(trajectory.obs, trajectory.actions, trajectory.next_obs)
+        self.starts.append(trajectory.obs[0])
+        return True
+
+    def _drain(self) -> None:
+        """Take what the data workers pushed before the stop, so that every collected
+        transition reaches the model side (and is counted) even when nothing trains on it."""
         deadline = time.monotonic() + 2.0
         while time.monotonic() < deadline:
             counts = self.servers.data.counts()
             if counts.pulled >= counts.pushed:
                 break
-            for trajectory in self.servers.data.pull_all(wait_s=0.1):
-                add(trajectory)
+            self._pull(wait_s=0.1)
         counts = self.servers.data.counts()
         if counts.pulled < counts.pushed:
             # A data worker that exits right after its last push may take that trajectory out
             # of the queue with it (its feeder thread is not waited for); the journal has it.
             for trajectory in TrajectoryJournal(self.ctx.run_dir / "data").load_all():
-                add(trajectory)
-        self.ctx.emit("model", {
-            "version": version, "epoch": trainer.epochs, "val_loss": float(np.mean(trainer.last_losses)),
-            "members_stopped": int(trainer.stopped.sum()), "transitions": buffer.total_added,
-            "trajectories": len(starts), "pulled": 0, "step_s": 0.0})
-        if obs_stats is not None:
-            self._save(trainer, version, obs_stats)
+                self._add(trajectory)
 
-    def _refresh(self, trainer: EnsembleTrainer, buffer: TransitionBuffer) -> bool:
+    def _refresh(self) -> bool:
         """Give the trainer the new data; False until both splits hold a transition."""
+        buffer = self.buffer
         if len(buffer) == 0 or buffer.n_validation == 0 or buffer.n_validation == len(buffer):
             return False
-        trainer.notify_new_data(buffer)
+        self.trainer.notify_new_data(buffer)
         return True
 
-    def _payload(self, trainer, starts, obs_stats, buffer, rng) -> Params:
-        params = trainer.export_params()
-        rows = rng.integers(len(starts), size=self.config.start_states)
-        params["start_obs"] = np.asarray(starts, np.float32)[rows]
-        params["obs_mean"], params["obs_std"] = obs_stats
-        params["transitions"] = np.array([buffer.total_added], np.int64)
+    def _payload(self) -> Params:
+        params = self.trainer.export_params()
+        rows = self.rng.integers(len(self.starts), size=self.config.start_states)
+        params["start_obs"] = np.asarray(self.starts, np.float32)[rows]
+        params["obs_mean"], params["obs_std"] = self.obs_stats
+        params["transitions"] = np.array([self.buffer.total_added], np.int64)
         return params
 
-    def _save(self, trainer: EnsembleTrainer, version: int, obs_stats) -> None:
-        save_checkpoint(self.checkpoint, {"trainer": trainer.state_dict(), "version": version,
-                                          "obs_stats": torch.as_tensor(np.stack(obs_stats))})
+    def _save(self) -> None:
+        save_checkpoint(self.checkpoint, {
+            "trainer": self.trainer.state_dict(), "version": self.version,
+            "obs_stats": torch.as_tensor(np.stack(self.obs_stats))})
 
 
 # --- policy -----------------------------------------------------------------------------------
@@ -390,6 +468,7 @@ class PolicyWorker:
             return rewards.reward(obs, action, next_obs, task)
 
         version, model_version, steps, normalised, start_obs = 0, 0, 0, False, None
+        model_steps = 0  # steps taken on the model of model_version
         deployed = None  # what evaluation and replay act with (deployed_theta); None: theta
         model_trajectories = 0.0  # trajectories' worth of transitions the model has seen
         if self.ctx.resume and self.checkpoint.exists():
@@ -403,7 +482,7 @@ class PolicyWorker:
         while not self.ctx.should_stop():
             got = self.servers.model.pull(newer_than=model_version)  # pull
             if got is not None:
-                model_version, payload = got
+                model_version, payload, model_steps = got[0], got[1], 0
                 ensemble.import_params({k: v for k, v in payload.items()
                                         if k not in ("start_obs", "obs_mean", "obs_std",
                                                      "transitions")})
@@ -413,8 +492,11 @@ class PolicyWorker:
                     policy.set_obs_normalizer(payload["obs_mean"], payload["obs_std"])
                     normalised = True
             cap = config.policy_steps_per_trajectory
-            if start_obs is None or (cap is not None and steps >= cap * model_trajectories):
-                time.sleep(self.IDLE_WAIT_S)  # no model yet, or ahead of the data: wait
+            if (start_obs is None or (cap is not None and steps >= cap * model_trajectories)
+                    or (config.learning_order == "in_order"
+                        and model_steps >= config.policy_steps_per_model)):
+                # no model yet, ahead of the data, or (in_order) the model worker's turn: wait
+                time.sleep(self.IDLE_WAIT_S)
                 continue
             began = time.monotonic()
             stats = improver.step(policy, ensemble, start_obs, reward_fn, scale)  # step
@@ -422,8 +504,8 @@ class PolicyWorker:
             # deployed_theta must be this theta's adaptation, not theta itself.
             adapted = (improver.adapted_params_all(policy, ensemble, start_obs, reward_fn, scale)
                        if config.algo == "mbmpo" else None)
-            version, steps = version + 1, steps + 1
-            payload = self._payload(policy, adapted, model_version)
+            version, steps, model_steps = version + 1, steps + 1, model_steps + 1
+            payload = self._payload(policy, adapted, model_version, model_steps)
             self.servers.policy.push(version, payload)
             deployed = deployed_theta(payload)
             self.ctx.emit("policy", {
@@ -436,9 +518,11 @@ class PolicyWorker:
         if normalised:
             self._save(policy, version, steps, deployed)
 
-    def _payload(self, policy: GaussianMLPPolicy, adapted, model_version: int) -> Params:
+    def _payload(self, policy: GaussianMLPPolicy, adapted, model_version: int,
+                 model_steps: int = 0) -> Params:
         theta = policy.get_flat_params()
-        payload = {"theta": theta, "model_version": np.array([model_version], np.int64)}
+        payload = {"theta": theta, "model_version": np.array([model_version], np.int64),
+                   "model_steps": np.array([model_steps], np.int64)}
         if self.config.algo == "mbmpo":
             payload["adapted"] = (np.stack([policy.flat_params_with(adapted[k])
                                             for k in sorted(adapted)])

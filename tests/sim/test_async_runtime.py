@@ -86,6 +86,42 @@ def test_policy_steps_per_trajectory_bounds_the_policy_worker(tmp_path):
     assert policy[-1]["version"] == len(policy)
 
 
+def test_in_order_learning_takes_turns_fit_then_policy_steps(tmp_path):
+    """The seed paper's partially asynchronous mode (its section 5.2): the model is published
+    once per fit to early stopping, and the policy takes exactly G steps on each one."""
+    config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=12,
+                         eval_episodes=0, stop_on_success=False, learning_order="in_order",
+                         policy_steps_per_model=2, model_max_epochs=4)
+    LocalRuntime(config, tmp_path, tensorboard=False).run()
+    model, policy = read_metrics(tmp_path, "model"), read_metrics(tmp_path, "policy")
+    published = int(model[-1]["version"])
+    assert published >= 2, "at least two fits, so that the turns were taken"
+    # several epochs per published model (the interleaved mode publishes every epoch) ...
+    assert sum(r["step_s"] > 0 for r in model) > published
+    # ... and at most model_max_epochs epochs per fit
+    epochs_per_fit = np.bincount([int(r["version"]) for r in model if r["step_s"] > 0])
+    assert epochs_per_fit.max() <= 4, epochs_per_fit
+    steps = np.bincount([int(r["model_version"]) for r in policy], minlength=published + 1)
+    # the model worker waited for G steps on every model but the last (cut by the stop)
+    assert (steps[1:published] == 2).all(), steps
+    assert steps[published] <= 2 and steps[0] == 0, steps
+    assert [r["version"] for r in policy] == list(range(1, len(policy) + 1))
+
+
+def test_batch_collection_keeps_one_policy_for_n_trajectories(tmp_path):
+    """The paper's batch collection (its section 5.3): a new policy at most every N
+    trajectories; with N = 1 (the default) the data worker takes the latest before each one."""
+    config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=14,
+                         eval_episodes=0, stop_on_success=False, collection_batch=3)
+    LocalRuntime(config, tmp_path, tensorboard=False).run()
+    versions = [int(r["policy_version"]) for r in read_metrics(tmp_path, "data")]
+    changes = [i for i in range(1, len(versions)) if versions[i] != versions[i - 1]]
+    assert len(changes) >= 2, versions  # the policy moved on, more than once
+    assert all(b - a >= 3 for a, b in zip(changes, changes[1:])), versions
+    # the policy worker went on stepping in the meantime: the data skipped versions
+    assert any(versions[b] - versions[a] > 1 for a, b in zip(changes, changes[1:])), versions
+
+
 def test_a_trust_region_is_refused_for_ppo():
     assert AsyncConfig(algo="metrpo", policy_max_kl=0.03).policy_max_kl == 0.03
     with pytest.raises(ValueError, match="meppo has none"):
