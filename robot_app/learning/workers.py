@@ -289,6 +289,8 @@ class ModelWorker:
         self.config, self.servers, self.ctx = config, servers, ctx
         self.checkpoint = ctx.run_dir / "checkpoints" / "model.pt"
         self._last_pulled = 0  # trajectories the last pull took (telemetry)
+        # in_order: the last policy version read, and its (model_version, model_steps)
+        self._policy_seen, self._policy_at = 0, (-1, 0)
 
     def run(self) -> None:
         config = self.config
@@ -363,12 +365,14 @@ class ModelWorker:
                 self._pull(wait_s=self.TURN_WAIT_S)  # the policy's turn; data still comes in
 
     def _policy_done_with(self, version: int) -> bool:
-        got = self.servers.policy.pull()
-        if got is None:
-            return False
-        payload = got[1]
-        return (int(payload["model_version"][0]) == version
-                and int(payload["model_steps"][0]) >= self.config.policy_steps_per_model)
+        """Has the policy worker taken its G steps on model `version`? (copies the policy's
+        payload only when a newer one is there)"""
+        got = self.servers.policy.pull(newer_than=self._policy_seen)
+        if got is not None:
+            self._policy_seen, payload = got
+            self._policy_at = (int(payload["model_version"][0]), int(payload["model_steps"][0]))
+        model_version, steps = self._policy_at
+        return model_version == version and steps >= self.config.policy_steps_per_model
 
     def _epoch(self, *, publish: bool) -> None:
         began = time.monotonic()

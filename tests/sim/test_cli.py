@@ -128,10 +128,24 @@ def test_run_async_by_default_shows_progress_and_writes_its_run_folder(tmp_path)
     assert saved["mode"] == "async" and saved["config"]["pacing"] == "realtime"
 
 
+def test_run_async_in_order_with_batch_collection_saves_both_in_its_config(tmp_path):
+    result = robot_app("run", "reach", "--time-scale", "10", "--trajectories", "4",
+                       "--eval-episodes", "0", "--learning-order", "in_order",
+                       "--collection-batch", "2", "--policy-steps", "3", "--epochs", "7",
+                       "--runs-dir", str(tmp_path), timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    config = json.loads((run_dir / "config.json").read_text())["config"]
+    assert (config["learning_order"], config["collection_batch"]) == ("in_order", 2)
+    assert (config["policy_steps_per_model"], config["model_max_epochs"]) == (3, 7)
+
+
 @pytest.mark.parametrize("args, message", [
     (("resume", "no/such/run"), "not a folder"),
     (("run", "reach", "--trajectories", "0"), "total_trajectories"),
     (("run", "reach", "--budget-s", "nan"), "finite number"),
+    (("run", "reach", "--collection-batch", "0"), "must be > 0, got '0'"),
+    (("run", "reach", "--learning-order", "sideways"), "invalid choice: 'sideways'"),
 ])
 def test_bad_run_options_exit_with_code_2_and_say_what_is_wrong(args, message):
     result = robot_app(*args)
