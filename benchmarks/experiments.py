@@ -456,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
         print("\ninterrupted: the cell that was running has no result.json; run the same "
               "command again to go on (that cell restarts from scratch)", file=sys.stderr)
         return 130
-    table = write_aggregate(args.out, list(METHODS), SUCCESS_RATE)
+    table = write_aggregate(args.out, list(METHODS), SUCCESS_RATE, list(ISSUE_METHODS))
     print(f"\n{table}\naggregate in {args.out}", flush=True)
     if failed:
         print(f"{len(failed)} cell(s) failed: {'; '.join(failed)}", file=sys.stderr)

@@ -1,7 +1,12 @@
 """The experiment grid's aggregate: the table (JSON and Markdown) and the plots, from the
 result.json files that benchmarks/experiments.py writes (see its docstring).
 
-    write_aggregate(out, known_methods, success_rate) -> the Markdown table
+    write_aggregate(out, known_methods, success_rate, main_methods) -> the Markdown table
+
+Plots: curves_<task>.png and time_to_success.png show the main methods (the issue's
+comparison); every other method (ablations, tuning variants) goes into
+curves_<task>_ablations.png and time_to_success_ablations.png, beside the reference method
+(the first main one, async MB-MPO), so that neither plot has more lines than colours.
 """
 
 from __future__ import annotations
@@ -15,7 +20,26 @@ import numpy as np
 def load_results(out: Path) -> list[dict]:
     from robot_app.runs import read_json
 
-    return [read_json(p) for p in sorted(out.glob("*/*/seed*/result.json"))]
+    results = []
+    for path in sorted(out.glob("*/*/seed*/result.json")):
+        result = read_json(path)
+        result["policy_steps_per_robot_s"] = _policy_steps_per_robot_s(path.parent, result)
+        results.append(result)
+    return results
+
+
+def _policy_steps_per_robot_s(folder: Path, result: dict) -> float | None:
+    """Policy steps the cell's policy worker took per second of training robot time (async
+    cells: one row of metrics/policy.csv per step); None for the others."""
+    from robot_app.runs import read_json
+
+    config, policy = folder / "config.json", folder / "metrics" / "policy.csv"
+    if not (config.exists() and policy.exists()) or read_json(config).get("mode") != "async":
+        return None
+    with policy.open() as handle:
+        steps = sum(1 for _ in handle) - 1  # the header
+    robot_time = result.get("robot_time_s") or 0.0
+    return steps / robot_time if robot_time > 0 else None
 
 
 def _median_or_none(values: list[float]) -> float | None:
@@ -47,6 +71,8 @@ def aggregate(results: list[dict], known: list[str]) -> dict:
             steps = [r["env_steps_to_success"] for r in rows]
             distances = [r["final_median_distance_m"] for r in rows
                          if r["final_median_distance_m"] is not None]
+            rates = [r["policy_steps_per_robot_s"] for r in rows
+                     if r.get("policy_steps_per_robot_s") is not None]
             table[task][method] = {
                 "seeds": [r["seed"] for r in rows], "succeeded": sum(t is not None for t in times),
                 "median_robot_time_to_success_s": _median_or_none(
@@ -54,6 +80,7 @@ def aggregate(results: list[dict], known: list[str]) -> dict:
                 "median_env_steps_to_success": _median_or_none(
                     [inf if n is None else n for n in steps]),
                 "median_final_distance_m": statistics.median(distances) if distances else None,
+                "median_policy_steps_per_robot_s": statistics.median(rates) if rates else None,
                 "robot_time_to_success_s": times, "env_steps_to_success": steps,
                 "final_median_distance_m": [r["final_median_distance_m"] for r in rows],
                 "budget_robot_time_s": [r["budget_robot_time_s"] for r in rows]}
@@ -67,18 +94,24 @@ def aggregate_markdown(table: dict, success_rate: float) -> str:
     lines = ["# Experiment grid", "",
              f"Success: an evaluation with a success rate >= {success_rate:.0%}. Medians over "
              "seeds; a seed that never succeeded counts as infinite (\"not reached\" when half "
-             "or more did not). Final distance: median over 10 deterministic episodes of the "
-             "final policy, then over seeds.", ""]
+             "or more did not); per seed, - is not reached. Final distance: median over 10 "
+             "deterministic episodes of the final policy, then over seeds. Policy steps per "
+             "robot s: the async policy worker's steps per second of training robot time "
+             "(its computation per sample), median over seeds.", ""]
     for task, methods in table.items():
-        lines += [f"## {task}", "", "| method | seeds succeeded / seeds | median robot s to "
-                  "success | median env steps to success | median final distance (m) |",
-                  "|---|---|---|---|---|"]
+        lines += [f"## {task}", "", "| method | seeds succeeded / seeds | robot s to success "
+                  "per seed | median robot s to success | median env steps to success | median "
+                  "final distance (m) | policy steps per robot s |",
+                  "|---|---|---|---|---|---|---|"]
         for method, a in methods.items():
-            d = a["median_final_distance_m"]
-            lines.append(f"| {method} | {a['succeeded']} / {len(a['seeds'])} | "
+            d, rate = a["median_final_distance_m"], a["median_policy_steps_per_robot_s"]
+            per_seed = ", ".join("-" if t is None else f"{t:.0f}"
+                                 for t in a["robot_time_to_success_s"])
+            lines.append(f"| {method} | {a['succeeded']} / {len(a['seeds'])} | {per_seed} | "
                          f"{show(a['median_robot_time_to_success_s'], '.0f')} | "
                          f"{show(a['median_env_steps_to_success'], '.0f')} | "
-                         f"{'-' if d is None else f'{d:.4f}'} |")
+                         f"{'-' if d is None else f'{d:.4f}'} | "
+                         f"{'-' if rate is None else f'{rate:.2f}'} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -100,15 +133,15 @@ def _step_values(curve: list, grid: np.ndarray) -> np.ndarray:
     return np.where(index >= 0, values[np.clip(index, 0, None)], np.nan)
 
 
-def plot_curves(results: list[dict], task: str, path: Path, known: list[str]) -> None:
+def plot_curves(results: list[dict], task: str, path: Path, known: list[str],
+                methods: list[str]) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.ticker import LogFormatter
 
     from robot_app.tasks import load_task
 
     rows = [r for r in results if r["task"] == task and r["curve"]]
-    methods = method_order((r["method"] for r in results if r["task"] == task), known)
-    colours = _colours(methods, known)
+    colours = _colours(methods, methods)  # distinct colours within the plot
     fig, ax = plt.subplots(figsize=(8, 5), dpi=100)
     for method in methods:
         curves = [r["curve"] for r in rows if r["method"] == method]
@@ -137,12 +170,13 @@ def plot_curves(results: list[dict], task: str, path: Path, known: list[str]) ->
     plt.close(fig)
 
 
-def plot_time_to_success(table: dict, path: Path, known: list[str]) -> None:
+def plot_time_to_success(table: dict, path: Path, methods: list[str]) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.ticker import LogFormatter
 
-    methods = list(dict.fromkeys(m for task in table.values() for m in task))
-    colours = _colours(methods, known)
+    table = {task: {m: cells[m] for m in methods if m in cells} for task, cells in table.items()}
+    table = {task: cells for task, cells in table.items() if cells}
+    colours = _colours(methods, methods)
     width = 0.8 / max(1, len(methods))
     fig, ax = plt.subplots(figsize=(8, 5), dpi=100)
     labelled: set[str] = set()
@@ -176,9 +210,33 @@ def plot_time_to_success(table: dict, path: Path, known: list[str]) -> None:
     plt.close(fig)
 
 
-def write_aggregate(out: Path, known: list[str], success_rate: float) -> str:
+def plot_groups(table: dict, main: list[str]) -> dict[str, list[str]]:
+    """File name -> the methods it shows (in table order): the main methods, and the others
+    beside the reference (main[0]) in *_ablations.png, for each task that has any."""
+    main_set, plots = set(main), {}
+    for task, cells in table.items():
+        ordered = list(cells)
+        others = [m for m in ordered if m not in main_set]
+        shown = [m for m in ordered if m in main_set] or others  # only others: the main plot
+        plots[f"curves_{task}.png"] = shown
+        if others and shown is not others:
+            plots[f"curves_{task}_ablations.png"] = [m for m in ordered
+                                                     if m == main[0] or m not in main_set]
+    every = list(dict.fromkeys(m for cells in table.values() for m in cells))
+    shown = [m for m in every if m in main_set] or every
+    plots["time_to_success.png"] = shown
+    others = [m for m in every if m not in main_set]
+    if others and shown is not every:
+        plots["time_to_success_ablations.png"] = [m for m in every
+                                                  if m == main[0] or m not in main_set]
+    return plots
+
+
+def write_aggregate(out: Path, known: list[str], success_rate: float,
+                    main: list[str] | None = None) -> str:
     """Summarise every result.json under out into aggregate.json / .md and the plots; known:
-    the harness's methods in registry order (table rows, colours)."""
+    the harness's methods in registry order (table rows); main: the methods of the main plots
+    (default: all)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -188,11 +246,15 @@ def write_aggregate(out: Path, known: list[str], success_rate: float) -> str:
     if not results:
         return f"no finished cell (result.json) under {out} yet"
     table = aggregate(results, known)
+    plots = plot_groups(table, list(main or known))
     write_json(out / "aggregate.json", {"success_rate": success_rate, "cells": len(results),
-                                        "tasks": table})  # strict JSON: NaN/inf as null
+                                        "tasks": table, "plots": plots})  # NaN/inf as null
     text = aggregate_markdown(table, success_rate)
     (out / "aggregate.md").write_text(text + "\n")
-    for task in table:
-        plot_curves(results, task, out / f"curves_{task}.png", known)
-    plot_time_to_success(table, out / "time_to_success.png", known)
+    for name, methods in plots.items():
+        if name.startswith("curves_"):
+            task = name.removeprefix("curves_").removesuffix(".png").removesuffix("_ablations")
+            plot_curves(results, task, out / name, known, methods)
+        else:
+            plot_time_to_success(table, out / name, methods)
     return text

@@ -80,8 +80,13 @@ def test_the_aggregate_has_a_row_per_method_and_small_valid_plots(grid):
     out, done = grid
     table = (out / "aggregate.md").read_text()
     for method in METHODS:
-        assert any(row.startswith(f"| {method} | ") and row.count("|") == 6
+        assert any(row.startswith(f"| {method} | ") and row.count("|") == 8
                    for row in table.splitlines()), table
+    rows = {row.split(" | ")[0][2:]: row.split(" | ") for row in table.splitlines()
+            if row.startswith("| ") and " / " in row}
+    # policy steps per robot second: measured for the async cell, "-" for the others
+    assert float(rows["async-mbmpo"][6].rstrip(" |")) > 0, rows["async-mbmpo"]
+    assert rows["sac"][6].rstrip(" |") == "-"
     assert "| async-mbmpo |" in done.stdout  # the table is printed at the end too
     aggregate = json.loads((out / "aggregate.json").read_text())
     assert set(aggregate["tasks"]["reach"]) == set(METHODS)
@@ -112,6 +117,27 @@ def test_a_rerun_skips_finished_cells_and_reruns_only_a_cell_without_result(grid
     assert paths["sac"].exists() and json.loads(paths["sac"].read_text())["curve"]
     for method in ("async-mbmpo", "seq-mbmpo"):
         assert paths[method].stat().st_mtime_ns == before[method]
+
+
+def test_ablations_get_their_own_plots_beside_the_reference_method():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from experiments_report import plot_groups
+
+    table = {"reach": dict.fromkeys(["async-mbmpo", "seq-mbmpo", "async-mbmpo-kl0.01",
+                                     "batch-async-mbmpo"]),
+             "lego_stacking": dict.fromkeys(["async-mbmpo"])}
+    plots = plot_groups(table, ["async-mbmpo", "seq-mbmpo", "sac"])
+    assert plots == {
+        "curves_reach.png": ["async-mbmpo", "seq-mbmpo"],
+        "curves_reach_ablations.png": ["async-mbmpo", "async-mbmpo-kl0.01", "batch-async-mbmpo"],
+        "curves_lego_stacking.png": ["async-mbmpo"],
+        "time_to_success.png": ["async-mbmpo", "seq-mbmpo"],
+        "time_to_success_ablations.png": ["async-mbmpo", "async-mbmpo-kl0.01",
+                                          "batch-async-mbmpo"]}
+    # a grid of ablations only: they are the main plots, and there is no second set
+    only = plot_groups({"reach": dict.fromkeys(["async-mbmpo-kl0.01"])}, ["async-mbmpo"])
+    assert only == {"curves_reach.png": ["async-mbmpo-kl0.01"],
+                    "time_to_success.png": ["async-mbmpo-kl0.01"]}
 
 
 @pytest.mark.parametrize("flag, name, known", [("--methods", "not-a-method", "async-mbmpo, "),
