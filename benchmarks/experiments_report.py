@@ -212,23 +212,19 @@ def plot_time_to_success(table: dict, path: Path, methods: list[str]) -> None:
 
 def plot_groups(table: dict, main: list[str]) -> dict[str, list[str]]:
     """File name -> the methods it shows (in table order): the main methods, and the others
-    beside the reference (main[0]) in *_ablations.png, for each task that has any."""
-    main_set, plots = set(main), {}
+    beside the reference (main[0]) in *_ablations.png, where there are both."""
+    plots: dict[str, list[str]] = {}
+
+    def split(stem: str, methods: list[str]) -> None:
+        ours = [m for m in methods if m in main]
+        others = [m for m in methods if m not in main]
+        plots[f"{stem}.png"] = ours or others  # a grid of ablations only: they are the main plot
+        if ours and others:
+            plots[f"{stem}_ablations.png"] = [m for m in methods if m == main[0] or m in others]
+
     for task, cells in table.items():
-        ordered = list(cells)
-        others = [m for m in ordered if m not in main_set]
-        shown = [m for m in ordered if m in main_set] or others  # only others: the main plot
-        plots[f"curves_{task}.png"] = shown
-        if others and shown is not others:
-            plots[f"curves_{task}_ablations.png"] = [m for m in ordered
-                                                     if m == main[0] or m not in main_set]
-    every = list(dict.fromkeys(m for cells in table.values() for m in cells))
-    shown = [m for m in every if m in main_set] or every
-    plots["time_to_success.png"] = shown
-    others = [m for m in every if m not in main_set]
-    if others and shown is not every:
-        plots["time_to_success_ablations.png"] = [m for m in every
-                                                  if m == main[0] or m not in main_set]
+        split(f"curves_{task}", list(cells))
+    split("time_to_success", list(dict.fromkeys(m for cells in table.values() for m in cells)))
     return plots
 
 

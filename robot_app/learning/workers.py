@@ -106,10 +106,16 @@ class AsyncConfig(FrozenModel):
         return data
 
     @model_validator(mode="after")
-    def _trust_region_needs_trpo(self):
+    def _options_fit_algo_and_order(self):
         if self.policy_max_kl is not None and self.algo == "meppo":
             raise ValueError("policy_max_kl is the trust region of mbmpo and metrpo; meppo has "
                              "none (leave it unset)")
+        if self.learning_order == "in_order" and self.policy_steps_per_trajectory is not None:
+            # The cap would hold the policy below its G steps on a model, while the model
+            # worker waits for those G steps before it fits the data the cap waits for.
+            raise ValueError("policy_steps_per_trajectory caps the interleaved mode; in_order "
+                             "takes policy_steps_per_model steps per model instead (leave the "
+                             "cap unset)")
         return self
 
     def load_task(self) -> Task:

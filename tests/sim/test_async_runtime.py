@@ -108,6 +108,11 @@ def test_in_order_learning_takes_turns_fit_then_policy_steps(tmp_path):
     assert [r["version"] for r in policy] == list(range(1, len(policy) + 1))
 
 
+def test_in_order_refuses_the_policy_step_cap_that_would_deadlock_it():
+    with pytest.raises(ValueError, match="in_order takes policy_steps_per_model"):
+        AsyncConfig(learning_order="in_order", policy_steps_per_trajectory=1.0)
+
+
 def test_batch_collection_keeps_one_policy_for_n_trajectories(tmp_path):
     """The paper's batch collection (its section 5.3): a new policy at most every N
     trajectories; with N = 1 (the default) the data worker takes the latest before each one."""
