@@ -104,9 +104,46 @@ def _finished(progress):
     return progress
 
 
+def edit_toml_value(text: str, section: str, key: str, value: float) -> str:
+    """`text` with `key = ...` of [section] set to `value`; the key must be there exactly once
+    (a task names each joint twice: in [initial.joint_positions] and in
+    [control.torque_limits_nm])."""
+    lines, current, hits = text.splitlines(keepends=True), "", 0
+    for i, line in enumerate(lines):
+        stripped = line.strip()
+        if stripped.startswith("[") and stripped.endswith("]"):
+            current = stripped.strip("[]").strip()
+        elif current == section and stripped.split("=", 1)[0].strip() == key and "=" in stripped:
+            comment = line[line.index("#"):].rstrip("\n") if "#" in line else ""
+            lines[i] = f"{key} = {value!r}" + (f"  {comment}" if comment else "") + "\n"
+            hits += 1
+    if hits != 1:
+        raise ValueError(f"expected one {key!r} in [{section}], found {hits}")
+    return "".join(lines)
+
+
+def task_for(cell: Cell, overrides: dict[str, dict[str, float]] | None) -> str:
+    """The cell's task name, or, for a variant, the path of a copy of the task's TOML in the
+    cell folder with the values of `overrides` ({section: {key: value}}) changed, so that the
+    run folder says exactly what ran and the evaluator reads the same file via config.json."""
+    from robot_app.tasks import load_task
+
+    if not overrides:
+        return cell.task
+    text = load_task(cell.task).source.read_text()
+    for section, values in overrides.items():
+        for key, value in values.items():
+            text = edit_toml_value(text, section, key, value)
+    path = cell.folder / f"{cell.task}.toml"
+    path.write_text(text)
+    load_task(path)  # the edited copy is still a valid task (ConfigError otherwise)
+    return str(path.resolve())
+
+
 def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
               max_kl: float | None = None, learning_order: str = "interleaved",
-              collection_batch: int = 1) -> dict:
+              collection_batch: int = 1,
+              task_overrides: dict | None = None) -> dict:
     from robot_app.learning.dynamics import DynamicsConfig
     from robot_app.learning.runtime import LocalRuntime
     from robot_app.learning.workers import AsyncConfig
@@ -116,7 +153,8 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
     # The ensemble's seed follows the cell's: AsyncConfig.dynamics.seed is 0 unless set.
     dynamics = DynamicsConfig(seed=cell.seed, **({} if ema_weight is None
                                                  else {"ema_weight": ema_weight}))
-    config = AsyncConfig(task=cell.task, algo=algo, seed=cell.seed, pacing="realtime",
+    config = AsyncConfig(task=task_for(cell, task_overrides), algo=algo, seed=cell.seed,
+                         pacing="realtime",
                          time_scale=s.time_scale, total_trajectories=1_000_000,
                          robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
                          success_rate=SUCCESS_RATE, eval_episodes=s.eval_episodes,
@@ -245,6 +283,8 @@ def run_model_free(cell: Cell, algo: str) -> dict:
                       "final_distances_m": distances, "episode_seeds": seeds}}
 
 
+OLD_LIMITS = {"l_upper_arm_roll_joint": 3.0, "l_elbow_flex_joint": 3.0,
+              "l_forearm_roll_joint": 1.0, "l_wrist_flex_joint": 1.0, "l_wrist_roll_joint": 1.0}
 MODEL_FREE_KEYS = ("model_free_steps", "model_free_eval_every", "eval_episodes", "full_budget")
 METHODS: dict[str, Method] = {
     "async-mbmpo": Method(run_async, {"algo": "mbmpo"}, about="asynchronous MB-MPO"),
@@ -266,6 +306,16 @@ METHODS: dict[str, Method] = {
                                   about="MB-MPO, model and policy learning in turns (E=50, G=5)"),
     "batch-async-mbmpo": Method(run_async, {"algo": "mbmpo", "collection_batch": 5},
                                 about="MB-MPO, a new policy once per 5 trajectories"),
+    # The insertion tasks as they were before the torque-limit tuning of docs/results.md,
+    # section 3 (the five light joints at 3, 3, 1, 1, 1 N·m instead of 1, 1, 0.2, 0.2, 0.1),
+    # and that with reset noise 0.005 rad instead of 0.02 (uniform +- per joint).
+    "async-mbmpo-old-limits": Method(
+        run_async, {"algo": "mbmpo", "task_overrides": {"control.torque_limits_nm": OLD_LIMITS}},
+        about="async MB-MPO, the insertion tasks' earlier torque limits 10, 10, 3, 3, 1, 1, 1 N·m"),
+    "async-mbmpo-old-limits-noise0.005": Method(
+        run_async, {"algo": "mbmpo", "task_overrides": {"control.torque_limits_nm": OLD_LIMITS,
+                                                        "initial": {"noise_rad": 0.005}}},
+        about="async MB-MPO, the earlier torque limits and reset noise 0.005 rad"),
     "seq-mbmpo": Method(run_sequential, {"algo": "mbmpo"},
                         about="sequential MB-MPO (N=5, E<=50, G=5), realtime pacing"),
     "sac": Method(run_model_free, {"algo": "sac"}, MODEL_FREE_KEYS, "SAC (stable-baselines3)"),

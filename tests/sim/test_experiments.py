@@ -14,6 +14,7 @@ from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "benchmarks" / "experiments.py"
+DIAGNOSTICS = ROOT / "benchmarks" / "contact_diagnostics.py"
 METHODS = ("async-mbmpo", "seq-mbmpo", "sac")
 RESULT_KEYS = {"task", "method", "seed", "robot_time_to_success_s", "env_steps_to_success",
                "trajectories", "final_median_distance_m", "final_success_rate", "wall_s",
@@ -149,3 +150,108 @@ def test_an_unknown_method_or_task_exits_2_naming_the_known_ones(tmp_path, flag,
     message = done.stderr.strip()
     assert len(message.splitlines()) == 1 and name in message and known in message, message
     assert not list(tmp_path.iterdir())  # nothing ran
+
+
+@pytest.mark.parametrize("task", ["shape_matching", "lego_stacking"])
+def test_a_task_variant_runs_a_copy_of_the_task_that_differs_only_where_asked(tmp_path, task):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from experiments import OLD_LIMITS, Cell, task_for
+
+    from robot_app.tasks import load_task
+
+    cell = Cell(task, "async-mbmpo-old-limits-noise0.005", 0, tmp_path, settings=None)
+    assert task_for(cell, None) == task  # no variant: the task by name, no file written
+    assert not list(tmp_path.iterdir())
+    overrides = {"initial": {"noise_rad": 0.005}, "control.torque_limits_nm": OLD_LIMITS}
+    variant = load_task(task_for(cell, overrides))
+    assert variant.source.parent == tmp_path.resolve()  # the run folder holds what ran
+    original = load_task(task)
+    assert original.initial.noise_rad == 0.02 and variant.initial.noise_rad == 0.005
+    assert original.torque_limits.tolist() == [10, 10, 1, 1, 0.2, 0.2, 0.1]
+    assert variant.torque_limits.tolist() == [10, 10, 3, 3, 1, 1, 1]
+    # the joints' names also key [initial.joint_positions]: those stay as they were
+    assert variant.initial_q.tolist() == original.initial_q.tolist()
+    mine, theirs = variant.model_dump(exclude={"source"}), original.model_dump(exclude={"source"})
+    mine["initial"]["noise_rad"] = theirs["initial"]["noise_rad"]
+    mine["control"]["torque_limits_nm"] = theirs["control"]["torque_limits_nm"]
+    assert mine == theirs
+
+
+def test_a_task_edit_must_hit_exactly_one_key_of_its_section():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from experiments import edit_toml_value
+
+    text = "[a]\nx = 1  # why\ny = 2\n[b]\nx = 3\n"
+    assert edit_toml_value(text, "b", "x", 0.5) == "[a]\nx = 1  # why\ny = 2\n[b]\nx = 0.5\n"
+    assert edit_toml_value(text, "a", "x", 4.0) == "[a]\nx = 4.0  # why\ny = 2\n[b]\nx = 3\n"
+    with pytest.raises(ValueError, match=r"expected one 'y' in \[b\], found 0"):
+        edit_toml_value(text, "b", "y", 1.0)
+
+
+def test_contact_diagnostics_report_every_transition_of_a_run_split_by_contact(grid):
+    out, _ = grid
+    run = out / "reach" / "async-mbmpo" / "seed0"
+    done = subprocess.run([sys.executable, str(DIAGNOSTICS), str(run)],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert done.returncode == 0, done.stdout + done.stderr
+    rows = {cells[3]: cells for line in done.stdout.splitlines()
+            if (cells := [c.strip() for c in line.split("|")])[1:3] == [str(run),
+                                                                       "saved (its own data)"]}
+    assert set(rows) == {"free", "contact", "all"}, done.stdout
+    count = {name: int(cells[4]) for name, cells in rows.items()}
+    steps = json.loads((run / "result.json").read_text())["env_steps"]
+    assert count["free"] + count["contact"] == count["all"] == steps > 0
+    # reach has no fixture to touch; its arm moves centimetres per step and the model
+    # predicts that motion to within a fraction of it
+    assert count["contact"] == 0
+    step, error = float(rows["all"][5]), float(rows["all"][6])
+    assert 0 < error and 0 < step < 0.2
+
+    # a refit holds out the last 20 % of the trajectories and reports on those only
+    refit = subprocess.run([sys.executable, str(DIAGNOSTICS), str(run),
+                            "--refit", "32,32", "--refit-seconds", "5"],
+                           capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert refit.returncode == 0, refit.stdout + refit.stderr
+    held = [cells for line in refit.stdout.splitlines()
+            if (cells := [c.strip() for c in line.split("|")])[1:2] == [str(run)]
+            and "held-out" in cells[2]]
+    assert [cells[3] for cells in held] == ["free", "contact", "all"], refit.stdout
+    assert held[0][2].startswith("32,32: ") and "held-out" in held[0][2]
+    trajectories = json.loads((run / "result.json").read_text())["trajectories"]
+    per_trajectory = steps // trajectories
+    held_out = trajectories - int(round(0.8 * trajectories))
+    assert int(held[2][4]) == held_out * per_trajectory
+
+
+def test_contact_diagnostics_need_a_run_folder(tmp_path):
+    done = subprocess.run([sys.executable, str(DIAGNOSTICS),
+                           str(tmp_path)], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 2 and "has no config.json" in done.stderr, done.stderr
+
+
+@pytest.mark.parametrize("task", ["shape_matching", "lego_stacking"])
+def test_the_contact_check_sees_the_object_on_the_fixture_and_not_above_it(task):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import numpy as np
+    from contact_diagnostics import CONTACT_DISTANCE_M, fixture_geoms, touching_fixture
+
+    from robot_app.kinematics import ArmKinematics
+    from robot_app.sim import ArmSim
+    from robot_app.tasks import load_task
+
+    spec = load_task(task)
+    sim, kinematics = ArmSim(spec), ArmKinematics.from_task(spec)
+    fixture = fixture_geoms(sim.model)
+    assert {sim.model.geom(g).name for g in fixture} >= {"table"}
+    sim.model.geom_margin[list(fixture)] = CONTACT_DISTANCE_M
+
+    def touching(offset_m) -> bool:  # the object's points at their targets + offset (base frame)
+        q, _ = kinematics.inverse_kinematics(spec.target_points + np.asarray(offset_m),
+                                             spec.initial_q, tolerance_m=1e-6)
+        return touching_fixture(sim, fixture, q, np.zeros(7))
+
+    assert touching([0, 0, 0.0])  # inserted / seated: on the hole's floor / the base brick
+    assert not touching([0, 0, 0.12])  # the start height
+    assert not touching([0, 0, 0.0015])  # straight above the goal, 1.5 mm off everything
+    # 4 mm sideways and 3.5 mm up: on the box top / on the studs
+    assert touching([0.004, 0, 0.0035])
