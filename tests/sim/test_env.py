@@ -100,7 +100,9 @@ def test_the_episode_is_truncated_at_the_task_horizon():
 def test_the_reward_fn_scores_numpy_and_torch_batches_like_the_env_steps():
     env = PR2Env("lego_stacking")
     obs, _ = env.reset(seed=7)
-    action = np.full(7, 0.3)
+    # within every joint's limit: the env scores the torque clipped to the limits, reward_fn
+    # the torque it is given (the learners clip before they score, as the env does)
+    action = 0.3 * env.task.torque_limits
     next_obs, reward, *_ = env.step(action)
     batch = env.reward_fn(np.stack([obs, obs]).astype(float), np.stack([action, action]),
                           np.stack([next_obs, next_obs]).astype(float))
