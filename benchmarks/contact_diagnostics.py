@@ -54,6 +54,25 @@ def fixture_geoms(model) -> set[int]:
             and model.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE}
 
 
+def contact_sim(task):
+    """(ArmSim of the task on its own copy of the scene model, the fixture's geoms), with the
+    fixture's geom margin widened to CONTACT_DISTANCE_M: MuJoCo lists a geom pair only within
+    its margin (0 in the scene), so a touch without penetration counts too. A copy, because
+    load_scene_model shares one model per task within a process (the envs' physics)."""
+    import copy
+
+    import mujoco
+
+    from robot_app.sim import ArmSim
+
+    sim = ArmSim(task)
+    sim.model = copy.deepcopy(sim.model)
+    sim.data = mujoco.MjData(sim.model)
+    fixture = fixture_geoms(sim.model)
+    sim.model.geom_margin[list(fixture)] = CONTACT_DISTANCE_M
+    return sim, fixture
+
+
 def touching_fixture(sim, fixture: set[int], q: np.ndarray, qd: np.ndarray) -> bool:
     """Whether anything touches a fixture geom with the arm at joint angles q (rad)."""
     sim.reset(q, qd)
@@ -66,7 +85,6 @@ def load_run(run_dir: Path):
     """(task, trajectories in collection order, per-trajectory contact flags (T,) bool)."""
     from robot_app.learning.servers import TrajectoryJournal
     from robot_app.runs import read_json
-    from robot_app.sim import ArmSim
     from robot_app.tasks import load_task
     from robot_app.types import Q_SLICE, QD_SLICE
 
@@ -74,11 +92,7 @@ def load_run(run_dir: Path):
     trajectories = TrajectoryJournal(run_dir / "data").load_all()
     if not trajectories:
         raise SystemExit(f"{run_dir}/data holds no trajectories")
-    sim = ArmSim(task)
-    fixture = fixture_geoms(sim.model)
-    # MuJoCo lists a geom pair only within its margin (0 in the scene): widen it on this copy
-    # so that a touch without penetration counts too
-    sim.model.geom_margin[list(fixture)] = CONTACT_DISTANCE_M
+    sim, fixture = contact_sim(task)
     contacts = [np.array([touching_fixture(sim, fixture, o[Q_SLICE], o[QD_SLICE])
                           or touching_fixture(sim, fixture, n[Q_SLICE], n[QD_SLICE])
                           for o, n in zip(t.obs, t.next_obs)]) for t in trajectories]

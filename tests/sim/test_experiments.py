@@ -233,17 +233,18 @@ def test_contact_diagnostics_need_a_run_folder(tmp_path):
 def test_the_contact_check_sees_the_object_on_the_fixture_and_not_above_it(task):
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import numpy as np
-    from contact_diagnostics import CONTACT_DISTANCE_M, fixture_geoms, touching_fixture
+    from contact_diagnostics import contact_sim, touching_fixture
 
     from robot_app.kinematics import ArmKinematics
-    from robot_app.sim import ArmSim
+    from robot_app.scenes import load_scene_model
     from robot_app.tasks import load_task
 
     spec = load_task(task)
-    sim, kinematics = ArmSim(spec), ArmKinematics.from_task(spec)
-    fixture = fixture_geoms(sim.model)
+    (sim, fixture), kinematics = contact_sim(spec), ArmKinematics.from_task(spec)
     assert {sim.model.geom(g).name for g in fixture} >= {"table"}
-    sim.model.geom_margin[list(fixture)] = CONTACT_DISTANCE_M
+    # the widened margin is on a copy: the envs' shared scene model keeps its own
+    shared = load_scene_model(spec)
+    assert sim.model is not shared and shared.geom_margin[list(fixture)].max() == 0
 
     def touching(offset_m) -> bool:  # the object's points at their targets + offset (base frame)
         q, _ = kinematics.inverse_kinematics(spec.target_points + np.asarray(offset_m),
