@@ -93,9 +93,13 @@ def load_run(run_dir: Path):
     if not trajectories:
         raise SystemExit(f"{run_dir}/data holds no trajectories")
     sim, fixture = contact_sim(task)
-    contacts = [np.array([touching_fixture(sim, fixture, o[Q_SLICE], o[QD_SLICE])
-                          or touching_fixture(sim, fixture, n[Q_SLICE], n[QD_SLICE])
-                          for o, n in zip(t.obs, t.next_obs)]) for t in trajectories]
+    contacts = []
+    for t in trajectories:
+        # next_obs[i] is obs[i + 1] within an episode: check each of its T + 1 states once
+        states = np.concatenate([t.obs, t.next_obs[-1:]])
+        touching = np.array([touching_fixture(sim, fixture, s[Q_SLICE], s[QD_SLICE])
+                             for s in states])
+        contacts.append(touching[:-1] | touching[1:])
     return task, trajectories, contacts
 
 
@@ -147,16 +151,20 @@ def error_table(model, trajectories, contacts) -> dict[str, dict[str, float]]:
     error = np.linalg.norm(guesses - truth, axis=2).mean(axis=0)
     spread = np.sqrt((np.linalg.norm(guesses - guesses.mean(axis=0), axis=2) ** 2).mean(axis=0))
     step = np.linalg.norm(truth - points, axis=1)
-    groups = {"free": ~contact, "contact": contact, "all": np.ones_like(contact)}
-    nan = float("nan")
-    return {name: {"transitions": int(mask.sum()),
-                   "step_m": float(np.median(step[mask])) if mask.any() else nan,
-                   "error_m": float(np.median(error[mask])) if mask.any() else nan,
-                   "error_p90_m": float(np.percentile(error[mask], 90)) if mask.any() else nan,
-                   "spread_m": float(np.median(spread[mask])) if mask.any() else nan,
-                   "error_over_step": float(np.median(error[mask] / np.maximum(step[mask], 1e-6)))
-                   if mask.any() else nan}
-            for name, mask in groups.items()}
+    ratio = error / np.maximum(step, 1e-6)
+
+    def stats(mask: np.ndarray) -> dict[str, float]:
+        if not mask.any():  # e.g. no contact at all on reach
+            return {"transitions": 0, **dict.fromkeys(("step_m", "error_m", "error_p90_m",
+                                                      "spread_m", "error_over_step"), np.nan)}
+        return {"transitions": int(mask.sum()), "step_m": float(np.median(step[mask])),
+                "error_m": float(np.median(error[mask])),
+                "error_p90_m": float(np.percentile(error[mask], 90)),
+                "spread_m": float(np.median(spread[mask])),
+                "error_over_step": float(np.median(ratio[mask]))}
+
+    return {"free": stats(~contact), "contact": stats(contact),
+            "all": stats(np.ones_like(contact))}
 
 
 def saved_model(run_dir: Path):
@@ -228,8 +236,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"contact_diagnostics.py: {run_dir} has no {missing}: give a finished "
                       f"run folder", file=sys.stderr)
                 return 2
-    if args.last < 1:
-        print("contact_diagnostics.py: --last must be >= 1", file=sys.stderr)
+    if args.last < 1 or args.refit_seconds <= 0:
+        print("contact_diagnostics.py: --last must be >= 1 and --refit-seconds > 0",
+              file=sys.stderr)
         return 2
     import torch
 

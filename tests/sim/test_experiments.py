@@ -256,3 +256,13 @@ def test_the_contact_check_sees_the_object_on_the_fixture_and_not_above_it(task)
     assert not touching([0, 0, 0.0015])  # straight above the goal, 1.5 mm off everything
     # 4 mm sideways and 3.5 mm up: on the box top / on the studs
     assert touching([0.004, 0, 0.0035])
+
+
+def test_contact_diagnostics_refuse_a_refit_without_time(grid):
+    out, _ = grid
+    run = out / "reach" / "async-mbmpo" / "seed0"
+    done = subprocess.run([sys.executable, str(DIAGNOSTICS), str(run), "--refit", "32,32",
+                           "--refit-seconds", "0"], capture_output=True, text=True, timeout=60,
+                          cwd=ROOT)
+    assert done.returncode == 2 and "--refit-seconds > 0" in done.stderr, done.stderr
+    assert done.stdout == ""  # refused before any work
