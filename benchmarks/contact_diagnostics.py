@@ -63,7 +63,7 @@ def contact_sim(task):
 
     import mujoco
 
-    from robot_app.sim import ArmSim
+    from robot_app.robot.sim import ArmSim
 
     sim = ArmSim(task)
     sim.model = copy.deepcopy(sim.model)
@@ -115,9 +115,10 @@ def rotation_from_points(points: np.ndarray) -> np.ndarray:
 
 def end_poses(task, trajectories, last: int) -> dict[str, float]:
     """Medians over the last `last` trajectories of where the object ends (module docstring)."""
+    from robot_app.kinematics import target_points
     from robot_app.types import POINTS_SLICE
 
-    goal = task.target_points
+    goal = target_points(task)
     goal_rotation = rotation_from_points(goal)
     lateral, height, angle, distance = [], [], [], []
     for trajectory in trajectories[-last:]:

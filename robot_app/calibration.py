@@ -25,14 +25,15 @@ from typing import Annotated, Any
 
 import can.interfaces
 import numpy as np
-from pydantic import BeforeValidator, Field, ValidationInfo, create_model, field_validator, model_validator
+from pydantic import (BeforeValidator, Field, ValidationInfo, create_model, field_validator,
+                      model_validator)
 from pydantic_core import PydanticCustomError
 
 from robot_app.config import FiniteFloat, FrozenModel, PositiveFloat, load_toml_model
 from robot_app.errors import ConfigError, ShapeError
 from robot_app.paths import calibration_dir
+from robot_app.robot.urdf import JointLimits, arm_joint_limits
 from robot_app.types import ARM_JOINT_NAMES, N_JOINTS
-from robot_app.urdf import JointLimits, arm_joint_limits
 
 SCHEMA_VERSION = 1
 CAN_BITRATES: tuple[int, ...] = (10_000, 20_000, 50_000, 100_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)

@@ -6,9 +6,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from robot_app.kinematics import ArmKinematics
+from robot_app.kinematics import ArmKinematics, target_points
 from robot_app.rewards import distance
-from robot_app.sim import ArmSim
+from robot_app.robot.sim import ArmSim
 from robot_app.tasks import Task
 
 REACH_TOLERANCE_M = 1e-3  # the targets count as reachable within this point distance
@@ -41,7 +41,7 @@ def solve_target_ik(task: Task, *, restarts: int = 20, seed: int = 0) -> tuple[n
     starts = [task.initial_q] + [rng.uniform(lower, upper) for _ in range(restarts)]
     best_q, best = task.initial_q, np.inf
     for start in starts:
-        q, residual = kin.inverse_kinematics(task.target_points, start, tolerance_m=1e-6)
+        q, residual = kin.inverse_kinematics(target_points(task), start, tolerance_m=1e-6)
         if residual < best:
             best_q, best = q, residual
         if best < 1e-6:
@@ -54,7 +54,7 @@ def check_task(task: Task) -> TaskReport:
     q, residual = solve_target_ik(task)
     sim = ArmSim(task)
     sim.reset(task.initial_q)
-    start = float(distance(sim.object_points(), task.target_points.ravel()))
+    start = float(distance(sim.object_points(), target_points(task).ravel()))
     return TaskReport(
         task=task.name,
         target_reachable=residual <= REACH_TOLERANCE_M,

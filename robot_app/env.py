@@ -24,7 +24,7 @@ from robot_app.control import ControlLoop
 from robot_app.control.pd import PDController
 from robot_app.errors import ConfigError
 from robot_app.hal.base import Backend, BackendState
-from robot_app.kinematics import ArmKinematics
+from robot_app.kinematics import ArmKinematics, task_reward
 from robot_app.safety import SafetyLayer, SafetyLimits
 from robot_app.tasks import Task, load_task
 from robot_app.types import OBS_DIM, POINTS_SLICE
@@ -97,7 +97,8 @@ class PR2Env(gym.Env):
         limits = self.task.torque_limits.astype(np.float32)
         self.action_space = gym.spaces.Box(-limits, limits, dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), dtype=np.float32)
-        self._target = self.task.target_points.ravel()
+        self._reward_task = task_reward(self.task)  # targets (m, base frame) and weights
+        self._target = self._reward_task.target_points.ravel()
         self._observation: np.ndarray | None = None
         self._steps = 0
 
@@ -161,7 +162,7 @@ class PR2Env(gym.Env):
     # -- for model-based learners and operators -------------------------------------------
     def reward_fn(self, obs, action, next_obs):
         """The task's batched reward (numpy or torch), the same maths as every step's reward."""
-        return rewards.reward(obs, action, next_obs, self.task)
+        return rewards.reward(obs, action, next_obs, self._reward_task)
 
     def clear_estop(self) -> dict:
         """The operator's explicit reset of a latched e-stop or fault."""

@@ -14,10 +14,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pinocchio as pin
 
-from robot_app.assets import nominal_pose
 from robot_app.errors import KinematicsError
+from robot_app.rewards import TaskReward
+from robot_app.robot.assets import nominal_pose
+from robot_app.robot.urdf import arm_joint_limits, urdf_path
 from robot_app.types import ARM_JOINT_NAMES, N_JOINTS, N_POINTS
-from robot_app.urdf import arm_joint_limits, urdf_path
 
 if TYPE_CHECKING:
     from robot_app.tasks import Task
@@ -175,3 +176,20 @@ class ArmKinematics:
             q = np.clip(q + step, self.lower, self.upper)
             error = target - self.fk_points(q)
         return q, float(np.linalg.norm(error))
+
+
+def target_points(task: Task) -> np.ndarray:
+    """(3, 3) m, base frame: row i is the target of object point i of `task`.
+
+    A joint-space target is the forward kinematics of the task's target angles; a pose target
+    is the goal pose applied to the object points (given in the object frame). Kept here, not on
+    Task, so that tasks stay plain data with no kinematics (and no import loop)."""
+    if task.target_q is not None:
+        return ArmKinematics.from_task(task).fk_points(task.target_q).reshape(N_POINTS, 3)
+    goal = se3_from_xyz_rpy(task.target.object_xyz, task.target.object_rpy or (0, 0, 0))
+    return np.array([goal.act(np.asarray(p, float)) for p in task.object.points])
+
+
+def task_reward(task: Task) -> TaskReward:
+    """The targets and weights the reward of `task` needs (robot_app.rewards.reward)."""
+    return TaskReward(target_points=target_points(task), reward=task.reward)

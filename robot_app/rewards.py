@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import math
 import sys
+from dataclasses import dataclass
 from typing import Annotated, Any, NamedTuple, Protocol
 
 import numpy as np
@@ -60,6 +61,15 @@ class RewardTask(Protocol):
     """What `reward` needs of a task: the targets and the weights."""
 
     target_points: Any  # (3, 3) m, base frame; row i is the target of object point i
+    reward: RewardWeights
+
+
+@dataclass(frozen=True)
+class TaskReward:
+    """A RewardTask: a task's targets (3, 3) m, base frame, and its reward weights
+    (robot_app.kinematics.task_reward builds it from a Task)."""
+
+    target_points: np.ndarray
     reward: RewardWeights
 
 

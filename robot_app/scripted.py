@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robot_app.control.pd import PDController
-from robot_app.kinematics import ArmKinematics
+from robot_app.kinematics import ArmKinematics, target_points
 from robot_app.tasks import Task
 
 APPROACH_HEIGHTS_M = (0.06, 0.05, 0.045, 0.04, 0.035, 0.03, 0.025, 0.02, 0.015, 0.01, 0.005, 0.0)
@@ -39,7 +39,7 @@ def waypoints(task: Task, kin: ArmKinematics) -> list[np.ndarray]:
         return [task.target_q]
     path, q = [], task.initial_q
     for height in APPROACH_HEIGHTS_M:
-        q, _ = kin.inverse_kinematics(task.target_points + [0.0, 0.0, height], q, tolerance_m=1e-6)
+        q, _ = kin.inverse_kinematics(target_points(task) + [0.0, 0.0, height], q, tolerance_m=1e-6)
         path.append(q)
     return path
 

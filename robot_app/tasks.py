@@ -7,7 +7,6 @@ per-joint torque limits, the reward weights and the success threshold. Load with
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -30,8 +29,8 @@ from robot_app.config import FiniteFloat, FrozenModel, PositiveFloat, load_toml_
 from robot_app.errors import ConfigError
 from robot_app.paths import tasks_dir
 from robot_app.rewards import RewardWeights
+from robot_app.robot.urdf import arm_joint_limits, link_names
 from robot_app.types import ARM_JOINT_NAMES
-from robot_app.urdf import arm_joint_limits, link_names
 
 # TOML values are typed, so a number must be written as a number: Strict refuses `true` (which
 # lax validation reads as 1.0) and quoted numbers such as "10". Ints are accepted as floats.
@@ -328,23 +327,6 @@ class Task(FrozenModel):
     def target_q(self) -> np.ndarray | None:
         jp = self.target.joint_positions
         return None if jp is None else np.array([jp[n] for n in ARM_JOINT_NAMES])
-
-    @functools.cached_property
-    def target_points(self) -> np.ndarray:
-        """(3, 3) m, base frame: row i is the target of object point i."""
-        from robot_app.kinematics import ArmKinematics, se3_from_xyz_rpy
-
-        if self.target_q is not None:
-            return ArmKinematics.from_task(self).fk_points(self.target_q).reshape(3, 3)
-        goal = se3_from_xyz_rpy(self.target.object_xyz, self.target.object_rpy or (0, 0, 0))
-        return np.array([goal.act(np.asarray(p, float)) for p in self.object.points])
-
-    @property
-    def scene_path(self) -> Path:
-        """The task's MJCF scene, exported (and cached) by robot_app.scenes."""
-        from robot_app.scenes import export_scene
-
-        return export_scene(self)
 
 
 def available_tasks() -> list[str]:

@@ -17,6 +17,7 @@ from typing import Protocol
 
 import numpy as np
 
+from robot_app.kinematics import target_points
 from robot_app.types import N_JOINTS
 
 
@@ -36,6 +37,7 @@ class ArmWatch:
     def __init__(self, env, arm: ArmSignals | None, emit: Callable[[str, dict], None],
                  index: int = 0) -> None:
         self.env, self.arm, self.emit, self.index = env, arm, emit, index
+        self._targets = [float(v) for v in target_points(env.task).ravel()]  # m, base frame
 
     def tick(self) -> None:
         env, arm = self.env, self.arm
@@ -55,7 +57,7 @@ class ArmWatch:
         self.emit("arm", {
             "worker": self.index, "state": status, "q": [float(v) for v in state.q],
             "points": [float(v) for v in env.loop.last_observation[14:23]],
-            "targets": [float(v) for v in env.task.target_points.ravel()],
+            "targets": self._targets,
             "torque_sent": [float(v) for v in (command.torques if command is not None
                                                else np.zeros(N_JOINTS))],
             "robot_time_s": float(state.robot_time)})

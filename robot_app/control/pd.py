@@ -15,12 +15,12 @@ import functools
 import numpy as np
 
 from robot_app.tasks import Task
-from robot_app.types import POINTS_SLICE, QD_SLICE, Q_SLICE
+from robot_app.types import POINTS_SLICE, Q_SLICE, QD_SLICE
 
 
 @functools.lru_cache(maxsize=16)
 def _gains(task_json: str, bandwidth_rad_s: float) -> tuple[np.ndarray, np.ndarray]:
-    from robot_app.sim import ArmSim
+    from robot_app.robot.sim import ArmSim
 
     task = Task.model_validate_json(task_json)
     sim = ArmSim(task)

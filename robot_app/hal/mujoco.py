@@ -19,7 +19,7 @@ import numpy as np
 
 from robot_app.errors import BackendStateError, ConfigError
 from robot_app.hal.base import Backend, BackendState
-from robot_app.sim import ArmSim
+from robot_app.robot.sim import ArmSim
 from robot_app.tasks import Task
 from robot_app.types import N_JOINTS, JointState, SafeCommand
 

@@ -34,11 +34,12 @@ from pydantic import Field, model_validator
 from robot_app import rewards
 from robot_app.config import FrozenModel
 from robot_app.control.operator import ArmSignals, ArmWatch  # noqa: F401 (ArmSignals: re-export)
+from robot_app.kinematics import task_reward
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.dynamics import DynamicsConfig, DynamicsEnsemble, EnsembleTrainer
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.sequential import collect_rollout, make_improver
-from robot_app.learning.servers import (DataServer, ParamServer, Params, Trajectory,
+from robot_app.learning.servers import (DataServer, Params, ParamServer, Trajectory,
                                         TrajectoryJournal)
 from robot_app.runs import load_checkpoint, save_checkpoint
 from robot_app.tasks import Task, load_task
@@ -268,7 +269,7 @@ class DataWorker:
         calibration = load_calibration(config.calibration or "sim")
         if calibration.bus.interface == "virtual":
             # The virtual bus does not cross processes: the simulated drives (HIL) run here.
-            from robot_app.hil import simulated_can_arm
+            from robot_app.hal.can.simulated import simulated_can_arm
 
             with simulated_can_arm(task, calibration, mode="realtime") as arm:
                 env = PR2Env(task, backend=arm.backend, reset_mode="physical",
@@ -474,8 +475,10 @@ class PolicyWorker:
         improver.config = improver.config.model_copy(update=update)
         scale = task.torque_limits
 
+        reward_task = task_reward(task)  # targets (m, base frame) and weights, computed once
+
         def reward_fn(obs, action, next_obs):
-            return rewards.reward(obs, action, next_obs, task)
+            return rewards.reward(obs, action, next_obs, reward_task)
 
         version, model_version, steps, normalised, start_obs = 0, 0, 0, False, None
         model_steps = 0  # steps taken on the model of model_version

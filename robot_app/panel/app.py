@@ -317,7 +317,7 @@ class Panel:
 
     @property
     def _nominal(self) -> dict[str, float]:
-        from robot_app.assets import nominal_pose
+        from robot_app.robot.assets import nominal_pose
 
         return nominal_pose()
 
@@ -326,7 +326,7 @@ def _load_pr2_urdf():
     """example-robot-data's PR2 with its meshes, for ViserUrdf (about 3 s, once)."""
     import yourdfpy
 
-    from robot_app.urdf import resolve_package_uri, urdf_path
+    from robot_app.robot.urdf import resolve_package_uri, urdf_path
 
     return yourdfpy.URDF.load(str(urdf_path()),
                               filename_handler=lambda fname: resolve_package_uri(fname))
@@ -336,7 +336,7 @@ def _draw_fixture(client, task_name: str) -> None:
     """The task's fixture (box with hole, lego base, table) as boxes, from the MuJoCo scene."""
     import mujoco
 
-    from robot_app.scenes import FIXTURE_BODY, load_scene_model
+    from robot_app.robot.scenes import FIXTURE_BODY, load_scene_model
 
     model = load_scene_model(load_task(task_name))
     data = mujoco.MjData(model)

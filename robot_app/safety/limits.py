@@ -34,8 +34,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from robot_app.errors import SafetyError
+from robot_app.robot.urdf import arm_joint_limits
 from robot_app.types import ARM_JOINT_NAMES, N_JOINTS
-from robot_app.urdf import arm_joint_limits
 
 if TYPE_CHECKING:
     from robot_app.calibration import Calibration

@@ -20,9 +20,9 @@ from robot_app.errors import BackendFault, BackendStateError
 from robot_app.hal.base import BackendState
 from robot_app.hal.can import CanBackend, frames
 from robot_app.hal.can.frames import ArmCommand, DriveFault, MalformedFrame
-from robot_app.hal.sim_node import SimMotorNode, run_sim_node
+from robot_app.hal.can.sim_node import SimMotorNode, run_sim_node
 from robot_app.paths import calibration_dir
-from robot_app.sim import ArmSim
+from robot_app.robot.sim import ArmSim
 from robot_app.tasks import load_task
 from robot_app.types import ARM_JOINT_NAMES, N_JOINTS, seal_command
 

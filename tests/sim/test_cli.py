@@ -154,7 +154,6 @@ def test_bad_run_options_exit_with_code_2_and_say_what_is_wrong(args, message):
 
 
 def test_panel_off_loopback_prints_a_warning_and_a_generated_token_then_stops_on_ctrl_c():
-    import os
     import socket
 
     with socket.socket() as s:

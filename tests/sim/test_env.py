@@ -11,6 +11,7 @@ from gymnasium.utils.env_checker import check_env
 import robot_app.env  # noqa: F401  (registers the envs)
 from robot_app.env import ENV_IDS, PR2Env
 from robot_app.hal.base import BackendState
+from robot_app.kinematics import target_points
 
 
 @pytest.mark.parametrize("env_id", sorted(ENV_IDS))
@@ -33,7 +34,7 @@ def test_a_step_reports_distance_success_the_torque_sent_and_the_safety_report()
     assert np.isfinite(reward) and not terminated and not truncated
     np.testing.assert_allclose(info["torque_sent"], env.backend.sim.data.ctrl)
     assert info["distance"] == pytest.approx(
-        np.linalg.norm(observation[14:] - env.task.target_points.ravel()), abs=1e-5)
+        np.linalg.norm(observation[14:] - target_points(env.task).ravel()), abs=1e-5)
     env.close()
 
 

@@ -235,8 +235,8 @@ def test_the_contact_check_sees_the_object_on_the_fixture_and_not_above_it(task)
     import numpy as np
     from contact_diagnostics import contact_sim, touching_fixture
 
-    from robot_app.kinematics import ArmKinematics
-    from robot_app.scenes import load_scene_model
+    from robot_app.kinematics import ArmKinematics, target_points
+    from robot_app.robot.scenes import load_scene_model
     from robot_app.tasks import load_task
 
     spec = load_task(task)
@@ -247,7 +247,7 @@ def test_the_contact_check_sees_the_object_on_the_fixture_and_not_above_it(task)
     assert sim.model is not shared and shared.geom_margin[list(fixture)].max() == 0
 
     def touching(offset_m) -> bool:  # the object's points at their targets + offset (base frame)
-        q, _ = kinematics.inverse_kinematics(spec.target_points + np.asarray(offset_m),
+        q, _ = kinematics.inverse_kinematics(target_points(spec) + np.asarray(offset_m),
                                              spec.initial_q, tolerance_m=1e-6)
         return touching_fixture(sim, fixture, q, np.zeros(7))
 

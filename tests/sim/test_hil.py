@@ -23,9 +23,9 @@ from robot_app.hal.base import BackendState
 from robot_app.hal.can import frames
 from robot_app.hal.can.driver import COUNTER_NAMES
 from robot_app.hal.can.faults import FAULT_KINDS, FaultSpec
+from robot_app.hal.can.simulated import SIM_STATE_TIMEOUT_FLOOR_S, simulated_can_arm
 from robot_app.hal.mujoco import MujocoBackend
-from robot_app.hil import (SIM_STATE_TIMEOUT_FLOOR_S, SwayPolicy, run_hil_session,
-                           simulated_can_arm)
+from robot_app.hil import SwayPolicy, run_hil_session
 from robot_app.kinematics import ArmKinematics
 from robot_app.safety import SafetyLayer, SafetyLimits
 from robot_app.tasks import load_task

@@ -8,8 +8,8 @@ import pytest
 
 from robot_app.checks import REACH_TOLERANCE_M, solve_target_ik
 from robot_app.errors import KinematicsError
-from robot_app.kinematics import ArmKinematics, _reduced_arm_model
-from robot_app.sim import ArmSim
+from robot_app.kinematics import ArmKinematics, _reduced_arm_model, target_points
+from robot_app.robot.sim import ArmSim
 from robot_app.types import ARM_JOINT_NAMES
 
 
@@ -67,7 +67,7 @@ def test_each_target_is_reachable_within_the_joint_limits(task):
     assert residual <= REACH_TOLERANCE_M
     np.testing.assert_array_less(kin.lower - 1e-12, q)
     np.testing.assert_array_less(q, kin.upper + 1e-12)
-    assert np.linalg.norm(kin.fk_points(q) - task.target_points.ravel()) <= REACH_TOLERANCE_M
+    assert np.linalg.norm(kin.fk_points(q) - target_points(task).ravel()) <= REACH_TOLERANCE_M
 
 
 @pytest.mark.parametrize("bad_q, message", [

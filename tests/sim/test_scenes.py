@@ -7,12 +7,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from robot_app.assets import TIMESTEP_S, robot_spec, srdf_disabled_collision_pairs
-from robot_app.scenes import export_scene, load_scene_model, scene_spec
-from robot_app.sim import ArmSim
+from robot_app.kinematics import target_points
+from robot_app.robot.assets import TIMESTEP_S, robot_spec, srdf_disabled_collision_pairs
+from robot_app.robot.scenes import export_scene, load_scene_model, scene_spec
+from robot_app.robot.sim import ArmSim
+from robot_app.robot.urdf import arm_joint_limits
 from robot_app.tasks import load_task
 from robot_app.types import ARM_JOINT_NAMES
-from robot_app.urdf import arm_joint_limits
 
 
 def test_the_robot_has_exactly_the_seven_left_arm_joints_each_with_a_torque_motor():
@@ -58,7 +59,7 @@ def test_every_scene_has_the_object_and_target_sites(task):
         assert model.body_weldid[model.site(f"target_point_{i}").bodyid] == 0  # fixed in the world
     sim = ArmSim(task)
     sim.reset(task.initial_q)
-    np.testing.assert_allclose(sim.target_points(), task.target_points.ravel(), atol=1e-12)
+    np.testing.assert_allclose(sim.target_points(), target_points(task).ravel(), atol=1e-12)
 
 
 def test_every_scene_starts_without_contacts(task):

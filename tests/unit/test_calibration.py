@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import itertools
 import json
 import math
@@ -24,8 +23,8 @@ from robot_app.calibration import (
 from robot_app.config import validate_model
 from robot_app.errors import ConfigError, ShapeError
 from robot_app.paths import calibration_dir
+from robot_app.robot.urdf import arm_joint_limits
 from robot_app.types import ARM_JOINT_NAMES, N_JOINTS
-from robot_app.urdf import arm_joint_limits
 
 SHIPPED = ("sim", "pr2_left_arm.example")
 LIMIT_FIELDS = ("velocity_limit_rad_s", "torque_limit_nm", "gear_ratio", "torque_constant_nm_per_a")

@@ -11,10 +11,10 @@ from hypothesis import strategies as st
 
 from robot_app.calibration import load_calibration
 from robot_app.errors import SafetyError
+from robot_app.robot.urdf import arm_joint_limits
 from robot_app.safety import STAGE_NAMES, SafetyLayer, SafetyLimits
 from robot_app.tasks import load_task
 from robot_app.types import ARM_JOINT_NAMES, N_JOINTS, JointState
-from robot_app.urdf import arm_joint_limits
 
 LIMITED = [i for i, n in enumerate(ARM_JOINT_NAMES) if not arm_joint_limits()[n].continuous]
 CONTINUOUS = [i for i in range(N_JOINTS) if i not in LIMITED]

@@ -18,10 +18,11 @@ from hypothesis import strategies as st
 
 from robot_app.config import validate_model
 from robot_app.errors import ConfigError
+from robot_app.kinematics import target_points
 from robot_app.paths import tasks_dir
+from robot_app.robot.urdf import arm_joint_limits
 from robot_app.tasks import Task, available_tasks, load_task
 from robot_app.types import ARM_JOINT_NAMES, N_JOINTS
-from robot_app.urdf import arm_joint_limits
 
 SHIPPED = ("reach", "shape_matching", "lego_stacking")
 POSE_TASKS = ("shape_matching", "lego_stacking")  # targets given as object_xyz / object_rpy
@@ -255,7 +256,7 @@ def test_control_period_is_the_inverse_of_the_control_rate(name: str) -> None:
 @pytest.mark.parametrize("name", SHIPPED)
 def test_target_points_are_a_finite_rigid_copy_of_the_object_points(name: str) -> None:
     task = load_task(name)
-    points = task.target_points
+    points = target_points(task)
     assert points.shape == (3, 3) and np.all(np.isfinite(points))
     # Whether from FK (reach) or from the goal pose: a rigid motion keeps every distance.
     np.testing.assert_allclose(pairwise_distances(points), pairwise_distances(task.object.points), atol=1e-9)
@@ -266,7 +267,7 @@ def test_pose_target_points_are_the_goal_pose_applied_to_the_object_points(name:
     task, target = load_task(name), task_data(name)["target"]
     rotation = rpy_matrix(*target.get("object_rpy", (0.0, 0.0, 0.0)))
     expected = np.asarray(task_data(name)["object"]["points"]) @ rotation.T + np.asarray(target["object_xyz"])
-    np.testing.assert_allclose(task.target_points, expected, atol=1e-12)
+    np.testing.assert_allclose(target_points(task), expected, atol=1e-12)
 
 
 _angle = st.floats(-math.pi, math.pi)
@@ -282,14 +283,14 @@ def test_goal_pose_follows_the_urdf_rpy_convention_rz_ry_rx(xyz: tuple, rpy: tup
     data["object"]["points"] = [list(p) for p in points]
     task = validate_model(Task, data, "hypothesis")
     expected = np.asarray(points) @ rpy_matrix(*rpy).T + np.asarray(xyz)
-    np.testing.assert_allclose(task.target_points, expected, atol=1e-12)
+    np.testing.assert_allclose(target_points(task), expected, atol=1e-12)
 
 
 def test_object_rpy_defaults_to_no_rotation(bad_dir: Path) -> None:
     data = task_data("lego_stacking")
     data["target"] = {"object_xyz": [0.5, 0.1, 0.7]}
     task = load_task(write(bad_dir, data))
-    np.testing.assert_allclose(task.target_points, np.asarray(data["object"]["points"]) + [0.5, 0.1, 0.7])
+    np.testing.assert_allclose(target_points(task), np.asarray(data["object"]["points"]) + [0.5, 0.1, 0.7])
 
 
 # --- malformed files: each is one ConfigError naming the file and the field -------------------
@@ -682,7 +683,7 @@ def test_any_value_in_any_field_either_loads_a_sound_task_or_is_a_config_error(
     assert np.all(outcome.torque_limits > 0) and np.all(outcome.torque_limits <= efforts)
     assert 0 < outcome.control.horizon_steps <= 10_000 and math.isfinite(outcome.control_period_s)
     if outcome.target_q is None:  # the pose target is pure numpy; FK targets are covered above
-        assert np.all(np.isfinite(outcome.target_points))
+        assert np.all(np.isfinite(target_points(outcome)))
 
 
 @pytest.mark.parametrize("frame", ["l_gripper_tool_frme", "", "world"])

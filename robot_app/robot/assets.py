@@ -32,8 +32,8 @@ import numpy as np
 from robot_app.config import FiniteFloat, FrozenModel, load_toml_model
 from robot_app.errors import AssetError
 from robot_app.paths import models_dir
+from robot_app.robot.urdf import arm_joint_limits, resolve_package_uri, srdf_path, urdf_path
 from robot_app.types import ARM_JOINT_NAMES
-from robot_app.urdf import arm_joint_limits, resolve_package_uri, srdf_path, urdf_path
 
 TIMESTEP_S = 0.002  # physics step (s); 50 steps per 10 Hz control period
 MUJOCO_COMPILER_OPTIONS = (

@@ -32,7 +32,7 @@ from robot_app.calibration import Calibration, load_calibration
 from robot_app.errors import ConfigError
 from robot_app.hal.can import frames
 from robot_app.hal.can.frames import ArmCommand, DriveFault, MalformedFrame
-from robot_app.sim import ArmSim
+from robot_app.robot.sim import ArmSim
 from robot_app.tasks import Task, load_task
 from robot_app.types import ARM_JOINT_NAMES, N_JOINTS
 

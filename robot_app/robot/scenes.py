@@ -1,4 +1,4 @@
-"""Task scenes: the PR2 model of robot_app.assets plus the task's fixture, held object and sites.
+"""Task scenes: the PR2 model of robot_app.robot.assets plus the task's fixture, held object and sites.
 
 Each scene has sites `object_point_0..2` (on the held object) and `target_point_0..2` (their
 targets, fixed in the world). For shape_matching and lego_stacking the fixture is placed so that
@@ -14,9 +14,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from robot_app.assets import robot_spec
-from robot_app.kinematics import se3_from_xyz_rpy
+from robot_app.kinematics import se3_from_xyz_rpy, target_points
 from robot_app.paths import models_dir
+from robot_app.robot.assets import robot_spec
 from robot_app.tasks import LegoStackingScene, ShapeMatchingScene, Task
 
 HELD_OBJECT_BODY = "held_object"
@@ -124,7 +124,7 @@ def scene_spec(task: Task) -> mujoco.MjSpec:
 
     for i, point in enumerate(obj.points):
         held.add_site(name=f"object_point_{i}", pos=point, size=(0.008, 0, 0), rgba=(0, 0.8, 0, 1))
-    for i, point in enumerate(task.target_points):
+    for i, point in enumerate(target_points(task)):
         world.add_site(name=f"target_point_{i}", pos=point, size=(0.008, 0, 0),
                        rgba=(0.9, 0.1, 0.1, 0.6))
     return spec

@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 
 from robot_app.errors import ShapeError
-from robot_app.scenes import load_scene_model
+from robot_app.robot.scenes import load_scene_model
 from robot_app.tasks import Task
 from robot_app.types import ARM_JOINT_NAMES, N_JOINTS, N_POINTS
 

@@ -1,0 +1,145 @@
+"""The argument parser of every command."""
+
+from __future__ import annotations
+
+import argparse
+
+from robot_app.cli.args import _nonnegative_int, _positive_float, _positive_int, _positive_seconds
+from robot_app.cli.learn import _cmd_eval, _cmd_gym, _cmd_resume, _cmd_run
+from robot_app.cli.tools import (_cmd_demo, _cmd_hil, _cmd_models_build, _cmd_panel, _cmd_sim_node,
+                                 _cmd_tasks_check, _cmd_tasks_list)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="robot-app",
+        description="Teach a PR2 arm contact-rich skills with asynchronous model-based RL.",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    models = commands.add_parser("models", help="the PR2 MuJoCo model and task scenes")
+    models_commands = models.add_subparsers(dest="models_command", required=True)
+    build = models_commands.add_parser("build", help="export the model and scenes as MJCF")
+    build.add_argument("--out", help="output folder (default: models/pr2/build)")
+    build.set_defaults(handler=_cmd_models_build)
+
+    tasks = commands.add_parser("tasks", help="task definitions in tasks/")
+    tasks_commands = tasks.add_subparsers(dest="tasks_command", required=True)
+    tasks_commands.add_parser("list", help="list the tasks").set_defaults(handler=_cmd_tasks_list)
+    check = tasks_commands.add_parser("check", help="validate a task file and its target")
+    check.add_argument("task", help="a task name in tasks/ or a path to a .toml file")
+    check.add_argument("--json", action="store_true", help="print the report as JSON")
+    check.set_defaults(handler=_cmd_tasks_check)
+
+    run = commands.add_parser("run", help="learn a task (asynchronous MB-MPO on MuJoCo by default)")
+    run.add_argument("task", help="a task name in tasks/ or a path")
+    run.add_argument("--mode", choices=("async", "sequential"), default="async")
+    run.add_argument("--algo", choices=("mbmpo", "metrpo", "meppo"), default="mbmpo")
+    run.add_argument("--runtime", choices=("local", "ray"), default="local",
+                     help="async: worker processes on this machine, or Ray actors")
+    run.add_argument("--address", default=None,
+                     help="ray: 'auto' or HOST:PORT of a running cluster (default: start one)")
+    run.add_argument("--backend", choices=("mujoco", "can"), default=None,
+                     help="async: the arm (default mujoco; can needs --calibration)")
+    run.add_argument("--calibration", default=None, help="CAN backend calibration name or path")
+    run.add_argument("--pacing", choices=("realtime", "fast"), default=None,
+                     help="MuJoCo pacing (async default realtime, sequential default fast)")
+    run.add_argument("--time-scale", type=_positive_float, default=None,
+                     help="robot seconds per wall second in realtime pacing (default 1)")
+    run.add_argument("--trajectories", type=int, default=None,
+                     help="async: stop after this many trajectories (default 100)")
+    run.add_argument("--budget-s", type=_positive_float, default=None,
+                     help="stop after this much training robot time (s, default 600)")
+    run.add_argument("--data-workers", type=int, default=None, help="async: arms collecting")
+    run.add_argument("--eval-episodes", type=int, default=None,
+                     help="async: episodes per evaluation on a simulated arm (0: none)")
+    run.add_argument("--no-stop-on-success", action="store_true",
+                     help="keep learning after an evaluation meets the success rate")
+    run.add_argument("--learning-order", choices=("interleaved", "in_order"), default=None,
+                     help="async: in_order fits the model to early stopping, then takes "
+                          "--policy-steps policy steps on it, in turns, while the arm collects "
+                          "(the seed paper's partially asynchronous mode; default interleaved)")
+    run.add_argument("--collection-batch", type=_positive_int, default=None,
+                     help="async: the arm takes a new policy at most every N trajectories "
+                          "(default 1, the latest before each one)")
+    run.add_argument("--iterations", type=int, default=30, help="sequential: rounds")
+    run.add_argument("--rollouts", type=int, default=5, help="sequential: N rollouts per round")
+    run.add_argument("--epochs", type=_positive_int, default=50,
+                     help="sequential and async in_order: E max model epochs per fit")
+    run.add_argument("--policy-steps", type=_positive_int, default=5,
+                     help="sequential and async in_order: G policy steps per fit")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
+    run.add_argument("--runs-dir", default=None, help="where run folders go (default: runs/)")
+    run.set_defaults(handler=_cmd_run)
+
+    resume = commands.add_parser("resume", help="continue an asynchronous run from its folder")
+    resume.add_argument("run", help="the run folder (runs/<time>-<task>-async)")
+    resume.add_argument("--trajectories", type=int, default=None,
+                        help="new total trajectory budget (default: the saved one)")
+    resume.add_argument("--budget-s", type=_positive_float, default=None,
+                        help="new total robot-time budget (s)")
+    resume.add_argument("--runtime", choices=("local", "ray"), default=None)
+    resume.add_argument("--address", default=None)
+    resume.set_defaults(handler=_cmd_resume)
+
+    evaluate = commands.add_parser("eval", help="evaluate a run's policy; video and plot")
+    evaluate.add_argument("run", help="the run folder")
+    evaluate.add_argument("--episodes", type=_nonnegative_int, default=10,
+                          help="deterministic episodes on the simulated arm (default 10; 0: "
+                               "only the learning curves)")
+    evaluate.add_argument("--no-video", action="store_true", help="skip the episode video")
+    evaluate.add_argument("--no-plot", action="store_true", help="skip the learning-curve plot")
+    evaluate.add_argument("--json", action="store_true", help="print the report as JSON")
+    evaluate.set_defaults(handler=_cmd_eval)
+
+    demo = commands.add_parser("demo", help="one scripted episode per task, headless on MuJoCo")
+    demo.add_argument("tasks", nargs="*", help="task names or paths (default: all in tasks/)")
+    demo.add_argument("--seed", type=int, default=None, help="seed for the reset noise")
+    demo.add_argument("--json", action="store_true", help="print results as JSON")
+    demo.set_defaults(handler=_cmd_demo)
+
+    panel = commands.add_parser("panel", help="the operator panel in a browser (viser)")
+    panel.add_argument("--host", default="127.0.0.1",
+                       help="interface to bind (default loopback; any other needs a token)")
+    panel.add_argument("--port", type=int, default=8080)
+    panel.add_argument("--token", default=None,
+                       help="access token (default: none on loopback, else a random one)")
+    panel.add_argument("--runs-dir", default=None, help="run folders (default: runs/)")
+    panel.set_defaults(handler=_cmd_panel)
+
+    gym_cmd = commands.add_parser("gym", help="the model-based learner on a gymnasium env")
+    gym_cmd.add_argument("env_id", help="a registered gymnasium env id, e.g. Reacher-v5")
+    gym_cmd.add_argument("--reward", default=None, metavar="MODULE:FUNCTION",
+                         help="batched reward (obs, action, next_obs) -> reward of torch tensors "
+                              "(default: the built-in one of the env; Reacher-v5 has one)")
+    gym_cmd.add_argument("--algo", choices=("mbmpo", "metrpo", "meppo"), default="mbmpo")
+    gym_cmd.add_argument("--env-steps", type=_positive_int, default=5000, help="collection budget")
+    gym_cmd.add_argument("--eval-episodes", type=_positive_int, default=5)
+    gym_cmd.add_argument("--seed", type=int, default=0)
+    gym_cmd.add_argument("--out", default=None, help="folder for policy.pt and history.json")
+    gym_cmd.add_argument("--json", action="store_true", help="one JSON line per iteration")
+    gym_cmd.set_defaults(handler=_cmd_gym)
+
+    hil = commands.add_parser("hil", help="run the CAN driver against simulated drives (HIL)")
+    hil.add_argument("--task", default="reach", help="task name or path (default: reach)")
+    hil.add_argument("--seconds", type=_positive_seconds, default=5.0, help="wall seconds (default 5)")
+    hil.add_argument("--inject", default=None, metavar="SPEC",
+                     help="faults, e.g. drop=0.1,corrupt=0.05,delay=0.02,duplicate=0.05,"
+                          "reorder=0.05,silence=l_wrist_roll_joint,seed=1")
+    hil.add_argument("--calibration", default="sim", help="calibration name or path (default sim)")
+    hil.add_argument("--seed", type=int, default=0)
+    hil.add_argument("--json", action="store_true", help="print the report as JSON")
+    hil.set_defaults(handler=_cmd_hil)
+
+    node = commands.add_parser("sim-node", help="simulated motor controllers on a CAN bus")
+    node.add_argument("--task", default="reach", help="task whose scene to simulate")
+    node.add_argument("--calibration", default="sim",
+                      help="calibration whose [bus] to use (python-can interface, channel, bitrate)")
+    node.add_argument("--seconds", type=_positive_seconds, default=None,
+                      help="stop after this many seconds (default: until Ctrl-C)")
+    node.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    node.set_defaults(handler=_cmd_sim_node)
+    return parser
+
+

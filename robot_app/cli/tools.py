@@ -1,0 +1,140 @@
+"""The other commands: models build, tasks list/check, demo, panel, hil and sim-node."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from robot_app.cli.args import EXIT_BAD_INPUT
+
+
+def _cmd_models_build(args: argparse.Namespace) -> int:
+    from robot_app.paths import models_dir
+    from robot_app.robot.assets import robot_spec
+    from robot_app.robot.scenes import export_scene
+    from robot_app.tasks import available_tasks, load_task
+
+    out = Path(args.out) if args.out else models_dir() / "build"
+    out.mkdir(parents=True, exist_ok=True)
+    robot = out / "pr2_left_arm.xml"
+    robot.write_text(robot_spec().to_xml(), encoding="utf-8")
+    print(f"wrote {robot}")
+    for name in available_tasks():
+        print(f"wrote {export_scene(load_task(name), out)}")
+    print("note: MJCF export rounds to 6 significant digits; robot_app itself builds the exact "
+          "model in memory from example-robot-data on every load.")
+    return 0
+
+
+def _cmd_tasks_list(args: argparse.Namespace) -> int:
+    from robot_app.tasks import available_tasks, load_task
+
+    for name in available_tasks():
+        task = load_task(name)
+        print(f"{name:16s} horizon {task.control.horizon_steps:3d} steps at "
+              f"{task.control.rate_hz:g} Hz, success < {task.success_threshold_m:g} m  "
+              f"{task.description}")
+    return 0
+
+
+def _cmd_tasks_check(args: argparse.Namespace) -> int:
+    from robot_app.checks import REACH_TOLERANCE_M, check_task
+    from robot_app.tasks import load_task
+
+    report = check_task(load_task(args.task))
+    if args.json:
+        print(json.dumps(report.as_dict(), indent=2))
+    else:
+        print(f"{report.task}: valid")
+        verdict = "reachable" if report.target_reachable else "NOT reachable"
+        print(f"  target {verdict} (IK residual {report.ik_residual_m:.2e} m, "
+              f"tolerance {REACH_TOLERANCE_M:g} m)")
+        print(f"  start distance {report.start_distance_m:.4f} m, "
+              f"success threshold {report.success_threshold_m:g} m")
+        print(f"  contacts at the initial configuration: {report.contacts_at_start}")
+    if not report.target_reachable:
+        print(f"error: the target of {report.task} is not reachable within the joint limits; "
+              "move the target or the fixture closer to the arm", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from robot_app.scripted import run_scripted_episode
+    from robot_app.tasks import available_tasks, load_task
+
+    names = args.tasks or available_tasks()
+    results = [run_scripted_episode(load_task(name), seed=args.seed) for name in names]
+    if args.json:
+        print(json.dumps([r.__dict__ for r in results], indent=2))
+        return 0
+    print("scripted episode per task (gymnasium env -> control loop -> safety layer -> MuJoCo, "
+          "10 Hz torque control; the learner replaces it)")
+    print(f"{'task':16s} {'start d (m)':>12s} {'final d (m)':>12s} {'threshold':>10s} "
+          f"{'robot time':>10s}  result")
+    for r in results:
+        threshold = load_task(r.task).success_threshold_m
+        print(f"{r.task:16s} {r.start_distance_m:12.4f} {r.final_distance_m:12.4f} "
+              f"{threshold:10.4f} {r.robot_time_s:9.1f}s  {'success' if r.success else 'miss'}")
+    return 0
+
+
+def _cmd_panel(args: argparse.Namespace) -> int:
+    import time
+
+    from robot_app.panel.app import is_loopback, resolve_token, serve
+    from robot_app.panel.session import PanelSession
+    from robot_app.paths import project_root
+
+    token = resolve_token(args.host, args.token)
+    session = PanelSession(Path(args.runs_dir or project_root() / "runs"))
+    panel = serve(session, args.host, args.port, token)
+    print(f"robot_app panel on {panel.url}  (operator log: {session.log_path})", flush=True)
+    if not is_loopback(args.host):
+        print(f"warning: the panel listens on {args.host}, not only this machine; anyone who can "
+              f"reach port {panel.port} sees the page, and only the token opens it", flush=True)
+    if token is not None:
+        print(f"access token: {token}", flush=True)
+    print("Ctrl-C stops the panel (and any run it started, after it saved)", flush=True)
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        panel.close()
+    return 0
+
+
+def _cmd_hil(args: argparse.Namespace) -> int:
+    from robot_app.hil import run_hil_session
+
+    report = run_hil_session(task=args.task, seconds=args.seconds, inject=args.inject,
+                             calibration=args.calibration, seed=args.seed)
+    if args.json:
+        print(json.dumps(report, indent=2, default=str))
+        return 0
+    print(f"HIL session: {args.task}, {args.seconds:g} s, CAN driver <-> virtual bus <-> "
+          f"simulated drives (MuJoCo){', injecting ' + args.inject if args.inject else ''}")
+    for section, values in report.items():
+        if isinstance(values, dict):
+            shown = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                              for k, v in values.items())
+            print(f"  {section}: {shown}")
+        else:
+            print(f"  {section}: {values}")
+    return 0
+
+
+def _cmd_sim_node(args: argparse.Namespace) -> int:
+    from robot_app.hal.can.sim_node import run_sim_node
+
+    print(f"simulated drives for {args.task} on the bus of calibration {args.calibration!r} "
+          f"({'until Ctrl-C' if args.seconds is None else f'{args.seconds:g} s'})", flush=True)
+    counters = run_sim_node(args.task, args.calibration, args.seconds, mode=args.mode)
+    print(json.dumps(counters, indent=2))
+    return 0
+
+

@@ -1,0 +1,147 @@
+"""A run folder's policy, its deterministic evaluation episodes, and all of evaluate_run."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from robot_app.errors import ConfigError
+from robot_app.evaluation.plots import PLOT_NAME, _threshold, plot_learning_curves
+from robot_app.evaluation.run_policy import episode_seeds, load_policy, read_run_config  # noqa: F401
+from robot_app.evaluation.video import VIDEO_NAME, record_episode_video
+from robot_app.runs import RunError, write_json
+from robot_app.tasks import load_task
+
+EVAL_DIR = "eval"
+REPORT_NAME = "eval.json"
+
+
+# --- 1. deterministic episodes -----------------------------------------------------------------
+
+
+@dataclass
+class EvalReport:
+    """Deterministic episodes of a run's policy on a simulated arm (distances in m)."""
+
+    run_dir: str
+    task: str
+    mode: str
+    policy_version: int
+    policy_steps: int
+    episodes: int
+    seed: int
+    success_threshold_m: float
+    horizon_steps: int
+    seeds: list[int] = field(default_factory=list)
+    final_distances_m: list[float] = field(default_factory=list)
+    successes: list[bool] = field(default_factory=list)
+    returns: list[float] = field(default_factory=list)
+    steps: list[int] = field(default_factory=list)
+    median_final_distance_m: float = float("nan")
+    success_rate: float = float("nan")
+    mean_return: float = float("nan")
+    wall_s: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10,
+                               seed: int = 0) -> EvalReport:
+    """Run `episodes` deterministic episodes of run_dir's policy checkpoint (MuJoCo, fast).
+
+    Success is the env's: final distance (norm of the 9-vector of point errors, m) below the
+    task's success_threshold_m. Raises RunError (see load_policy) and ConfigError (a ValueError)
+    for episodes < 1.
+    """
+    from robot_app.env import PR2Env
+    from robot_app.learning.sequential import collect_rollout
+
+    if episodes < 1:
+        raise ConfigError(f"episodes must be >= 1, got {episodes}")
+    policy, info = load_policy(run_dir)
+    task = load_task(info["task"])
+    report = EvalReport(run_dir=str(run_dir), task=task.name, mode=info["mode"],
+                        policy_version=info["version"], policy_steps=info["steps"],
+                        episodes=episodes, seed=seed,
+                        success_threshold_m=float(task.success_threshold_m),
+                        horizon_steps=int(task.control.horizon_steps),
+                        seeds=episode_seeds(seed, episodes))
+    started = time.monotonic()
+    env = PR2Env(task, pacing="fast")
+    try:
+        for episode_seed in report.seeds:
+            rollout = collect_rollout(env, lambda obs: policy.act(obs, deterministic=True),
+                                      seed=episode_seed)
+            report.final_distances_m.append(float(rollout["final_distance"]))
+            report.successes.append(bool(rollout["success"]))
+            report.returns.append(float(rollout["return"]))
+            report.steps.append(int(len(rollout["obs"])))
+    finally:
+        env.close()
+    report.wall_s = time.monotonic() - started
+    report.median_final_distance_m = float(np.median(report.final_distances_m))
+    report.success_rate = float(np.mean(report.successes))
+    report.mean_return = float(np.mean(report.returns))
+    return report
+
+
+# --- 4. all of it ------------------------------------------------------------------------------
+
+
+def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, plot: bool = True,
+                 seed: int = 0) -> dict:
+    """Episodes, video and plot of a run folder, written to run_dir/eval/; a JSON-able dict.
+
+    The dict holds every EvalReport field at the top level (task, policy_version,
+    median_final_distance_m, success_rate, success_threshold_m, final_distances_m, ...; None
+    when episodes is 0), "video" (the GIF's path or None), "video_mp4", "plot" (the PNG's path
+    or None), "report" (the eval.json path), "video_info", "plot_info" and "notes". It is also
+    written to run_dir/eval/eval.json.
+
+    episodes 0 with video=False plots the curves only, which works for a run without a policy
+    checkpoint. Raises RunError (no such run, no checkpoint when episodes or video need it, no
+    metrics when only the plot is asked for) and RenderError (no offscreen OpenGL).
+    """
+    run_dir = Path(run_dir)
+    mode, config, status = read_run_config(run_dir)
+    out = run_dir / EVAL_DIR
+    notes: list[str] = []
+    result: dict = {"run_dir": str(run_dir), "mode": mode, "task": config.get("task"),
+                    "state": status.get("state", "unknown")}
+    if episodes > 0:
+        report = evaluate_policy_checkpoint(run_dir, episodes=episodes, seed=seed)
+        result.update(report.to_dict())
+    else:
+        if episodes < 0:
+            raise ConfigError(f"episodes must be >= 0, got {episodes}")
+        for key in ("policy_version", "median_final_distance_m", "success_rate",
+                    "success_threshold_m"):
+            result[key] = None
+        threshold = _threshold(config)
+        result["success_threshold_m"] = threshold
+    out.mkdir(parents=True, exist_ok=True)
+    result["video"] = result["video_mp4"] = result["video_info"] = None
+    if video:
+        info = record_episode_video(run_dir, None, out / VIDEO_NAME, seed=seed)
+        result.update(video=info.path, video_mp4=info.mp4_path, video_info=info.to_dict())
+        notes += info.notes
+        if result.get("policy_version") is None:
+            result["policy_version"] = load_policy(run_dir)[1]["version"]
+    result["plot"] = result["plot_info"] = None
+    if plot:
+        try:
+            plotted = plot_learning_curves(run_dir, out / PLOT_NAME)
+            result.update(plot=plotted["path"], plot_info=plotted)
+        except RunError as exc:
+            if episodes == 0 and not video:
+                raise  # the plot was all that was asked for
+            notes.append(f"no plot: {exc}")
+    result["notes"] = notes
+    result["report"] = str(out / REPORT_NAME)
+    write_json(out / REPORT_NAME, result)
+    return json.loads(json.dumps(result, default=str))
