@@ -83,6 +83,11 @@ class Backend(ABC):
         torques = np.asarray(command.torques, dtype=float)
         if torques.shape != (N_JOINTS,) or not np.all(np.isfinite(torques)):
             raise TypeError(f"SafeCommand torques must be 7 finite values, got {torques}")
+        # Defense in depth: the limits the safety layer sealed into the command, checked again
+        # at the last step before the wire (NaN limits compare False and refuse too).
+        if not (np.abs(torques) <= np.asarray(command.torque_limit_nm, dtype=float)).all():
+            raise TypeError(f"SafeCommand torques {torques} N·m exceed the limits sealed into it "
+                            f"({command.torque_limit_nm} N·m); refused")
         self._guarded(lambda: self._write(command))
         self.writes += 1
 

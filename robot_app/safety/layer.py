@@ -174,7 +174,7 @@ class SafetyLayer:
 
     def _record(self, tau: np.ndarray, stages: tuple[str, ...], zero_reason: str, enable: bool,
                 now: float) -> SafeCommand:
-        command = seal_command(tau, stages, zero_reason, enable)
+        command = seal_command(tau, stages, zero_reason, enable, self.limits.torque_limit_nm)
         last = command.torques.copy()
         last.flags.writeable = False
         self._last, self._last_time = last, now
