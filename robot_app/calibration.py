@@ -18,6 +18,7 @@ an exact (algebraic) inverse on the same object.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from functools import cached_property
 from pathlib import Path
@@ -25,8 +26,8 @@ from typing import Annotated, Any
 
 import can.interfaces
 import numpy as np
-from pydantic import (BeforeValidator, Field, ValidationInfo, create_model, field_validator,
-                      model_validator)
+from pydantic import (AfterValidator, BeforeValidator, Field, Strict, ValidationInfo, create_model,
+                      field_validator, model_validator)
 from pydantic_core import PydanticCustomError
 
 from robot_app.config import FiniteFloat, FrozenModel, PositiveFloat, load_toml_model
@@ -75,26 +76,68 @@ def _interface(value: Any) -> str:
 NonEmptyStr = Annotated[str, Field(min_length=1, pattern=r"\S")]
 
 
+# s. A joint whose newest state is older than the state timeout is a fault; above a few 10 Hz
+# control periods the arm would move blind for that long before the driver noticed.
+MAX_STATE_TIMEOUT_S = 0.3
+MAX_HEARTBEAT_PERIOD_S = 1.0  # s
+# Plausible drive parameters (a typo of a few orders of magnitude, e.g. 1e300, is refused).
+GEAR_RATIO_RANGE = (0.01, 1000.0)  # motor rad per joint rad
+TORQUE_CONSTANT_RANGE_NM_PER_A = (1e-3, 100.0)  # motor N·m per A
+
+# Numbers must be written as numbers: Strict refuses `true` and "0.05" (pydantic would otherwise
+# turn them into 1.0 and 0.05 without a word); ints are fine for floats.
+StrictPositive = Annotated[PositiveFloat, Strict()]
+StrictFinite = Annotated[FiniteFloat, Strict()]
+
+
+def _in_range(low: float, high: float, unit: str) -> Any:
+    return Annotated[float, Strict(), AfterValidator(_range_check(low, high, unit))]
+
+
+def _range_check(low: float, high: float, unit: str):
+    def check(value: float) -> float:
+        if not (math.isfinite(value) and low <= value <= high):
+            raise ValueError(f"must be a number in {low:g}..{high:g} {unit}, got {value!r}")
+        return value
+
+    return check
+
+
 class BusConfig(FrozenModel):
     """How to reach the drives: a python-can bus plus the state-freshness rules."""
 
     interface: Annotated[str, BeforeValidator(_interface)]  # python-can interface name
     channel: NonEmptyStr  # e.g. "can0" (socketcan) or "robot_app_sim" (virtual)
     bitrate: Annotated[int, _int_in(CAN_BITRATES)]  # bit/s
-    state_timeout_s: PositiveFloat = 0.05  # s; a joint whose newest state is older is a fault
-    heartbeat_period_s: PositiveFloat = 0.1  # s; host-to-drive heartbeat period
+    # s; a joint whose newest state is older is a fault (0 < it <= MAX_STATE_TIMEOUT_S)
+    state_timeout_s: _in_range(1e-4, MAX_STATE_TIMEOUT_S, "s") = 0.05
+    heartbeat_period_s: _in_range(1e-3, MAX_HEARTBEAT_PERIOD_S, "s") = 0.1  # host-to-drive
+    # s; the drives' own command watchdog (set in their firmware): without a command or a
+    # heartbeat for this long an enabled drive trips to zero torque. The heartbeat must beat
+    # faster, or a healthy host would trip its drives.
+    drive_watchdog_s: _in_range(1e-3, 5.0, "s") = 0.25
+
+    @model_validator(mode="after")
+    def _heartbeat_faster_than_the_drive_watchdog(self) -> BusConfig:
+        if not self.heartbeat_period_s < self.drive_watchdog_s:
+            raise PydanticCustomError(
+                "heartbeat_too_slow",
+                "heartbeat_period_s = {hb} s must be shorter than drive_watchdog_s = {wd} s "
+                "(the drives trip when no heartbeat comes for drive_watchdog_s)",
+                {"hb": self.heartbeat_period_s, "wd": self.drive_watchdog_s})
+        return self
 
 
 class JointCalibration(FrozenModel):
     """One joint's drive calibration and limits (see the module docstring for conventions)."""
 
-    zero_offset_rad: FiniteFloat  # motor rad: motor reading at the URDF zero
+    zero_offset_rad: StrictFinite  # motor rad: motor reading at the URDF zero
     direction: Annotated[int, _int_in((1, -1))]  # +1: motor and joint turn the same way
-    gear_ratio: PositiveFloat  # motor rad per joint rad
-    torque_constant_nm_per_a: PositiveFloat  # motor N·m per A
+    gear_ratio: _in_range(*GEAR_RATIO_RANGE, "motor rad per joint rad")
+    torque_constant_nm_per_a: _in_range(*TORQUE_CONSTANT_RANGE_NM_PER_A, "N·m/A")  # motor side
     can_node_id: Annotated[int, BeforeValidator(_node_id)]  # 1..0x7F, unique on the bus
-    velocity_limit_rad_s: PositiveFloat  # joint rad/s, <= URDF velocity
-    torque_limit_nm: PositiveFloat  # joint N·m, <= URDF effort
+    velocity_limit_rad_s: StrictPositive  # joint rad/s, <= URDF velocity
+    torque_limit_nm: StrictPositive  # joint N·m, <= URDF effort
 
 
 class _JointsBase(FrozenModel):

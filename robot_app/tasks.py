@@ -258,7 +258,9 @@ class Initial(FrozenModel):
 
 
 class Control(FrozenModel):
-    rate_hz: Positive = 10.0
+    # Hz. Limits and watchdogs scale with the period: at 0.01 Hz the per-step torque rate
+    # limit would be 10,000 N·m and the watchdog 200 s, so the rate must be a real control rate.
+    rate_hz: Annotated[float, Strict(), Field(ge=1.0, le=1000.0)] = 10.0
     horizon_steps: Annotated[int, Strict(), Field(gt=0, le=10_000)]
     torque_limits_nm: TorqueLimits  # N·m, per joint, never above the URDF effort
 

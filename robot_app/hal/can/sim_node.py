@@ -53,15 +53,18 @@ class SimMotorNode:
         bus: an open python-can bus (tests); None opens can.Bus(interface, channel, bitrate)
             from calibration.bus on start() and shuts it down on stop().
         mode: "realtime" or "lockstep" (see the module docstring).
-        watchdog_s: s without a command after which an enabled drive trips (realtime).
+        watchdog_s: s without a command after which an enabled drive trips (realtime); None:
+            the calibration's bus.drive_watchdog_s, as real drives are configured.
         state_rate_hz: JointState publishing rate in realtime mode.
     """
 
     def __init__(self, task: Task | str, calibration: Calibration, bus: can.BusABC | None = None,
-                 *, mode: str = "realtime", watchdog_s: float = 0.25,
+                 *, mode: str = "realtime", watchdog_s: float | None = None,
                  state_rate_hz: float = 100.0) -> None:
         if mode not in MODES:
             raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
+        if watchdog_s is None:
+            watchdog_s = calibration.bus.drive_watchdog_s
         for what, value in (("watchdog_s", watchdog_s), ("state_rate_hz", state_rate_hz)):
             if not (np.isfinite(value) and value > 0):
                 raise ConfigError(f"{what} must be a finite number > 0, got {value!r}")
