@@ -18,6 +18,12 @@ Part 2, --success: training robot time until the evaluation success rate reaches
 each iteration), per seed, up to --budget-s of robot time.
 
 Exit status 0 whatever the outcome: a benchmark reports.
+
+The first line printed is the CPU (robot_app.cpu.header(); threads: this process's, which the
+sequential mode learns with; each async worker uses AsyncConfig.torch_threads, 1). Both modes
+learn in float32. --quick: 10 trajectories at time scale 10 (30 s of robot time, 3 s of
+collection wall time per mode); the learning between the sequential iterations, process start-up
+and the final evaluations come on top of that.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from pathlib import Path
 
 from _timing import write_json
 
+from robot_app import cpu
 from robot_app.evaluation import evaluate_policy_checkpoint
 from robot_app.learning.runtime import LocalRuntime
 from robot_app.learning.sequential import SequentialConfig, train_sequential
@@ -97,6 +104,7 @@ def main() -> None:
                              "on pacing: benchmarks/bench_learning.py measures it fast)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
+    print(cpu.header(), flush=True)
     if args.quick:
         args.trajectories, args.time_scale = 10, 10.0
     out = Path(args.out or tempfile.mkdtemp(prefix="bench_async-"))

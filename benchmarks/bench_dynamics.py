@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_dynamics.py [--quick] [--json FILE] [--seed N]
 
-Data: random-torque episodes of the PR2 reach task in MuJoCo (robot_app.sim.ArmSim), so the
+Data: random-torque episodes of the PR2 reach task in MuJoCo (robot_app.robot.sim.ArmSim), so the
 losses are those of the real learning problem. For each hidden size, (500, 500, 500) (the seed
 paper's) and (200, 200, 200) (our default), it trains four variants side by side, one epoch of
 each in turn (A, B, C, ..., A, B, C, ...) so that a burst of load from elsewhere hits all alike:
@@ -10,6 +10,14 @@ a per-member loop of 5 nn.Sequential with their own Adam (the baseline), the bat
 float32, in bf16 autocast, and in bf16 with torch.compile. Every figure is a median over repeats;
 read the ratios (measured in the same run) rather than the absolute numbers. Goals are printed
 with PASS/MISS; the exit status is 0 either way. See benchmarks/README.md.
+
+The first line printed is the CPU (robot_app.cpu.header()). Every bf16 figure (the matmul peak,
+the bf16 and bf16 + compile trainers, bf16 imagination) needs native bf16 (AVX512_BF16 or AMX):
+on a CPU without it bf16 is emulated, hundreds of times slower than float32 (a quick run once
+stalled for minutes in the bf16 matmul), so those rows are skipped with a printed note and the
+float32 rows and their baselines still run. --quick: 2,220 transitions instead of 22,200, 3
+epochs instead of 8, 20 imagined steps instead of 200, 3 repeats, and no torch.compile (tens of
+seconds to compile); under 30 s on an AVX2-only 2-core CPU.
 """
 
 from __future__ import annotations
@@ -20,7 +28,6 @@ import platform
 import statistics
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -31,9 +38,10 @@ from rich.console import Console
 from rich.table import Table
 from torch import nn
 
+from robot_app import cpu
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
-from robot_app.sim import ArmSim
+from robot_app.robot.sim import ArmSim
 from robot_app.tasks import load_task
 from _timing import summary, time_interleaved, write_json  # noqa: E402
 
@@ -61,6 +69,20 @@ QUICK_COUNTS = Counts(transitions=2_220, epochs=3, matmul_repeats=3, imagine_ste
                       imagine_repeats=3, compile=False)
 
 
+def skipped_variants(counts: Counts, native_bf16: bool) -> list[str]:
+    """Notes on the variants this run leaves out, and why (printed, and kept in the JSON)."""
+    notes = []
+    if not native_bf16:
+        notes.append("bf16 skipped (matmul peak, batched bf16, bf16 imagination): "
+                     f"{cpu.bf16_refusal()}")
+    if not counts.compile:
+        notes.append("bf16 + torch.compile skipped: --quick never compiles (tens of seconds)")
+    elif not native_bf16:
+        notes.append("bf16 + torch.compile skipped: it would compile a bf16 graph on a CPU "
+                     "without native bf16")
+    return notes
+
+
 # --- machine -----------------------------------------------------------------------------------
 
 def busy_cores(seconds: float = 1.0) -> float | None:
@@ -81,18 +103,20 @@ def busy_cores(seconds: float = 1.0) -> float | None:
 
 # --- machine peak --------------------------------------------------------------------------------
 
-def bench_matmul(counts: Counts, n: int = 2048) -> dict:
-    """GFLOP/s of one (n, n) @ (n, n) torch.mm, float32 and under bf16 autocast."""
+def bench_matmul(counts: Counts, bf16: bool, n: int = 2048) -> dict:
+    """GFLOP/s of one (n, n) @ (n, n) torch.mm, float32 and (with `bf16`: only where native)
+    under bf16 autocast; bf16_gflops is None when not measured."""
     a, b = torch.randn(n, n), torch.randn(n, n)
 
-    def bf16():
+    def bf16_mm():
         with torch.autocast("cpu", dtype=torch.bfloat16):
             return torch.mm(a, b)
 
-    f32_s, bf16_s = time_interleaved([lambda: torch.mm(a, b), bf16], counts.matmul_repeats)
+    functions = [lambda: torch.mm(a, b)] + ([bf16_mm] if bf16 else [])
+    samples = time_interleaved(functions, counts.matmul_repeats)
     flop = 2.0 * n ** 3
-    return {"n": n, "float32_gflops": summary([flop / s / 1e9 for s in f32_s]),
-            "bf16_gflops": summary([flop / s / 1e9 for s in bf16_s])}
+    return {"n": n, "float32_gflops": summary([flop / s / 1e9 for s in samples[0]]),
+            "bf16_gflops": summary([flop / s / 1e9 for s in samples[1]]) if bf16 else None}
 
 
 # --- data ----------------------------------------------------------------------------------------
@@ -157,11 +181,15 @@ def _epoch_flop(hidden: tuple[int, ...], n_train: int) -> float:
 
 
 def bench_training(buffer: TransitionBuffer, hidden: tuple[int, ...], counts: Counts,
-                   seed: int) -> tuple[dict, dict[str, EnsembleTrainer]]:
+                   seed: int, bf16: bool) -> tuple[dict, dict[str, EnsembleTrainer]]:
+    """The loop baseline and the batched trainers, one epoch of each in turn; the bf16 ones
+    only with `bf16` (native bf16: DynamicsConfig refuses it elsewhere)."""
     variants: dict[str, object] = {}
     trainers: dict[str, EnsembleTrainer] = {}
-    flags = {"batched float32": dict(), "batched bf16": dict(bf16=True)}
-    if counts.compile:
+    flags: dict[str, dict] = {"batched float32": dict()}
+    if bf16:
+        flags["batched bf16"] = dict(bf16=True)
+    if bf16 and counts.compile:
         flags["batched bf16 + compile"] = dict(bf16=True, compile=True)
     for name, extra in flags.items():
         trainer = EnsembleTrainer(DynamicsConfig(hidden_sizes=hidden, batch_size=BATCH, seed=seed,
@@ -202,16 +230,17 @@ def bench_training(buffer: TransitionBuffer, hidden: tuple[int, ...], counts: Co
 # --- imagination ---------------------------------------------------------------------------------
 
 def bench_imagination(trainer: EnsembleTrainer, buffer: TransitionBuffer, counts: Counts,
-                      seed: int) -> dict:
+                      seed: int, bf16: bool) -> dict:
     """400 trajectories x imagine_steps of predict(), trajectory i on member i % K, random
-    actions, no policy; against predict_all() then row select (same rollouts, same run)."""
+    actions, no policy; against predict_all() then row select (same rollouts, same run). In
+    float32, and in bf16 too with `bf16` (only where native)."""
     generator = torch.Generator().manual_seed(seed)
     starts = torch.as_tensor(buffer.all_arrays()[0], dtype=torch.float32)
     start_obs = starts[torch.randint(len(starts), (TRAJECTORIES,), generator=generator)]
     actions = torch.rand(counts.imagine_steps, TRAJECTORIES, 7, generator=generator) * 2 - 1
     members, rows = torch.arange(TRAJECTORIES) % K, torch.arange(TRAJECTORIES)
     out = {}
-    for precision in ("float32", "bf16"):
+    for precision in ("float32", "bf16") if bf16 else ("float32",):
         model = trainer.model.frozen_copy()
         model.bf16 = precision == "bf16"
         finals = {}
@@ -282,8 +311,8 @@ def _goals(results: dict) -> dict[str, bool]:
     best = min((v["s_per_epoch"]["median"] * scale for v in fast), default=float("inf"))
     scaled = "" if scale == 1 else f" (scaled from {big['training']['n_train']:,})"
     epochs = results["meta"]["counts"]["epochs"]
-    imagined = {s: max(r["imagination"][p]["grouped_steps_per_s"]["median"]
-                       for p in ("float32", "bf16")) for s, r in results["sizes"].items()}
+    imagined = {s: max(v["grouped_steps_per_s"]["median"] for v in r["imagination"].values())
+                for s, r in results["sizes"].items()}
     default_f32 = small["imagination"]["float32"]["grouped_steps_per_s"]["median"]
     return {
         f"5x(500,500,500) epoch on 20k <= {EPOCH_GOAL_S:g} s{scaled}, {epochs}-epoch loss <= "
@@ -297,10 +326,11 @@ def _goals(results: dict) -> dict[str, bool]:
 
 def print_report(console: Console, results: dict) -> None:
     mm = results["matmul"]
+    bf16 = (f"bf16 {mm['bf16_gflops']['median']:.0f} GFLOP/s {_spread(mm['bf16_gflops'])}"
+            if mm["bf16_gflops"] else "bf16 not measured (no native bf16)")
     console.print(f"matmul {mm['n']}x{mm['n']}, {THREADS} threads: float32 "
                   f"{mm['float32_gflops']['median']:.0f} GFLOP/s {_spread(mm['float32_gflops'])},"
-                  f" bf16 {mm['bf16_gflops']['median']:.0f} GFLOP/s "
-                  f"{_spread(mm['bf16_gflops'])}; PR2 data: {results['data']['transitions']} "
+                  f" {bf16}; PR2 data: {results['data']['transitions']} "
                   f"transitions in {results['data']['wall_s']:.1f} s")
     peak = mm["float32_gflops"]["median"] * 1e9
     train = Table(title="Training: s per epoch (median of epochs 2..), loss = mean validation MSE "
@@ -341,6 +371,8 @@ def print_report(console: Console, results: dict) -> None:
                   f"time at {eq['s_per_epoch_ratio_500_over_200']:.2f}x cheaper epochs): loss "
                   f"{eq['loss_200']:.4f} ({eq['loss_200_over_500']:.2f}x)")
     meta = results["meta"]
+    for note in meta["skipped"]:
+        console.print(f"NOTE {note}")
     for goal, ok in meta["goals"].items():
         console.print(f"{_verdict(ok)}  {goal}")
     busy = meta["busy_cores_other_processes"]
@@ -362,28 +394,37 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     counts = QUICK_COUNTS if args.quick else DEFAULT_COUNTS
     torch.set_num_threads(THREADS)
+    console = Console(width=130)
+    console.print(cpu.header(), highlight=False)
+    native = cpu.native_bf16()
+    skipped = skipped_variants(counts, native)
+    for note in skipped:  # now, not only in the report: a reader waits minutes otherwise
+        console.print(f"NOTE {note}", highlight=False)
     started, busy_before = time.perf_counter(), busy_cores()
 
-    results: dict = {"matmul": bench_matmul(counts), "sizes": {}}
+    results: dict = {"matmul": bench_matmul(counts, native), "sizes": {}}
     buffer, data_s = pr2_buffer(counts.transitions, args.seed)
     results["data"] = {"task": "reach", "transitions": len(buffer), "wall_s": data_s}
     float32_trainers = {}
     for hidden in SIZES:
-        training, trainers = bench_training(buffer, hidden, counts, args.seed)
+        training, trainers = bench_training(buffer, hidden, counts, args.seed, native)
         float32_trainers[hidden] = trainers["batched float32"]
         results["sizes"][str(hidden)] = {
             "training": training,
-            "imagination": bench_imagination(float32_trainers[hidden], buffer, counts, args.seed)}
+            "imagination": bench_imagination(float32_trainers[hidden], buffer, counts, args.seed,
+                                             native)}
     results["equal_time"] = bench_equal_time(results, float32_trainers[SIZES[1]], counts)
     results["meta"] = {
         "quick": args.quick, "seed": args.seed, "counts": asdict(counts), "goals": {},
-        "threads": THREADS,
+        "threads": THREADS, "cpu": {**asdict(cpu.detect()), "native_bf16": native,
+                                    "header": cpu.header()},
+        "skipped": skipped,
         "busy_cores_other_processes": {"before": busy_before, "after": busy_cores()},
         "python": sys.version.split()[0], "torch": torch.__version__,
         "numpy": np.__version__, "platform": platform.platform(), "cpu_count": os.cpu_count()}
     results["meta"]["goals"] = _goals(results)
     results["meta"]["wall_s"] = time.perf_counter() - started
-    print_report(Console(width=130), results)
+    print_report(console, results)
     write_json(args.json, results)
     return 0  # a benchmark reports; it does not fail on a missed goal
 

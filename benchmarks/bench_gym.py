@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_gym.py                     # 6000 steps, seeds 0 1
     .venv/bin/python benchmarks/bench_gym.py --steps 3000 --seeds 0 --sac-steps 3000 20000
+    .venv/bin/python benchmarks/bench_gym.py --quick             # smoke run, under 30 s
 
 MB-MPO (robot_app.learning.gym_learner, the reward function reacher_v5_reward) runs --steps env
 steps per seed; SAC (stable-baselines3 defaults, optional extra) runs each of --sac-steps. Both
@@ -9,6 +10,11 @@ are then scored the same way: the mean undiscounted return of 20 deterministic e
 fresh envs (reset seeds 1000..1019). Published SAC returns on Reacher once converged are about
 -4 to -5 (e.g. the stable-baselines3 zoo and CleanRL runs, after 10^5 to 10^6 steps). Two
 reference policies are scored on the same episodes: zero torque and uniform random torque.
+
+The first line printed is the CPU (robot_app.cpu.header()): wall times depend on it. Every
+learner here runs in float32 on one torch thread. --quick: seed 0, 250 MB-MPO env steps (one
+iteration of 5 episodes) and one SAC run of 300 steps, scored as above (a smoke run, far from
+converged; under 30 s); options given beside --quick win over its values.
 """
 
 from __future__ import annotations
@@ -25,8 +31,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from robot_app import cpu
+
 EPISODES = 20
 EVAL_SEED = 1000
+DEFAULTS = {"steps": 6000, "sac_steps": [6000, 30000], "seeds": [0, 1]}
+QUICK = {"steps": 250, "sac_steps": [300], "seeds": [0]}
 
 
 def run_mbmpo(env_id: str, steps: int, seed: int) -> dict:
@@ -78,18 +88,24 @@ def run_sac(env_id: str, steps: int, seed: int) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="Reacher-v5")
-    parser.add_argument("--steps", type=int, default=6000, help="MB-MPO env steps per seed")
-    parser.add_argument("--sac-steps", type=int, nargs="*", default=[6000, 30000],
-                        help="SAC env steps (each a run per seed); none: skip SAC")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--steps", type=int, help="MB-MPO env steps per seed (6000)")
+    parser.add_argument("--sac-steps", type=int, nargs="*",
+                        help="SAC env steps (each a run per seed; 6000 30000); none: skip SAC")
+    parser.add_argument("--seeds", type=int, nargs="+", help="default: 0 1")
     parser.add_argument("--json", type=Path, help="also write the results here")
+    parser.add_argument("--quick", action="store_true",
+                        help="smoke run: seed 0, 250 MB-MPO steps, SAC 300 (under 30 s)")
     args = parser.parse_args(argv)
+    for key, default in DEFAULTS.items():  # --quick fills only what was not given
+        if getattr(args, key) is None:
+            setattr(args, key, QUICK[key] if args.quick else default)
     if args.steps <= 0 or any(s <= 0 for s in args.sac_steps):
         parser.error("--steps and --sac-steps must be > 0")
     if args.sac_steps and importlib.util.find_spec("stable_baselines3") is None:
         parser.error("SAC needs stable-baselines3 (`.venv/bin/pip install -e .[test]`), or "
                      "give --sac-steps with no value to skip it")
     torch.set_num_threads(1)  # as every learner here: 2 cores, comparable wall times
+    print(cpu.header(), flush=True)
     references = {
         "zero torque": score(args.env, lambda obs, rng, space: np.zeros(space.shape, space.dtype)),
         "random": score(args.env, lambda obs, rng, space: rng.uniform(space.low, space.high)

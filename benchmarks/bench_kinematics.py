@@ -7,6 +7,11 @@ printed beside a baseline measured in the same run, with the two interleaved (A,
 that a burst of load from elsewhere hits both alike. Read the ratios, not the absolute numbers,
 when comparing runs. Goals are printed with PASS/MISS; the exit status is 0 either way (a
 benchmark reports; the tests assert). See benchmarks/README.md.
+
+The first line printed is the CPU (robot_app.cpu.header()); the figures themselves use no
+torch, bf16 or torch.compile. --quick: fewer calls and repeats (single-call FK and Jacobian 300
+calls x 3 repeats instead of 2,000 x 9, the 10,000-configuration batch and its loop 3 repeats
+instead of 5, rollouts 20 control periods x 3 repeats instead of 300 x 7); under 15 s.
 """
 
 from __future__ import annotations
@@ -22,7 +27,6 @@ import argparse  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -33,9 +37,10 @@ from rich import box  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from robot_app.assets import robot_spec  # noqa: E402
+from robot_app import cpu  # noqa: E402
+from robot_app.robot.assets import robot_spec  # noqa: E402
 from robot_app.kinematics import ArmKinematics  # noqa: E402
-from robot_app.scenes import load_scene_model  # noqa: E402
+from robot_app.robot.scenes import load_scene_model  # noqa: E402
 from robot_app.tasks import Task, available_tasks, load_task  # noqa: E402
 from robot_app.types import ARM_JOINT_NAMES, N_POINTS  # noqa: E402
 from _timing import summary, time_interleaved, write_json  # noqa: E402
@@ -154,7 +159,7 @@ def _arm_indices(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
             driven[model.joint(actuator.trnid[0]).name] = i
     missing = [name for name in ARM_JOINT_NAMES if name not in driven]
     if missing:
-        raise RuntimeError(f"no joint actuator drives {missing}: check robot_app.assets")
+        raise RuntimeError(f"no joint actuator drives {missing}: check robot_app.robot.assets")
     qpos = np.array([model.joint(name).qposadr[0] for name in ARM_JOINT_NAMES])
     return qpos, np.array([driven[name] for name in ARM_JOINT_NAMES])
 
@@ -286,6 +291,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of configurations and torques")
     args = parser.parse_args(argv)
     counts = QUICK_COUNTS if args.quick else DEFAULT_COUNTS
+    console = Console(width=120)
+    console.print(cpu.header(), highlight=False)
     started = time.perf_counter()
 
     bare = robot_spec().compile()
@@ -309,10 +316,11 @@ def main(argv: list[str] | None = None) -> int:
         "python": sys.version.split()[0], "numpy": np.__version__,
         "mujoco": mujoco.__version__, "pinocchio": pin.__version__,
         "platform": platform.platform(), "cpu_count": os.cpu_count(),
+        "cpu": {**asdict(cpu.detect()), "header": cpu.header()},
         "thread_env": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                                       "MKL_NUM_THREADS")},
     }
-    print_report(Console(width=120), results)
+    print_report(console, results)
     write_json(args.json, results)
     return 0  # a benchmark reports; it does not fail on a missed goal
 

@@ -8,6 +8,12 @@ Robot time is env steps x control period of the training rollouts (teleport rese
 robot time); the deterministic evaluation episodes after each iteration are reported apart.
 "Success" is the evaluation success rate (final distance below the task's threshold) reaching
 80 %. Exit status 0 whatever the outcome: a benchmark reports.
+
+The first line printed is the CPU (robot_app.cpu.header()): wall times depend on it. The learner
+runs in float32 (DynamicsConfig's default). --quick: 2 iterations of 2 rollouts, at most 2 model
+epochs and 1 policy step each, 1 evaluation episode, per seed, on one torch thread (a smoke
+run, not a measurement); under 30 s with the default two seeds. The default run keeps torch's
+default threads (2 here).
 """
 
 from __future__ import annotations
@@ -16,6 +22,9 @@ import argparse
 import json
 import time
 
+import torch
+
+from robot_app import cpu
 from robot_app.learning.sequential import SequentialConfig, train_sequential
 
 
@@ -28,6 +37,12 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="2 tiny iterations (smoke test)")
     parser.add_argument("--json", default=None, help="write the results here")
     args = parser.parse_args()
+    if args.quick:
+        # Two OpenMP threads on a shared 2-core machine wait on the busy core at every op: a
+        # quick seed took 8 s or 54 s from one minute to the next with 2, as the other
+        # learners here (experiments.py, bench_gym.py, the async workers) run with 1.
+        torch.set_num_threads(1)
+    print(cpu.header(), flush=True)
 
     results = []
     for seed in args.seeds:

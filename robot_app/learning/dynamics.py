@@ -21,7 +21,9 @@ wall-second the small one leads: in the time of 8 big epochs it runs 32 and reac
 lower). The big net's lower floor pays only after ~15 big epochs (~37 s) on one data set (then
 by a few %: 0.076 vs 0.079 at 25 vs 100 epochs; with bf16, epochs ~3.2x apart, after ~10 big
 epochs, ~13 s). New data arrive with every 3 s episode, so the small net is the default; use
-the big one with bf16 + compile for long fits on a fixed data set.
+the big one with bf16 + compile for long fits on a fixed data set, on a CPU with native bf16
+(AVX512_BF16 or AMX; robot_app.cpu): elsewhere bf16 is emulated, far slower than float32, and
+DynamicsConfig refuses it.
 """
 
 from __future__ import annotations
@@ -31,9 +33,10 @@ from typing import Annotated, Literal
 
 import numpy as np
 import torch
-from pydantic import Field
+from pydantic import Field, model_validator
 from torch import nn
 
+from robot_app import cpu
 from robot_app.config import FrozenModel, PositiveFloat
 from robot_app.errors import ConfigError, RobotAppError, ShapeError
 from robot_app.learning.buffer import TransitionBuffer
@@ -86,8 +89,10 @@ class DynamicsConfig(FrozenModel):
     this many epochs without new data every member counts as stopped. bootstrap: each member
     draws its epoch with replacement instead of a plain shuffle of the training split. bf16:
     bfloat16 autocast for the matmuls of training and prediction (float32 master weights,
-    float32 loss). device: "auto" picks CUDA when present. compile: torch.compile the training
-    step (tens of seconds the first time). seed: weights and shuffles.
+    float32 loss); refused on a CPU without native bf16 (robot_app.cpu), where it would be
+    emulated and far slower than float32. device: "auto" picks CUDA when present. compile:
+    torch.compile the training step (tens of seconds the first time). seed: weights and
+    shuffles.
     """
 
     ensemble_size: PositiveInt = 5
@@ -103,6 +108,16 @@ class DynamicsConfig(FrozenModel):
     device: Literal["cpu", "cuda", "auto"] = "cpu"
     compile: bool = False
     seed: int = 0
+
+    @model_validator(mode="after")
+    def _bf16_only_where_native(self):
+        # Emulated bf16 (no AVX512_BF16 / AMX) runs matmuls hundreds of times slower than
+        # float32: a learner asked for it would crawl, so refuse it when the config is read.
+        on_cpu = self.device == "cpu" or (self.device == "auto" and not torch.cuda.is_available())
+        problem = cpu.bf16_refusal() if self.bf16 and on_cpu else None
+        if problem:
+            raise ValueError(f"bf16 = true: {problem}; leave bf16 = false (float32), the default")
+        return self
 
 
 class DynamicsEnsemble(nn.Module):

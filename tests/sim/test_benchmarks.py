@@ -1,15 +1,25 @@
 """The benchmark scripts run end to end and report every figure (speed itself is not asserted:
-benchmarks report it, and the machine is noisy)."""
+benchmarks report it, and the machine is noisy); each prints the CPU it ran on first, and none
+measures bf16 where it would be emulated."""
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+
+
+def assert_cpu_header_first(stdout: str, report: dict) -> None:
+    """The first line names the CPU (robot_app.cpu.header()) and the JSON keeps the same."""
+    first = stdout.splitlines()[0]
+    assert first.startswith("CPU: ") and " · torch capability " in first, first
+    assert " · native bf16: " in first and " · threads " in first, first
+    assert report["meta"]["cpu"]["header"].split(" · ")[:2] == first.split(" · ")[:2]
 
 
 def test_bench_kinematics_quick_reports_fk_and_real_time_factor_for_every_task(tmp_path):
@@ -20,6 +30,7 @@ def test_bench_kinematics_quick_reports_fk_and_real_time_factor_for_every_task(t
     assert result.returncode == 0, result.stderr
     assert "WARNING" not in result.stdout
     report = json.loads(out.read_text())
+    assert_cpu_header_first(result.stdout, report)
     assert sorted(report["tasks"]) == ["lego_stacking", "reach", "shape_matching"]
     for figures in report["tasks"].values():
         kinematics, simulation = figures["kinematics"], figures["simulation"]
@@ -37,7 +48,45 @@ def test_bench_control_quick_reports_tick_overhead_can_round_trip_and_jitter(tmp
         capture_output=True, text=True, timeout=180, cwd=ROOT)
     assert result.returncode == 0, result.stderr
     report = json.loads(out.read_text())
+    assert_cpu_header_first(result.stdout, report)
     assert {"tick", "can", "jitter"} <= set(report)
     text = result.stdout
     for heading in ("Per-tick overhead", "CAN round trip", "Loop pacing"):
         assert heading in text
+
+
+def test_bench_dynamics_quick_without_native_bf16_skips_every_bf16_row_and_says_so(tmp_path):
+    # oneDNN capped to AVX2 emulates bf16 as an AVX2-only CPU does (a quick run once stalled
+    # there for minutes in the bf16 matmul): robot_app.cpu must see it, the script skip it.
+    out = tmp_path / "dynamics.json"
+    env = {**os.environ, "ONEDNN_MAX_CPU_ISA": "AVX2"}
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_dynamics.py"), "--quick", "--json",
+         str(out)], capture_output=True, text=True, timeout=240, cwd=ROOT, env=env)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(out.read_text())
+    assert_cpu_header_first(result.stdout, report)
+    assert "native bf16: no (ONEDNN_MAX_CPU_ISA=AVX2)" in result.stdout.splitlines()[0]
+    assert report["meta"]["cpu"]["native_bf16"] is False
+    assert "NOTE bf16 skipped" in result.stdout and "no native bf16" in result.stdout
+    assert report["matmul"]["bf16_gflops"] is None and report["matmul"]["float32_gflops"]
+    for figures in report["sizes"].values():
+        assert set(figures["training"]["variants"]) == {"5 x nn.Sequential loop",
+                                                        "batched float32"}
+        assert set(figures["imagination"]) == {"float32"}
+        ratio = figures["training"]["variants"]["batched float32"]["over_baseline"]
+        assert math.isfinite(ratio) and ratio > 0  # still against the loop of the same run
+    assert len(report["meta"]["goals"]) == 3
+
+
+def test_bench_dynamics_compiles_only_a_bf16_graph_on_native_bf16_and_never_when_quick():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_dynamics import DEFAULT_COUNTS, QUICK_COUNTS, skipped_variants
+
+    assert skipped_variants(DEFAULT_COUNTS, native_bf16=True) == []
+    emulated = skipped_variants(DEFAULT_COUNTS, native_bf16=False)
+    assert len(emulated) == 2 and emulated[0].startswith("bf16 skipped")
+    assert "would compile a bf16 graph" in emulated[1]
+    assert skipped_variants(QUICK_COUNTS, native_bf16=True) == [
+        "bf16 + torch.compile skipped: --quick never compiles (tens of seconds)"]
+    assert len(skipped_variants(QUICK_COUNTS, native_bf16=False)) == 2

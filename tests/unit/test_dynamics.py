@@ -9,6 +9,7 @@ import pytest
 import torch
 from pydantic import ValidationError
 
+from robot_app import cpu
 from robot_app.errors import ConfigError, ShapeError
 from robot_app.learning.buffer import TransitionBuffer, TransitionError
 from robot_app.learning.dynamics import (
@@ -249,6 +250,8 @@ def test_the_ensemble_learns_a_linear_system_to_a_few_percent():
     assert relative_error(trainer, system) < 0.05
 
 
+@pytest.mark.skipif(not cpu.native_bf16(), reason="this CPU has no native bf16 (robot_app.cpu): "
+                    "bf16 would be emulated, hundreds of times slower than float32")
 def test_bf16_reaches_the_float32_loss_after_the_same_epochs():
     system = LinearSystem()
     buffer = system.buffer(3000)
