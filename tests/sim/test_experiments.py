@@ -1,6 +1,7 @@
-"""benchmarks/experiments.py end to end: a quick grid of three methods (async, sequential and
+"""robot-app experiments end to end: a quick grid of three methods (async, sequential and
 model-free) writes a result.json per cell, the aggregate table and plots; a rerun skips every
-finished cell; a cell without result.json is rerun alone."""
+finished cell; a cell without result.json is rerun alone; the report and the contact
+diagnostics read the grid's folders."""
 
 from __future__ import annotations
 
@@ -12,9 +13,16 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
+from robot_app.experiments.cell import Cell
+from robot_app.experiments.contact import contact_sim, touching_fixture
+from robot_app.experiments.methods import OLD_LIMITS
+from robot_app.experiments.model_based import edit_toml_value, task_for
+from robot_app.experiments.report import plot_groups
+
 ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "benchmarks" / "experiments.py"
-DIAGNOSTICS = ROOT / "benchmarks" / "contact_diagnostics.py"
+GRID = [sys.executable, "-m", "robot_app.cli", "experiments", "grid"]
+REPORT = [sys.executable, "-m", "robot_app.cli", "experiments", "report"]
+DIAGNOSTICS = [sys.executable, "-m", "robot_app.cli", "experiments", "contact"]
 METHODS = ("async-mbmpo", "seq-mbmpo", "sac")
 RESULT_KEYS = {"task", "method", "seed", "robot_time_to_success_s", "env_steps_to_success",
                "trajectories", "final_median_distance_m", "final_success_rate", "wall_s",
@@ -22,8 +30,7 @@ RESULT_KEYS = {"task", "method", "seed", "robot_time_to_success_s", "env_steps_t
 
 
 def run_grid(out: Path, *extra: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(SCRIPT), "--quick", "--methods", *METHODS,
-                           "--out", str(out), *extra],
+    return subprocess.run([*GRID, "--quick", "--methods", *METHODS, "--out", str(out), *extra],
                           capture_output=True, text=True, timeout=240, cwd=ROOT)
 
 
@@ -39,12 +46,50 @@ def results(out: Path) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):
+    """The quick grid of the three methods (about 70 s on 2 cores; slow tests only: the async
+    cell's policy steps happen in wall time, so what it learns depends on the CPU)."""
     out = tmp_path_factory.mktemp("grid")
     done = run_grid(out)
     assert done.returncode == 0, done.stdout + done.stderr
     return out, done
 
 
+MODEL_FREE = ("--quick", "--methods", "sac", "--model-free-steps", "200",
+              "--model-free-eval-every", "100")
+
+
+def test_a_model_free_cell_writes_its_result_and_the_aggregate_and_a_rerun_skips_it(tmp_path):
+    """The grid end to end in the default suite, on the cell kind that counts env steps at fast
+    pacing (about 10 s, the same on any CPU); the slow tests run the full quick grid."""
+    out = tmp_path / "grid"
+
+    def grid_once() -> subprocess.CompletedProcess:
+        done = subprocess.run([*GRID, *MODEL_FREE, "--out", str(out)], capture_output=True,
+                              text=True, timeout=240, cwd=ROOT)
+        assert done.returncode == 0, done.stdout + done.stderr
+        return done
+
+    done = grid_once()
+    path = out / "reach" / "sac" / "seed0" / "result.json"
+    result = json.loads(path.read_text())
+    assert RESULT_KEYS <= set(result), sorted(RESULT_KEYS - set(result))
+    assert (result["task"], result["method"], result["seed"]) == ("reach", "sac", 0)
+    assert result["config"]["pacing"] == "fast" and result["config"]["total_env_steps"] == 200
+    steps = [point[1] for point in result["curve"]]  # env steps at each evaluation
+    assert steps and steps[0] == 100 and steps == sorted(steps) and steps[-1] <= 200
+    assert len(result["final_evaluation"]["final_distances_m"]) == 10
+    assert (path.parent / "metrics" / "eval.csv").exists()
+    assert any(row.startswith("| sac | ") for row in (out / "aggregate.md").read_text().splitlines())
+    assert "| sac |" in done.stdout
+    for name in ("curves_reach.png", "time_to_success.png"):
+        with Image.open(out / name) as image:
+            image.verify()
+    written = path.stat().st_mtime_ns
+    assert "skipped" in cell_lines(grid_once().stdout)["sac"]
+    assert path.stat().st_mtime_ns == written
+
+
+@pytest.mark.slow
 def test_every_cell_writes_a_result_with_its_curve_config_and_machine(grid):
     out, done = grid
     lines = cell_lines(done.stdout)
@@ -77,6 +122,7 @@ def test_every_cell_writes_a_result_with_its_curve_config_and_machine(grid):
     assert seeds["async-mbmpo"] == seeds["seq-mbmpo"] == seeds["sac"]
 
 
+@pytest.mark.slow
 def test_the_aggregate_has_a_row_per_method_and_small_valid_plots(grid):
     out, done = grid
     table = (out / "aggregate.md").read_text()
@@ -99,6 +145,24 @@ def test_the_aggregate_has_a_row_per_method_and_small_valid_plots(grid):
         assert 600 <= width <= 1000 and 400 <= height <= 700, (name, image.size)
 
 
+@pytest.mark.slow
+def test_the_report_command_rewrites_the_aggregate_from_the_cells_alone(grid, tmp_path):
+    out, _ = grid
+    before = (out / "aggregate.md").read_text()
+    for name in ("aggregate.md", "aggregate.json", "curves_reach.png"):
+        (out / name).unlink()
+    done = subprocess.run([*REPORT, "--out", str(out)], capture_output=True, text=True,
+                          timeout=120, cwd=ROOT)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert (out / "aggregate.md").read_text() == before
+    assert (out / "aggregate.json").exists() and (out / "curves_reach.png").exists()
+    assert "| async-mbmpo |" in done.stdout
+    missing = subprocess.run([*REPORT, "--out", str(tmp_path / "nothing")],
+                             capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert missing.returncode == 2 and "is not a folder" in missing.stderr, missing.stderr
+
+
+@pytest.mark.slow
 def test_a_rerun_skips_finished_cells_and_reruns_only_a_cell_without_result(grid):
     out, _ = grid
     paths = results(out)
@@ -121,9 +185,6 @@ def test_a_rerun_skips_finished_cells_and_reruns_only_a_cell_without_result(grid
 
 
 def test_ablations_get_their_own_plots_beside_the_reference_method():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from experiments_report import plot_groups
-
     table = {"reach": dict.fromkeys(["async-mbmpo", "seq-mbmpo", "async-mbmpo-kl0.01",
                                      "batch-async-mbmpo"]),
              "lego_stacking": dict.fromkeys(["async-mbmpo"])}
@@ -144,7 +205,7 @@ def test_ablations_get_their_own_plots_beside_the_reference_method():
 @pytest.mark.parametrize("flag, name, known", [("--methods", "not-a-method", "async-mbmpo, "),
                                                ("--tasks", "not-a-task", "lego_stacking, ")])
 def test_an_unknown_method_or_task_exits_2_naming_the_known_ones(tmp_path, flag, name, known):
-    done = subprocess.run([sys.executable, str(SCRIPT), flag, name, "--out", str(tmp_path)],
+    done = subprocess.run([*GRID, flag, name, "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert done.returncode == 2
     message = done.stderr.strip()
@@ -154,9 +215,6 @@ def test_an_unknown_method_or_task_exits_2_naming_the_known_ones(tmp_path, flag,
 
 @pytest.mark.parametrize("task", ["shape_matching", "lego_stacking"])
 def test_a_task_variant_runs_a_copy_of_the_task_that_differs_only_where_asked(tmp_path, task):
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from experiments import OLD_LIMITS, Cell, task_for
-
     from robot_app.tasks import load_task
 
     cell = Cell(task, "async-mbmpo-old-limits-noise0.005", 0, tmp_path, settings=None)
@@ -178,9 +236,6 @@ def test_a_task_variant_runs_a_copy_of_the_task_that_differs_only_where_asked(tm
 
 
 def test_a_task_edit_must_hit_exactly_one_key_of_its_section():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from experiments import edit_toml_value
-
     text = "[a]\nx = 1  # why\ny = 2\n[b]\nx = 3\n"
     assert edit_toml_value(text, "b", "x", 0.5) == "[a]\nx = 1  # why\ny = 2\n[b]\nx = 0.5\n"
     assert edit_toml_value(text, "a", "x", 4.0) == "[a]\nx = 4.0  # why\ny = 2\n[b]\nx = 3\n"
@@ -188,10 +243,11 @@ def test_a_task_edit_must_hit_exactly_one_key_of_its_section():
         edit_toml_value(text, "b", "y", 1.0)
 
 
+@pytest.mark.slow
 def test_contact_diagnostics_report_every_transition_of_a_run_split_by_contact(grid):
     out, _ = grid
     run = out / "reach" / "async-mbmpo" / "seed0"
-    done = subprocess.run([sys.executable, str(DIAGNOSTICS), str(run)],
+    done = subprocess.run([*DIAGNOSTICS, str(run)],
                           capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert done.returncode == 0, done.stdout + done.stderr
     rows = {cells[3]: cells for line in done.stdout.splitlines()
@@ -208,8 +264,7 @@ def test_contact_diagnostics_report_every_transition_of_a_run_split_by_contact(g
     assert 0 < error and 0 < step < 0.2
 
     # a refit holds out the last 20 % of the trajectories and reports on those only
-    refit = subprocess.run([sys.executable, str(DIAGNOSTICS), str(run),
-                            "--refit", "32,32", "--refit-seconds", "5"],
+    refit = subprocess.run([*DIAGNOSTICS, str(run), "--refit", "32,32", "--refit-seconds", "5"],
                            capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert refit.returncode == 0, refit.stdout + refit.stderr
     held = [cells for line in refit.stdout.splitlines()
@@ -224,16 +279,14 @@ def test_contact_diagnostics_report_every_transition_of_a_run_split_by_contact(g
 
 
 def test_contact_diagnostics_need_a_run_folder(tmp_path):
-    done = subprocess.run([sys.executable, str(DIAGNOSTICS),
-                           str(tmp_path)], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    done = subprocess.run([*DIAGNOSTICS, str(tmp_path)], capture_output=True, text=True,
+                          timeout=60, cwd=ROOT)
     assert done.returncode == 2 and "has no config.json" in done.stderr, done.stderr
 
 
 @pytest.mark.parametrize("task", ["shape_matching", "lego_stacking"])
 def test_the_contact_check_sees_the_object_on_the_fixture_and_not_above_it(task):
-    sys.path.insert(0, str(ROOT / "benchmarks"))
     import numpy as np
-    from contact_diagnostics import contact_sim, touching_fixture
 
     from robot_app.kinematics import ArmKinematics, target_points
     from robot_app.robot.scenes import load_scene_model
@@ -258,11 +311,10 @@ def test_the_contact_check_sees_the_object_on_the_fixture_and_not_above_it(task)
     assert touching([0.004, 0, 0.0035])
 
 
-def test_contact_diagnostics_refuse_a_refit_without_time(grid):
-    out, _ = grid
-    run = out / "reach" / "async-mbmpo" / "seed0"
-    done = subprocess.run([sys.executable, str(DIAGNOSTICS), str(run), "--refit", "32,32",
-                           "--refit-seconds", "0"], capture_output=True, text=True, timeout=60,
-                          cwd=ROOT)
+def test_contact_diagnostics_refuse_a_refit_without_time(tmp_path, make_policy_run):
+    run = make_policy_run(tmp_path / "run")  # an async run's folder; refused before any reading
+    (run / "data").mkdir()
+    done = subprocess.run([*DIAGNOSTICS, str(run), "--refit", "32,32", "--refit-seconds", "0"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert done.returncode == 2 and "--refit-seconds > 0" in done.stderr, done.stderr
     assert done.stdout == ""  # refused before any work

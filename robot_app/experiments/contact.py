@@ -2,7 +2,7 @@
 relative to the goal, and how well its dynamics ensemble predicts the arm in contact and out of
 it.
 
-    .venv/bin/python benchmarks/contact_diagnostics.py results/grid/shape_matching/async-mbmpo/seed0
+    robot-app experiments contact results/grid/shape_matching/async-mbmpo/seed0
 
 Where episodes end: for the last --last trajectories the run collected (its latest policies,
 with their exploration noise), the held object's pose at the episode's end against its goal,
@@ -26,7 +26,7 @@ mj_forward at the observed joint angles; a contact at 1 mm or closer), and "free
 These are the model's training and validation data, so the error is a lower bound of what it
 makes on new data; the contact-vs-free ratio is the finding.
 
-    .venv/bin/python benchmarks/contact_diagnostics.py RUN --refit 200,200,200 500,500,500
+    robot-app experiments contact RUN --refit 200,200,200 500,500,500
 
 fits fresh ensembles of the given widths (the product's trainer, early stopping and defaults,
 at most --refit-seconds each) on the run's first 80 % of trajectories and reports the same
@@ -37,10 +37,11 @@ contact better, on data from the policies that collected it.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
+
+from robot_app.errors import ConfigError
 
 CONTACT_DISTANCE_M = 1e-3  # a geom pair this close (or penetrating) counts as touching
 
@@ -91,7 +92,8 @@ def load_run(run_dir: Path):
     task = load_task(read_json(run_dir / "config.json")["config"]["task"])
     trajectories = TrajectoryJournal(run_dir / "data").load_all()
     if not trajectories:
-        raise SystemExit(f"{run_dir}/data holds no trajectories")
+        raise ConfigError(f"{run_dir}/data holds no trajectories: give a run folder that has "
+                          f"collected some")
     sim, fixture = contact_sim(task)
     contacts = []
     for t in trajectories:
@@ -179,7 +181,7 @@ def saved_model(run_dir: Path):
     return trainer.model
 
 
-def refit(trajectories, hidden_sizes: tuple[int, ...], seconds: float, seed: int):
+def refit_model(trajectories, hidden_sizes: tuple[int, ...], seconds: float, seed: int):
     """A fresh ensemble of these widths (the product's trainer and early stopping, its other
     defaults) fitted on `trajectories` until every member stops or `seconds` of wall time pass;
     returns (model, epochs, wall s). No cap on epochs per data (the run's 50 would stop a
@@ -218,61 +220,69 @@ def hidden_sizes(text: str) -> tuple[int, ...]:
     return sizes
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="run folders (with data/, checkpoints/)")
-    parser.add_argument("--refit", nargs="+", type=hidden_sizes, metavar="W,W,W",
-                        help="instead of the saved model: fit fresh ensembles of these widths "
-                             "on the first 80 %% of each run's trajectories and report their "
-                             "errors on the last 20 %% (held out)")
-    parser.add_argument("--last", type=int, default=10,
-                        help="trajectories (the run's latest) whose end poses are reported")
-    parser.add_argument("--refit-seconds", type=float, default=120.0,
-                        help="wall-time cap of each refit (s; default 120)")
-    args = parser.parse_args(argv)
-    for run_dir in args.runs:
-        need = ("config.json", "data") + (() if args.refit else ("checkpoints/model.pt",))
+def check_runs(run_dirs: list[Path], refit: bool, last: int, refit_seconds: float) -> None:
+    """Refuse, before any work, what cannot be reported (ConfigError naming what to give)."""
+    for run_dir in run_dirs:
+        need = ("config.json", "data") + (() if refit else ("checkpoints/model.pt",))
         for missing in need:
             if not (run_dir / missing).exists():
-                print(f"contact_diagnostics.py: {run_dir} has no {missing}: give a finished "
-                      f"run folder", file=sys.stderr)
-                return 2
-    if args.last < 1 or args.refit_seconds <= 0:
-        print("contact_diagnostics.py: --last must be >= 1 and --refit-seconds > 0",
-              file=sys.stderr)
-        return 2
-    import torch
+                raise ConfigError(f"{run_dir} has no {missing}: give a finished run folder")
+    if last < 1 or refit_seconds <= 0:
+        raise ConfigError("--last must be >= 1 and --refit-seconds > 0")
 
-    torch.set_num_threads(1)
-    runs = [(run_dir, *load_run(run_dir)) for run_dir in args.runs]
-    print(f"Where the last {args.last} collected episodes end (medians):\n")
+
+def refit_cut(run_dir: Path, trajectories: list) -> int:
+    """The trajectories a refit fits on (the first 80 %); the rest are held out."""
+    cut = int(round(0.8 * len(trajectories)))
+    if cut < 2 or cut == len(trajectories):
+        raise ConfigError(f"{run_dir} has {len(trajectories)} trajectories; --refit needs at "
+                          f"least 3")
+    return cut
+
+
+def print_end_poses(runs: list[tuple], last: int) -> None:
+    """The table of where each run's last `last` collected episodes end (medians)."""
+    print(f"Where the last {last} collected episodes end (medians):\n")
     print("| run | episodes | final distance (m) | below threshold | point-0 lateral offset (mm) "
           "| point-0 height above goal (mm) | rotation error (deg) |")
     print("|---|---|---|---|---|---|---|")
     for run_dir, task, trajectories, _ in runs:
-        end = end_poses(task, trajectories, args.last)
+        end = end_poses(task, trajectories, last)
         print(f"| {run_dir} | {end['episodes']} | {end['distance_m']:.4f} | {end['inserted']} | "
               f"{end['lateral_mm']:.1f} | {end['height_mm']:.1f} | {end['rotation_deg']:.1f} |")
+
+
+def print_model_errors(runs: list[tuple], refit: list[tuple[int, ...]] | None,
+                       refit_seconds: float) -> None:
+    """The model-error table: the saved ensemble on the run's own data, or (refit) fresh
+    ensembles of each width on the held-out last 20 % of the trajectories."""
     print("\nModel error on the object points:\n")
     print("| run | model | group | transitions | median step (m) | median error (m) "
           "| 90th pct error (m) | median spread (m) | median error/step |")
     print("|---|---|---|---|---|---|---|---|---|")
     for run_dir, _, trajectories, contacts in runs:
-        if not args.refit:
+        if not refit:
             print_row(str(run_dir), "saved (its own data)",
                       error_table(saved_model(run_dir), trajectories, contacts))
             continue
-        cut = int(round(0.8 * len(trajectories)))
-        if cut < 2 or cut == len(trajectories):
-            print(f"contact_diagnostics.py: {run_dir} has {len(trajectories)} trajectories; "
-                  f"--refit needs at least 3", file=sys.stderr)
-            return 2
-        for sizes in args.refit:
-            model, epochs, wall = refit(trajectories[:cut], sizes, args.refit_seconds, seed=0)
+        cut = refit_cut(run_dir, trajectories)
+        for sizes in refit:
+            model, epochs, wall = refit_model(trajectories[:cut], sizes, refit_seconds, seed=0)
             print_row(str(run_dir), f"{','.join(map(str, sizes))}: {epochs} epochs, {wall:.0f} s, "
                       f"held-out", error_table(model, trajectories[cut:], contacts[cut:]))
-    return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def diagnose(run_dirs: list[Path], refit: list[tuple[int, ...]] | None = None, last: int = 10,
+             refit_seconds: float = 120.0) -> None:
+    """Print both tables (the module docstring) for these run folders; ConfigError first if
+    one of them cannot be reported."""
+    import torch
+
+    check_runs(run_dirs, bool(refit), last, refit_seconds)
+    torch.set_num_threads(1)
+    runs = [(run_dir, *load_run(run_dir)) for run_dir in run_dirs]
+    if refit:  # refuse a run too short to hold some out before printing anything
+        for run_dir, _, trajectories, _ in runs:
+            refit_cut(run_dir, trajectories)
+    print_end_poses(runs, last)
+    print_model_errors(runs, refit, refit_seconds)

@@ -1,5 +1,5 @@
 """The experiment grid's aggregate: the table (JSON and Markdown) and the plots, from the
-result.json files that benchmarks/experiments.py writes (see its docstring).
+result.json files that robot_app.experiments.grid writes (see its docstring).
 
     write_aggregate(out, known_methods, success_rate, main_methods) -> the Markdown table
 
@@ -16,6 +16,7 @@ import statistics
 from pathlib import Path
 
 import numpy as np
+
 
 def load_results(out: Path) -> list[dict]:
     from robot_app.runs import read_json

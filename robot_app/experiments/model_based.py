@@ -1,0 +1,95 @@
+"""The model-based cells: asynchronous runs (LocalRuntime) and the sequential baseline, both
+at realtime pacing up to the cell's robot-time budget, and task variants (a copy of the task's
+TOML with some values edited, in the cell folder)."""
+
+from __future__ import annotations
+
+from robot_app.experiments.cell import (EVAL_INTERVAL_ROBOT_S, SUCCESS_RATE, Cell,
+                                        final_evaluation, finished)
+
+
+def edit_toml_value(text: str, section: str, key: str, value: float) -> str:
+    """`text` with `key = ...` of [section] set to `value`; the key must be there exactly once
+    (a task names each joint twice: in [initial.joint_positions] and in
+    [control.torque_limits_nm])."""
+    lines, current, hits = text.splitlines(keepends=True), "", 0
+    for i, line in enumerate(lines):
+        stripped = line.strip()
+        if stripped.startswith("[") and stripped.endswith("]"):
+            current = stripped.strip("[]").strip()
+        elif current == section and stripped.split("=", 1)[0].strip() == key and "=" in stripped:
+            comment = line[line.index("#"):].rstrip("\n") if "#" in line else ""
+            lines[i] = f"{key} = {value!r}" + (f"  {comment}" if comment else "") + "\n"
+            hits += 1
+    if hits != 1:
+        raise ValueError(f"expected one {key!r} in [{section}], found {hits}")
+    return "".join(lines)
+
+
+def task_for(cell: Cell, overrides: dict[str, dict[str, float]] | None) -> str:
+    """The cell's task name, or, for a variant, the path of a copy of the task's TOML in the
+    cell folder with the values of `overrides` ({section: {key: value}}) changed, so that the
+    run folder says exactly what ran and the evaluator reads the same file via config.json."""
+    from robot_app.tasks import load_task
+
+    if not overrides:
+        return cell.task
+    text = load_task(cell.task).source.read_text()
+    for section, values in overrides.items():
+        for key, value in values.items():
+            text = edit_toml_value(text, section, key, value)
+    path = cell.folder / f"{cell.task}.toml"
+    path.write_text(text)
+    load_task(path)  # the edited copy is still a valid task (ConfigError otherwise)
+    return str(path.resolve())
+
+
+def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
+              max_kl: float | None = None, learning_order: str = "interleaved",
+              collection_batch: int = 1,
+              task_overrides: dict | None = None) -> dict:
+    """An asynchronous run (local worker processes) of the cell; see cell.Method."""
+    from robot_app.learning.dynamics import DynamicsConfig
+    from robot_app.learning.runtime import LocalRuntime
+    from robot_app.learning.workers import AsyncConfig
+    from robot_app.runs import write_json
+
+    s = cell.settings
+    # The ensemble's seed follows the cell's: AsyncConfig.dynamics.seed is 0 unless set.
+    dynamics = DynamicsConfig(seed=cell.seed, **({} if ema_weight is None
+                                                 else {"ema_weight": ema_weight}))
+    config = AsyncConfig(task=task_for(cell, task_overrides), algo=algo, seed=cell.seed,
+                         pacing="realtime",
+                         time_scale=s.time_scale, total_trajectories=1_000_000,
+                         robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
+                         success_rate=SUCCESS_RATE, eval_episodes=s.eval_episodes,
+                         eval_interval_s=EVAL_INTERVAL_ROBOT_S / s.time_scale, dynamics=dynamics,
+                         policy_max_kl=max_kl, learning_order=learning_order,
+                         collection_batch=collection_batch)
+    write_json(cell.folder / "config.json", {"mode": "async", "runtime": "local",
+                                             "config": config.model_dump(mode="json")})
+    progress = finished(LocalRuntime(config, cell.folder, tensorboard=False).run())
+    return {"config": config.model_dump(mode="json"), "trajectories": progress.trajectories,
+            "env_steps": progress.env_steps, "robot_time_s": progress.robot_time_s,
+            "budget_robot_time_s": s.budget_s, "stop_reason": progress.reason,
+            "final": final_evaluation(cell.folder, cell.seed)}
+
+
+def run_sequential(cell: Cell, algo: str) -> dict:
+    """The sequential baseline (SequentialRun) on the cell, realtime pacing; see cell.Method."""
+    from robot_app.learning.runtime.sequential_run import SequentialRun
+    from robot_app.learning.sequential import SequentialConfig
+    from robot_app.runs import write_json
+
+    s = cell.settings
+    config = SequentialConfig(task=cell.task, algo=algo, seed=cell.seed, pacing="realtime",
+                              time_scale=s.time_scale, iterations=100_000,
+                              robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
+                              success_rate=SUCCESS_RATE, eval_episodes=s.eval_episodes)
+    write_json(cell.folder / "config.json", {"mode": "sequential", "config": config.model_dump()})
+    # SequentialRun writes the same metrics/eval.csv and status.json as an async run.
+    progress = finished(SequentialRun(config, cell.folder, tensorboard=False).run())
+    return {"config": config.model_dump(), "trajectories": progress.trajectories,
+            "env_steps": progress.env_steps, "robot_time_s": progress.robot_time_s,
+            "budget_robot_time_s": s.budget_s, "stop_reason": progress.reason,
+            "final": final_evaluation(cell.folder, cell.seed)}
