@@ -59,7 +59,7 @@ def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10,
     for episodes < 1.
     """
     from robot_app.env import PR2Env
-    from robot_app.learning.sequential import collect_rollout
+    from robot_app.learning.steps import evaluate_deterministic
 
     if episodes < 1:
         raise ConfigError(f"episodes must be >= 1, got {episodes}")
@@ -74,15 +74,13 @@ def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10,
     started = time.monotonic()
     env = PR2Env(task, pacing="fast")
     try:
-        for episode_seed in report.seeds:
-            rollout = collect_rollout(env, lambda obs: policy.act(obs, deterministic=True),
-                                      seed=episode_seed)
-            report.final_distances_m.append(float(rollout["final_distance"]))
-            report.successes.append(bool(rollout["success"]))
-            report.returns.append(float(rollout["return"]))
-            report.steps.append(int(len(rollout["obs"])))
+        episodes = evaluate_deterministic(env, policy, None, report.seeds)
     finally:
         env.close()
+    report.final_distances_m = [e.final_distance_m for e in episodes]
+    report.successes = [e.success for e in episodes]
+    report.returns = [e.episode_return for e in episodes]
+    report.steps = [e.steps for e in episodes]
     report.wall_s = time.monotonic() - started
     report.median_final_distance_m = float(np.median(report.final_distances_m))
     report.success_rate = float(np.mean(report.successes))

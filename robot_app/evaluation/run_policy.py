@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robot_app.runs import RunError, load_checkpoint, read_run
+from robot_app.runs import RunError, read_run
 
 # --- the policy of a run folder ----------------------------------------------------------------
 
@@ -25,17 +25,19 @@ def read_run_config(run_dir: str | Path) -> tuple[str, dict, dict]:
 
 
 def load_policy(run_dir: str | Path):
-    """(policy, info) from run_dir/checkpoints/policy.pt, loaded with weights_only=True.
+    """(policy, info) from run_dir/checkpoints/policy.pt (robot_app.learning.checkpoints), the
+    policy acting with the checkpoint's deployed parameters.
 
     info: {"task", "version", "steps", "hparams", "mode", "checkpoint"}. Raises RunError when
     the folder is not a run folder, has no policy checkpoint, or the checkpoint is unreadable
     (damaged, not a robot_app checkpoint, or holding pickled objects, which are refused).
     """
-    from robot_app.learning.policy import GaussianMLPPolicy
+    from robot_app.learning.checkpoints import POLICY_CHECKPOINT
+    from robot_app.learning.checkpoints import load_policy as load_policy_checkpoint
 
     run_dir = Path(run_dir)
     mode, config, status = read_run_config(run_dir)
-    path = run_dir / "checkpoints" / "policy.pt"
+    path = run_dir / "checkpoints" / POLICY_CHECKPOINT
     if not path.exists():
         state = status.get("state", "unknown")
         raise RunError(
@@ -44,29 +46,12 @@ def load_policy(run_dir: str | Path):
             f"it further (`robot-app resume {run_dir}` for an async run) or evaluate a run "
             f"that trained longer; its learning curves alone can still be plotted "
             f"(`robot-app eval {run_dir} --episodes 0 --no-video`).")
-    state = load_checkpoint(path)
-    if not isinstance(state, dict) or "theta" not in state:
-        raise RunError(f"{path} is not a policy checkpoint (it lacks 'theta'); a robot_app "
-                       f"policy checkpoint holds theta, hparams, version, steps and task")
-    hparams = dict(state.get("hparams") or {})
-    if "hidden_sizes" in hparams:
-        hparams["hidden_sizes"] = tuple(int(h) for h in hparams["hidden_sizes"])
-    try:
-        policy = GaussianMLPPolicy(**hparams)
-        # MB-MPO checkpoints hold the adapted policy they were trained to act with as
-        # deployed_theta (robot_app.learning.workers.deployed_theta); older ones only theta.
-        policy.set_flat_params(np.asarray(state.get("deployed_theta", state["theta"]),
-                                          dtype=np.float64))
-    except (TypeError, ValueError) as exc:  # ShapeError is a ValueError
-        raise RunError(f"{path} does not fit a GaussianMLPPolicy({hparams}): {exc}; the "
-                       f"checkpoint is damaged or from another version of robot_app") from exc
-    policy.eval()
-    task = state.get("task") or config.get("task")
+    policy, loaded = load_policy_checkpoint(path)
+    task = loaded["task"] or config.get("task")
     if not task:
         raise RunError(f"neither {path} nor {run_dir / 'config.json'} names the task")
-    info = {"task": str(task), "version": int(state.get("version", 0)),
-            "steps": int(state.get("steps", 0)), "hparams": hparams, "mode": mode,
-            "checkpoint": str(path)}
+    info = {"task": str(task), "version": loaded["version"], "steps": loaded["steps"],
+            "hparams": loaded["hparams"], "mode": mode, "checkpoint": str(path)}
     return policy, info
 
 

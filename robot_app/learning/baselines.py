@@ -78,7 +78,9 @@ class LinearFeatureBaseline:
         eye = torch.eye(gram.shape[0], dtype=gram.dtype, device=gram.device)
         reg = self.reg_coeff
         for _ in range(5):
-            coeffs = torch.linalg.lstsq(gram + reg * eye, rhs).solution[:, 0]
+            # gelsd (SVD): the CPU default, gelsy, returned different last digits for the
+            # same input from one call to the next, so the same seed gave another run
+            coeffs = torch.linalg.lstsq(gram + reg * eye, rhs, driver="gelsd").solution[:, 0]
             if torch.isfinite(coeffs).all():
                 break
             reg *= 10.0

@@ -29,7 +29,6 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
 
 import gymnasium as gym
 import numpy as np
@@ -38,11 +37,15 @@ from pydantic import Field
 
 from robot_app.config import FrozenModel
 from robot_app.errors import RobotAppError
+from robot_app.learning.algorithms import Algorithm
 from robot_app.learning.buffer import TransitionBuffer
+from robot_app.learning.checkpoints import POLICY_CHECKPOINT, load_policy, save_policy
 from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
+from robot_app.learning.improvers import make_improver
 from robot_app.learning.policy import GaussianMLPPolicy
-from robot_app.learning.sequential import fit_until_stopped, make_improver
-from robot_app.runs import save_checkpoint
+from robot_app.learning.steps import (collect_episode, collection_params, deploy,
+                                      evaluate_deterministic, fit_until_stopped, improve,
+                                      sample_starts)
 
 RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -89,7 +92,7 @@ def resolve_reward_fn(env_id: str, spec: str | None = None) -> RewardFn:
 class GymConfig(FrozenModel):
     """Counts and budgets of one run (the sequential loop; see the module docstring)."""
 
-    algo: Literal["mbmpo", "metrpo", "meppo"] = "mbmpo"
+    algo: Algorithm = "mbmpo"  # a name of the improver registry (learning.improvers)
     env_steps: int = Field(5000, gt=0)  # stop once collection used this many env steps
     rollouts_per_iteration: int = Field(5, gt=0)  # N
     max_epochs: int = Field(50, gt=0)  # E per iteration; early stopping usually ends sooner
@@ -158,22 +161,6 @@ def check_reward_fn(env: gym.Env, reward_fn: RewardFn, steps: int = 200, seed: i
     return worst
 
 
-def _episode(env: gym.Env, act: Callable[[np.ndarray], np.ndarray], bound: np.ndarray,
-             seed: int) -> dict:
-    obs, _ = env.reset(seed=seed)
-    rows: dict[str, list] = {"obs": [], "actions": [], "next_obs": []}
-    total, done = 0.0, False
-    while not done:
-        a = np.clip(act(obs.astype(np.float64)), -1.0, 1.0)
-        next_obs, reward, terminated, truncated, _ = env.step(a * bound)
-        rows["obs"].append(obs)
-        rows["actions"].append(a)
-        rows["next_obs"].append(next_obs)
-        total += float(reward)
-        obs, done = next_obs, terminated or truncated
-    return {**{k: np.asarray(v, np.float32) for k, v in rows.items()}, "return": total}
-
-
 def learn(env_id: str, reward_fn: RewardFn, config: GymConfig = GymConfig(), *,
           out: Path | None = None,
           on_iteration: Callable[[GymIteration], None] | None = None) -> list[GymIteration]:
@@ -196,65 +183,51 @@ def learn(env_id: str, reward_fn: RewardFn, config: GymConfig = GymConfig(), *,
 
 
 def _learn(env, eval_env, reward_fn, config, out, on_iteration) -> list[GymIteration]:
-    bound = action_bound(env)
-    probe = gym.make(env.spec.id)
-    try:
-        check_reward_fn(probe, reward_fn, seed=config.seed)
-    finally:
-        probe.close()
-    horizon = env.spec.max_episode_steps
-    if not horizon:
-        raise GymEnvError(f"{env.spec.id} has no time limit (max_episode_steps): imagination "
-                          "needs a horizon")
+    """The sequential loop on env, composed of robot_app.learning.steps."""
+    bound, horizon = _checked(env, reward_fn, config.seed)
     obs_dim, act_dim = env.observation_space.shape[0], bound.shape[0]
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    scale = bound  # N·m or whatever the env's action unit is, per normalised unit
     buffer = TransitionBuffer(config.buffer_capacity, obs_dim, act_dim, seed=config.seed)
-    dynamics = config.dynamics.model_copy(update={"seed": config.seed})
-    trainer = EnsembleTrainer(dynamics, obs_dim, act_dim)
+    trainer = EnsembleTrainer(config.dynamics.model_copy(update={"seed": config.seed}),
+                              obs_dim, act_dim)
     policy = GaussianMLPPolicy(obs_dim, act_dim)
-    improver = make_improver(config.algo, horizon)
-    improver.config = improver.config.model_copy(update={"seed": config.seed})
+    improver = make_improver(config.algo, horizon, seed=config.seed)
     starts: list[np.ndarray] = []
     history: list[GymIteration] = []
     env_steps, iteration = 0, 0
 
-    def start_batch(size: int = 64) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(starts)[rng.integers(len(starts), size=size)],
-                               dtype=torch.float32)
+    def start_batch() -> torch.Tensor:
+        return sample_starts(starts, rng)
 
     while env_steps < config.env_steps:
         began = time.monotonic()
         episodes = []
         for _ in range(config.rollouts_per_iteration):
             params = None
-            if config.algo == "mbmpo" and iteration > 0:  # collect with one member's adaptation
-                member = int(rng.integers(trainer.config.ensemble_size))
-                params = improver.adapted_params(policy, trainer.model, member, start_batch(),
-                                                 reward_fn, scale)
-            episode = _episode(env, lambda o, p=params: policy.act(o, params=p), bound,
-                               int(rng.integers(2**31)))
-            buffer.add(episode["obs"], episode["actions"], episode["next_obs"])
-            starts.append(episode["obs"][0])
-            env_steps += len(episode["obs"])
+            if iteration > 0:  # an adapting improver collects with one member's adaptation
+                _, params = collection_params(improver, policy, trainer.model, start_batch(),
+                                              reward_fn, bound, rng)
+            episode = collect_episode(env, lambda o, p=params: policy.act(o, params=p),
+                                      int(rng.integers(2**31)), action_scale=bound)
+            buffer.add(episode.obs, episode.actions, episode.next_obs)
+            starts.append(episode.obs[0])
+            env_steps += episode.steps
             episodes.append(episode)
         if iteration == 0:  # fixed once: a moving normaliser would shift the trust region
             seen = buffer.all_arrays()[0]
             policy.set_obs_normalizer(seen.mean(0), seen.std(0) + 1e-3)
         losses, epochs = fit_until_stopped(trainer, buffer, config.max_epochs)
-        stats: dict = {}
-        for _ in range(config.policy_steps):
-            stats = improver.step(policy, trainer.model, start_batch(), reward_fn, scale)
+        stats = improve(improver, policy, trainer.model, start_batch, reward_fn, bound,
+                        steps=config.policy_steps)[-1]
         # MB-MPO acts with theta adapted to the whole ensemble, as on the PR2
-        deployed = improver.acting_params(policy, trainer.model, start_batch(), reward_fn, scale)
-        evaluation = [_episode(eval_env,
-                               lambda o: policy.act(o, deterministic=True, params=deployed),
-                               bound, int(rng.integers(2**31)))["return"]
-                      for _ in range(config.eval_episodes)]
+        deployed = deploy(improver, policy, trainer.model, start_batch(), reward_fn, bound)
+        seeds = [int(rng.integers(2**31)) for _ in range(config.eval_episodes)]
+        evaluation = [e.episode_return for e in
+                      evaluate_deterministic(eval_env, policy, deployed, seeds, action_scale=bound)]
         history.append(GymIteration(
             iteration=iteration, env_steps=env_steps,
-            train_return=float(np.mean([e["return"] for e in episodes])),
+            train_return=float(np.mean([e.episode_return for e in episodes])),
             eval_return=float(np.mean(evaluation)) if evaluation else float("nan"),
             model_val_loss=float(np.nanmean(losses)), model_epochs=epochs,
             imagined_return=float(stats.get("imagined_return", float("nan"))),
@@ -267,18 +240,29 @@ def _learn(env, eval_env, reward_fn, config, out, on_iteration) -> list[GymItera
     return history
 
 
-def _save(out: Path, policy: GaussianMLPPolicy, deployed, history: list[GymIteration],
-          config: GymConfig, env_id: str) -> None:
+def _checked(env, reward_fn: RewardFn, seed: int) -> tuple[np.ndarray, int]:
+    """(the action bound, the imagined horizon) of env, after checking reward_fn against the
+    env's own reward on a fresh copy of it; GymEnvError otherwise."""
+    bound = action_bound(env)
+    probe = gym.make(env.spec.id)
+    try:
+        check_reward_fn(probe, reward_fn, seed=seed)
+    finally:
+        probe.close()
+    horizon = env.spec.max_episode_steps
+    if not horizon:
+        raise GymEnvError(f"{env.spec.id} has no time limit (max_episode_steps): imagination "
+                          "needs a horizon")
+    return bound, horizon
+
+
+def _save(out: Path, policy: GaussianMLPPolicy, deployed: np.ndarray,
+          history: list[GymIteration], config: GymConfig, env_id: str) -> None:
     from robot_app.runs import write_json
 
     out.mkdir(parents=True, exist_ok=True)
-    theta = policy.get_flat_params()
-    save_checkpoint(out / "policy.pt", {
-        "theta": torch.as_tensor(theta),
-        "deployed_theta": torch.as_tensor(theta if deployed is None
-                                          else policy.flat_params_with(deployed)),
-        "hparams": policy.hparams, "version": len(history),
-        "steps": len(history) * config.policy_steps, "task": env_id})
+    save_policy(out / POLICY_CHECKPOINT, policy, deployed, version=len(history),
+                steps=len(history) * config.policy_steps, task=env_id)
     write_json(out / "history.json", {"env": env_id, "config": config.model_dump(mode="json"),
                                       "iterations": [asdict(h) for h in history]})
 
@@ -286,19 +270,13 @@ def _save(out: Path, policy: GaussianMLPPolicy, deployed, history: list[GymItera
 def evaluate_saved(out: Path, episodes: int = 20, seed: int = 1000) -> list[float]:
     """Returns of `episodes` deterministic episodes of the policy saved in `out` by learn
     (its deployed parameters), on fresh envs seeded seed, seed + 1, ..."""
-    from robot_app.runs import load_checkpoint
-
-    state = load_checkpoint(Path(out) / "policy.pt")
-    hparams = dict(state["hparams"])
-    if "hidden_sizes" in hparams:  # a list after the checkpoint round trip
-        hparams["hidden_sizes"] = tuple(int(h) for h in hparams["hidden_sizes"])
-    policy = GaussianMLPPolicy(**hparams)
-    policy.set_flat_params(state["deployed_theta"].numpy())
-    env = gym.make(str(state["task"]))
+    policy, info = load_policy(Path(out) / POLICY_CHECKPOINT)
+    env = gym.make(str(info["task"]))
     try:
         bound = action_bound(env)
-        return [_episode(env, lambda o: policy.act(o, deterministic=True), bound, seed + i)["return"]
-                for i in range(episodes)]
+        played = evaluate_deterministic(env, policy, None, range(seed, seed + episodes),
+                                        action_scale=bound)
+        return [e.episode_return for e in played]
     finally:
         env.close()
 

@@ -24,12 +24,17 @@ drawn uniformly, with replacement, from the rows of start_obs (e.g. observations
 
 Advantages everywhere: the linear feature baseline fitted to the batch's discounted returns
 (per member for MB-MPO, as per task in meta_mb), then GAE, then normalised to mean 0, std 1.
+
+The registry: IMPROVERS maps each name of robot_app.learning.algorithms.ALGORITHMS to its
+(config class, improver class); `make_improver(name, horizon, **overrides)` builds one. An
+improver's `adapts` says whether it acts through per-member adaptations (MB-MPO: collection
+with one member's adapted policy, deployment with their mean) or as it is (ME-TRPO, ME-PPO);
+generic code asks it instead of testing names.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -39,9 +44,12 @@ from torch import Tensor
 from torch.distributions import Independent, Normal, kl_divergence
 
 from robot_app.config import FrozenModel
+from robot_app.errors import ConfigError
+from robot_app.learning.algorithms import ALGORITHMS
 from robot_app.learning.baselines import LinearFeatureBaseline, discounted_returns, gae
 from robot_app.learning.imagine import Ensemble, RewardFn, Rollouts, imagine
 from robot_app.learning.policy import GaussianMLPPolicy, Params
+from robot_app.learning.trpo import conjugate_gradient, trpo_step  # noqa: F401 (re-export)
 
 PositiveInt = Annotated[int, Field(gt=0)]
 Fraction = Annotated[float, Field(gt=0.0, le=1.0)]
@@ -205,79 +213,15 @@ def meta_objective(policy: GaussianMLPPolicy, pre_batches: Sequence[Sequence[Bat
     return torch.stack(surrogates).mean(), torch.stack(kls).mean()
 
 
-# --- TRPO -----------------------------------------------------------------------------------------
-
-
-def conjugate_gradient(fvp: Callable[[Tensor], Tensor], b: Tensor, iters: int,
-                       residual_tol: float = 1e-10) -> Tensor:
-    """Approximately solve F x = b with `iters` CG iterations; b (P,) -> x (P,)."""
-    x = torch.zeros_like(b)
-    r, p = b.clone(), b.clone()
-    r_dot_r = r @ r
-    for _ in range(iters):
-        if r_dot_r < residual_tol:
-            break
-        fp = fvp(p)
-        alpha = r_dot_r / (p @ fp)
-        x, r = x + alpha * p, r - alpha * fp
-        new_r_dot_r = r @ r
-        p = r + (new_r_dot_r / r_dot_r) * p
-        r_dot_r = new_r_dot_r
-    return x
-
-
-def _flat_grad(output: Tensor, params: list[Tensor], **kwargs) -> Tensor:
-    return torch.cat([g.reshape(-1) for g in torch.autograd.grad(output, params, **kwargs)])
-
-
-def _set_flat(params: list[Tensor], flat: Tensor) -> None:
-    with torch.no_grad():  # in place: optimizers and callers keep their references
-        for p, chunk in zip(params, flat.split([p.numel() for p in params])):
-            p.copy_(chunk.view_as(p))
-
-
-def trpo_step(policy: GaussianMLPPolicy, objective: Callable[[bool], tuple[Tensor, Tensor]],
-              cfg: TRPOConfig) -> dict[str, float]:
-    """One TRPO step on the policy's parameters, in place.
-
-    objective(create_graph) -> (surrogate to maximise, mean KL to the sampling policy), both
-    scalars computed at the current parameters (create_graph: whether the caller's own inner
-    gradients must keep their graph). Natural gradient by CG with Fisher-vector products of the
-    mean KL, then a backtracking line search that accepts the first step with KL <= max_kl and
-    a better surrogate; if none does (a NaN anywhere fails both tests), the parameters are
-    restored and the stats say accepted = 0.
-    """
-    params = list(policy.parameters())
-    surr, kl = objective(True)
-    g = _flat_grad(surr, params, retain_graph=True)  # policy (meta-)gradient
-    grad_kl = _flat_grad(kl, params, create_graph=True)
-
-    def fvp(v: Tensor) -> Tensor:  # (Hessian of the mean KL) v + damping v
-        return _flat_grad(grad_kl @ v, params, retain_graph=True) + cfg.cg_damping * v
-
-    direction = conjugate_gradient(fvp, g, cfg.cg_iters)
-    # The largest step along `direction` whose quadratic KL model equals max_kl:
-    full_step = math.sqrt(2.0 * cfg.max_kl / (float(direction @ fvp(direction)) + 1e-8)) * direction
-    old = torch.nn.utils.parameters_to_vector(params).detach().clone()
-    surr_before = float(surr.detach())
-    del grad_kl, surr, kl  # free the second-order graph before the line search
-
-    for backtracks in range(cfg.backtrack_iters):
-        _set_flat(params, old + cfg.backtrack_ratio**backtracks * full_step)
-        new_surr, new_kl = (float(x.detach()) for x in objective(False))
-        if new_kl <= cfg.max_kl and new_surr > surr_before:
-            return {"loss_before": -surr_before, "loss_after": -new_surr, "kl": new_kl,
-                    "accepted": 1.0, "backtracks": float(backtracks)}
-    _set_flat(params, old)
-    return {"loss_before": -surr_before, "loss_after": -surr_before, "kl": 0.0,
-            "accepted": 0.0, "backtracks": float(cfg.backtrack_iters)}
-
-
 # --- the improvers --------------------------------------------------------------------------------
 
 
 class _Improver:
     """Shared plumbing: the seeded generator and the start states."""
+
+    adapts = False
+    """True for an improver whose policy acts through per-member adaptations (MB-MPO): it has
+    adapted_params (one member) and adapted_params_all (every member)."""
 
     def __init__(self, config: ImaginationConfig) -> None:
         self.config = config
@@ -312,6 +256,8 @@ def _entropy(policy: GaussianMLPPolicy, batch: Batch) -> float:
 
 class MBMPO(_Improver):
     """Model-based meta-policy optimisation; see the module docstring."""
+
+    adapts = True
 
     def __init__(self, config: MBMPOConfig | None = None) -> None:
         super().__init__(config or MBMPOConfig())
@@ -485,3 +431,29 @@ class MEPPO(_SingleBatchImprover):
         return {"imagined_return": float(rollouts.returns.mean()), "kl": kl,
                 "entropy": _entropy(policy, batch), "loss_before": loss_before,
                 "loss_after": loss_after}
+
+
+# --- the registry ---------------------------------------------------------------------------------
+
+IMPROVERS: dict[str, tuple[type[ImaginationConfig], type[_Improver]]] = {
+    "mbmpo": (MBMPOConfig, MBMPO), "metrpo": (METRPOConfig, METRPO), "meppo": (MEPPOConfig, MEPPO)}
+if tuple(IMPROVERS) != ALGORITHMS:  # the torch-free list the CLI and the configs validate with
+    raise ImportError(f"improvers.IMPROVERS {tuple(IMPROVERS)} and algorithms.ALGORITHMS "
+                      f"{ALGORITHMS} must name the same algorithms; edit both together")
+
+
+def make_improver(name: str, horizon: int, **overrides) -> _Improver:
+    """The improver registered as `name`, imagining `horizon` steps (the task's or the env's).
+
+    overrides: fields of its config (e.g. seed, max_kl). Raises ConfigError for an unknown name
+    or a field that algorithm has not (ME-PPO has no max_kl), and pydantic's ValidationError
+    for a bad value.
+    """
+    if name not in IMPROVERS:
+        raise ConfigError(f"unknown algorithm {name!r}: use one of {', '.join(IMPROVERS)}")
+    config_class, improver_class = IMPROVERS[name]
+    unknown = sorted(set(overrides) - set(config_class.model_fields))
+    if unknown:
+        raise ConfigError(f"{name} has no option {', '.join(unknown)} (its options: "
+                          f"{', '.join(config_class.model_fields)})")
+    return improver_class(config_class(horizon=horizon, **overrides))

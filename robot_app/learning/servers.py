@@ -40,9 +40,11 @@ class ServerError(RobotAppError):
 # --- trajectories -----------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Trajectory:
-    """One real episode. obs, next_obs (T, 23); actions (T, 7) normalised; rewards (T,).
+    """One real episode, as a data worker pushes it (keyword arguments only).
+
+    obs, next_obs (T, 23); actions (T, 7) normalised; rewards (T,).
 
     robot_time_s: env steps x control period plus the reset (s). policy_version: the policy
     that collected it (0: the initial one). member: the ensemble member whose adapted policy

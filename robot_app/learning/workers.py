@@ -7,177 +7,50 @@ Each worker loops pull -> step -> push and never waits for another worker's step
     ModelWorker   pull every new trajectory  -> one epoch of the ensemble (EMA early stopping)
                                              -> push the ensemble (and the start states it saw)
     PolicyWorker  pull the latest ensemble   -> one MB-MPO / ME-TRPO / ME-PPO step, imagined
-                                             -> push the policy (and, for MB-MPO, every
-                                                member's adapted policy)
+                                             -> push the policy (and, for an adapting improver,
+                                                every member's adapted policy)
     EvalWorker    pull the latest policy     -> deterministic episodes on a simulated arm
-                  (optional; it measures the policy for the learning curves and the success
-                  stop, and never touches the training arm)
+                  (optional, robot_app.learning.eval_worker; it measures the policy for the
+                  learning curves and the success stop, and never touches the training arm)
 
-Workers hold no reference to one another: only the servers of robot_app.learning.servers, a
-`should_stop()` callable and an `emit(stream, record)` telemetry sink, which the runtime
-(local processes or Ray actors) provides. Each one saves its own checkpoint in the run folder.
+The steps are robot_app.learning.steps, the ones the sequential trainer runs in order; payloads
+are the named views of robot_app.learning.payloads, telemetry the records of
+robot_app.learning.telemetry. Workers hold no reference to one another: only the servers of
+robot_app.learning.servers, a `should_stop()` callable and an `emit(stream, record)` telemetry
+sink, which the runtime (local processes or Ray actors) provides. Each one saves its own
+checkpoint in the run folder.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import Field, model_validator
 
 from robot_app import rewards
-from robot_app.config import FrozenModel
 from robot_app.control.operator import ArmSignals, ArmWatch  # noqa: F401 (ArmSignals: re-export)
-from robot_app.kinematics import task_reward
+from robot_app.kinematics import target_points, task_reward
+from robot_app.learning.async_config import (AsyncConfig, Servers, WorkerContext,  # noqa: F401
+                                             checkpoint_due)
 from robot_app.learning.buffer import TransitionBuffer
-from robot_app.learning.dynamics import DynamicsConfig, DynamicsEnsemble, EnsembleTrainer
+from robot_app.learning.checkpoints import POLICY_CHECKPOINT, load_policy, save_policy
+from robot_app.learning.dynamics import EnsembleTrainer
+from robot_app.learning.eval_worker import EvalWorker  # noqa: F401 (re-export)
+from robot_app.learning.improvers import make_improver
+from robot_app.learning.payloads import (ModelPayload, PolicyPayload,  # noqa: F401 (re-exports)
+                                         deployed_theta, ensemble_of, model_payload_template,
+                                         policy_payload_template)
 from robot_app.learning.policy import GaussianMLPPolicy
-from robot_app.learning.sequential import collect_rollout, make_improver
-from robot_app.learning.servers import (DataServer, Params, ParamServer, Trajectory,
-                                        TrajectoryJournal)
+from robot_app.learning.servers import Params, Trajectory, TrajectoryJournal
+from robot_app.learning.steps import (collect_episode, fit_until_stopped, improve, member_params,
+                                      sample_starts)
+from robot_app.learning.telemetry import DataRecord, ModelRecord, PolicyRecord
 from robot_app.runs import load_checkpoint, save_checkpoint
-from robot_app.tasks import Task, load_task
+from robot_app.tasks import Task
 from robot_app.types import N_JOINTS, OBS_DIM
-
-
-class AsyncConfig(FrozenModel):
-    """Everything an asynchronous run needs; saved as the run folder's config.json."""
-
-    task: str = "reach"  # a name in tasks/ or a path
-    algo: Literal["mbmpo", "metrpo", "meppo"] = "mbmpo"
-    backend: Literal["mujoco", "can"] = "mujoco"
-    calibration: str | None = None  # for the CAN backend (a name in calibration/ or a path)
-    pacing: Literal["realtime", "fast"] = "realtime"  # MuJoCo; the CAN backend is always paced
-    time_scale: float = Field(1.0, gt=0)  # robot seconds per wall second when realtime
-    total_trajectories: int = Field(100, gt=0)  # the seed paper's stop criterion
-    robot_time_budget_s: float = Field(600.0, gt=0)  # or this much training robot time
-    data_workers: int = Field(1, gt=0)  # arms (or simulators) collecting at once
-    stop_on_success: bool = True  # stop once an evaluation reaches success_rate
-    success_rate: float = Field(0.8, gt=0, le=1)
-    eval_episodes: int = Field(5, ge=0)  # per evaluation, on a simulated arm; 0: none
-    eval_interval_s: float = Field(5.0, gt=0)  # wall seconds between evaluations, at least
-    seed: int = 0
-    device: Literal["cpu", "cuda", "auto"] = "cpu"
-    torch_threads: int = Field(1, gt=0)  # per worker: three workers and the loop share 2 cores
-    start_states: int = Field(256, gt=0)  # real start states published with each model
-    buffer_capacity: int = Field(100_000, gt=0)
-    checkpoint_interval_s: float = Field(10.0, gt=0)
-    # The policy worker takes at most this many steps per trajectory the latest model was
-    # trained on (None: as many as the CPU allows, the seed paper's). Not measured yet:
-    # docs/results.md, "Tuning".
-    policy_steps_per_trajectory: float | None = Field(None, gt=0)
-    # Trust region (mean KL per policy step) of MB-MPO and ME-TRPO; None: the improver's
-    # default (MB-MPO 0.03, ME-TRPO 0.01).
-    policy_max_kl: float | None = Field(None, gt=0)
-    # The seed paper's ablations of the framework (its sections 5.2 and 5.3); the defaults are
-    # the fully asynchronous framework.
-    # "in_order" (the paper's "partially asynchronous" mode): the model worker fits to early
-    # stopping (at most model_max_epochs epochs) on the data it has, publishes that one model
-    # and waits while the policy worker takes policy_steps_per_model steps on it; then it fits
-    # again on everything collected meanwhile. Model and policy learning take turns; data
-    # collection still runs beside them. Defaults: the sequential mode's E and G.
-    learning_order: Literal["interleaved", "in_order"] = "interleaved"
-    model_max_epochs: int = Field(50, gt=0)  # in_order: E, per fit
-    policy_steps_per_model: int = Field(5, gt=0)  # in_order: G, per published model
-    # The data worker takes a new policy at most once per this many trajectories (1: before
-    # every trajectory; 5, the sequential mode's N: the paper's batch collection, section 5.3).
-    collection_batch: int = Field(1, gt=0)
-    dynamics: DynamicsConfig = DynamicsConfig()  # its seed follows `seed` unless given
-
-    @model_validator(mode="before")
-    @classmethod
-    def _ensemble_seed_follows_the_run_seed(cls, data):
-        """Seeds differ in the ensemble's initial weights and shuffles too, not only in the
-        policy and the resets: without this every seed trained the same ensemble."""
-        if not isinstance(data, dict):
-            return data
-        seed, dynamics = data.get("seed", 0), data.get("dynamics")
-        if dynamics is None:
-            return {**data, "dynamics": {"seed": seed}}
-        if isinstance(dynamics, dict) and "seed" not in dynamics:
-            return {**data, "dynamics": {**dynamics, "seed": seed}}
-        if isinstance(dynamics, DynamicsConfig) and "seed" not in dynamics.model_fields_set:
-            return {**data, "dynamics": dynamics.model_copy(update={"seed": seed})}
-        return data
-
-    @model_validator(mode="after")
-    def _options_fit_algo_and_order(self):
-        if self.policy_max_kl is not None and self.algo == "meppo":
-            raise ValueError("policy_max_kl is the trust region of mbmpo and metrpo; meppo has "
-                             "none (leave it unset)")
-        if self.learning_order == "in_order" and self.policy_steps_per_trajectory is not None:
-            # The cap would hold the policy below its G steps on a model, while the model
-            # worker waits for those G steps before it fits the data the cap waits for.
-            raise ValueError("policy_steps_per_trajectory caps the interleaved mode; in_order "
-                             "takes policy_steps_per_model steps per model instead (leave the "
-                             "cap unset)")
-        return self
-
-    def load_task(self) -> Task:
-        return load_task(self.task)
-
-
-@dataclass
-class WorkerContext:
-    """What the runtime gives every worker besides the servers."""
-
-    run_dir: Path
-    should_stop: Callable[[], bool]
-    emit: Callable[[str, dict], None]  # (stream, record): telemetry, one CSV per stream
-    resume: bool = False
-    arm: ArmSignals | None = None  # data workers only
-
-
-@dataclass
-class Servers:
-    data: DataServer
-    model: ParamServer
-    policy: ParamServer
-
-
-# --- payload layouts (fixed per config, so servers can hold them in fixed memory) --------------
-
-
-def _ensemble(config: AsyncConfig) -> DynamicsEnsemble:
-    d = config.dynamics
-    return DynamicsEnsemble(d.ensemble_size, d.hidden_sizes, d.activation)
-
-
-def model_payload_template(config: AsyncConfig) -> Params:
-    params = _ensemble(config).export_params()
-    params["start_obs"] = np.zeros((config.start_states, OBS_DIM), np.float32)
-    params["obs_mean"] = np.zeros(OBS_DIM, np.float64)
-    params["obs_std"] = np.ones(OBS_DIM, np.float64)
-    params["transitions"] = np.zeros(1, np.int64)
-    return params
-
-
-def policy_payload_template(config: AsyncConfig) -> Params:
-    size = GaussianMLPPolicy(OBS_DIM, N_JOINTS).num_flat_params
-    # model_steps: policy steps taken on the model of model_version (in_order waits on it)
-    params = {"theta": np.zeros(size, np.float64), "model_version": np.zeros(1, np.int64),
-              "model_steps": np.zeros(1, np.int64)}
-    if config.algo == "mbmpo":
-        params["adapted"] = np.zeros((config.dynamics.ensemble_size, size), np.float64)
-    return params
-
-
-def deployed_theta(payload: Params) -> np.ndarray:
-    """The flat parameters to act with outside training (evaluation, replay): for MB-MPO the
-    mean of the published adapted parameters (robot_app.learning.improvers.MBMPO.deployed_params),
-    for ME-TRPO and ME-PPO the policy itself. The data workers act with one member's adaptation."""
-    return payload["adapted"].mean(0) if "adapted" in payload else payload["theta"]
-
-
-def _checkpoint_due(last: float, config: AsyncConfig) -> bool:
-    return time.monotonic() - last >= config.checkpoint_interval_s
-
 
 # --- data -------------------------------------------------------------------------------------
 
@@ -188,7 +61,8 @@ class DataWorker:
     def __init__(self, config: AsyncConfig, index: int, servers: Servers, ctx: WorkerContext):
         self.config, self.index, self.servers, self.ctx = config, index, servers, ctx
         n = config.data_workers  # this arm's share of the budgets
-        self.quota = config.total_trajectories // n + (index < config.total_trajectories % n)
+        cap = config.total_trajectories
+        self.quota = math.inf if cap is None else cap // n + (index < cap % n)
         self.time_quota_s = config.robot_time_budget_s / n
 
     def run(self) -> None:
@@ -200,21 +74,23 @@ class DataWorker:
         rng = np.random.default_rng([config.seed, self.index, seq])
         policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
         adapted = [GaussianMLPPolicy(OBS_DIM, N_JOINTS) for _ in range(config.dynamics.ensemble_size)]
-        version, has_adapted = 0, False
+        version, has_adapted = self._restored(policy), False
         with_this_policy = config.collection_batch  # trajectories collected with `version`
         with self._env(task) as env:
-            watch = ArmWatch(env, self.ctx.arm, self.ctx.emit, self.index)
+            watch = ArmWatch.in_run(env.loop, target_points(task), self.ctx.run_dir,
+                                    index=self.index, emit=self.ctx.emit, arm=self.ctx.arm,
+                                    should_stop=self.ctx.should_stop)
             while (not self.ctx.should_stop() and seq < self.quota
                    and robot_time < self.time_quota_s):
                 got = (self.servers.policy.pull(newer_than=version)  # pull
                        if with_this_policy >= config.collection_batch else None)
                 if got is not None:
-                    version, payload = got
+                    version, payload = got[0], PolicyPayload.from_params(got[1])
                     with_this_policy = 0
-                    policy.set_flat_params(payload["theta"])
-                    has_adapted = "adapted" in payload and version > 0
+                    policy.set_flat_params(payload.theta)
+                    has_adapted = payload.adapted is not None and version > 0
                     for k, member_policy in enumerate(adapted if has_adapted else ()):
-                        member_policy.set_flat_params(payload["adapted"][k])
+                        member_policy.set_flat_params(payload.adapted[k])
                 member = int(rng.integers(len(adapted))) if has_adapted else -1
                 actor = adapted[member] if member >= 0 else policy
                 if watch.hold_while_estopped(self.ctx.should_stop):
@@ -224,63 +100,53 @@ class DataWorker:
                     watch.tick()  # every tick: the operator's e-stop, the arm's state
                     return actor.act(obs)
 
-                started, overruns_before = time.time(), env.loop.rate.stats.overruns
-                rollout = collect_rollout(env, act, seed=int(rng.integers(2**31)),
+                episode = collect_episode(env, act, seed=int(rng.integers(2**31)),
                                           should_stop=self.ctx.should_stop)  # step
-                if rollout is None:
+                if episode is None:
                     break  # stopped mid-episode: a partial episode is not pushed
-                steps = len(rollout["obs"])
                 trajectory = Trajectory(
-                    rollout["obs"], rollout["actions"], rollout["next_obs"], rollout["rewards"],
-                    float(rollout["final_distance"]), bool(rollout["success"]),
-                    steps * task.control_period_s + rollout["reset_robot_time_s"], version,
-                    member, self.index, seq,
-                    started, time.time())
+                    obs=episode.obs, actions=episode.actions, next_obs=episode.next_obs,
+                    rewards=episode.rewards, final_distance_m=episode.final_distance_m,
+                    success=episode.success,
+                    robot_time_s=episode.robot_time_s(task.control_period_s),
+                    policy_version=version, member=member, worker=self.index, seq=seq,
+                    wall_start=episode.wall_start, wall_end=episode.wall_end)
                 self.servers.data.push(trajectory)  # push
                 seq, with_this_policy = seq + 1, with_this_policy + 1
                 robot_time += trajectory.robot_time_s
-                overruns = env.loop.rate.stats.overruns - overruns_before
-                self.ctx.emit("data", {
-                    "worker": self.index, "seq": trajectory.seq, "steps": steps,
-                    "robot_time_s": robot_time, "episode_robot_time_s": trajectory.robot_time_s,
-                    "return": trajectory.episode_return,
-                    "final_distance_m": trajectory.final_distance_m,
-                    "success": int(trajectory.success), "policy_version": version,
-                    "member": member, "wall_s": trajectory.wall_end - started,
-                    "wall_end": trajectory.wall_end,
-                    "staleness": self.servers.policy.version - version,
-                    "overruns": overruns, "safety_events": rollout["safety_events"],
-                    "safety_zeroed": rollout["safety_zeroed"]})
+                # staleness: policy versions published since this one (none yet after a resume)
+                self.ctx.emit(*DataRecord.of(
+                    episode, worker=self.index, seq=trajectory.seq, robot_time_s=robot_time,
+                    episode_robot_time_s=trajectory.robot_time_s, policy_version=version,
+                    member=member, staleness=max(self.servers.policy.version - version, 0)).item())
+            # which share ended this arm (the supervisor names the limit from it)
+            self.ctx.emit("_done", {"worker": self.index, "trajectories": seq,
+                                    "quota": None if self.quota == math.inf else self.quota,
+                                    "robot_time_s": robot_time,
+                                    "time_quota_s": self.time_quota_s})
+
+    def _restored(self, policy: GaussianMLPPolicy) -> int:
+        """On a resume, the saved policy (its training parameters, as the policy worker goes on
+        from them), so that the first trajectory is collected with it rather than with the
+        initial policy; its version (0: nothing restored)."""
+        path = self.ctx.run_dir / "checkpoints" / POLICY_CHECKPOINT
+        if not (self.ctx.resume and path.exists()):
+            return 0
+        _, info = load_policy(path)
+        policy.set_flat_params(info["theta"])
+        return info["version"]
 
     @contextlib.contextmanager
     def _env(self, task: Task):
-        from robot_app.env import PR2Env
+        from robot_app.env import make_arm
 
         config = self.config
         if config.backend == "mujoco":
-            env = PR2Env(task, pacing=config.pacing, time_scale=config.time_scale)
-            try:
-                yield env
-            finally:
-                env.close()
-            return
-        from robot_app.calibration import load_calibration
-
-        calibration = load_calibration(config.calibration or "sim")
-        if calibration.bus.interface == "virtual":
-            # The virtual bus does not cross processes: the simulated drives (HIL) run here.
-            from robot_app.hal.can.simulated import simulated_can_arm
-
-            with simulated_can_arm(task, calibration, mode="realtime") as arm:
-                env = PR2Env(task, backend=arm.backend, reset_mode="physical",
-                             calibration=calibration)
-                yield env
-            return
-        env = PR2Env(task, backend="can", reset_mode="physical", calibration=calibration)
-        try:
+            options = {"pacing": config.pacing, "time_scale": config.time_scale}
+        else:  # the CAN arm runs in real time; a virtual bus ("sim") runs the simulated drives
+            options = {"calibration": config.calibration or "sim"}
+        with make_arm(config.backend, task, **options) as env:  # the HAL registry's arm
             yield env
-        finally:
-            env.close()
 
 
 # --- model ------------------------------------------------------------------------------------
@@ -324,12 +190,7 @@ class ModelWorker:
         else:
             self._learn_interleaved(ready)
         self._drain()
-        trainer = self.trainer
-        self.ctx.emit("model", {
-            "version": self.version, "epoch": trainer.epochs,
-            "val_loss": float(np.mean(trainer.last_losses)),
-            "members_stopped": int(trainer.stopped.sum()), "transitions": self.buffer.total_added,
-            "trajectories": len(self.starts), "pulled": 0, "step_s": 0.0})
+        self._record(float(np.mean(self.trainer.last_losses)), pulled=0, step_s=0.0)
         if self.obs_stats is not None:
             self._save()
 
@@ -343,27 +204,31 @@ class ModelWorker:
                 ready = self._refresh()
             if not ready or trainer.all_stopped:
                 continue  # idle: nothing to learn until new data arrives
-            self._epoch(publish=True)  # step, push
-            if _checkpoint_due(last_checkpoint, self.config):
+            began = time.monotonic()
+            losses = trainer.fit_one_epoch()  # step
+            self._epoch_done(losses, time.monotonic() - began, publish=True)  # push
+            if checkpoint_due(last_checkpoint, self.config):
                 self._save()
                 last_checkpoint = time.monotonic()
 
     def _learn_in_order(self) -> None:
         """The paper's partially asynchronous mode: fit to early stopping on the data there is,
         publish once, wait for the policy worker's policy_steps_per_model steps on it."""
-        config, trainer = self.config, self.trainer
         fitted_on = -1  # transitions the last fit had (buffer.total_added)
+
+        def after_epoch(losses: np.ndarray, step_s: float) -> bool:
+            self._epoch_done(losses, step_s, publish=False)
+            self._pull(wait_s=0.0)  # data arriving meanwhile waits its turn
+            return self.ctx.should_stop()
+
         while not self.ctx.should_stop():
             self._pull(wait_s=0.0)
-            if self.buffer.total_added == fitted_on or not self._refresh():
+            if self.buffer.total_added == fitted_on or not self._ready():
                 self._pull(wait_s=self.IDLE_WAIT_S)  # no new data since the last fit: wait
                 continue
             fitted_on = self.buffer.total_added
-            for _ in range(config.model_max_epochs):  # data arriving meanwhile waits its turn
-                self._epoch(publish=False)
-                self._pull(wait_s=0.0)
-                if trainer.all_stopped or self.ctx.should_stop():
-                    break
+            fit_until_stopped(self.trainer, self.buffer, self.config.model_max_epochs,
+                              after_epoch=after_epoch)
             if self.ctx.should_stop():
                 break
             self._publish()
@@ -376,25 +241,25 @@ class ModelWorker:
         payload only when a newer one is there)"""
         got = self.servers.policy.pull(newer_than=self._policy_seen)
         if got is not None:
-            self._policy_seen, payload = got
-            self._policy_at = (int(payload["model_version"][0]), int(payload["model_steps"][0]))
+            self._policy_seen, payload = got[0], PolicyPayload.from_params(got[1])
+            self._policy_at = (payload.model_version, payload.model_steps)
         model_version, steps = self._policy_at
         return model_version == version and steps >= self.config.policy_steps_per_model
 
-    def _epoch(self, *, publish: bool) -> None:
-        began = time.monotonic()
-        losses = self.trainer.fit_one_epoch()
+    def _epoch_done(self, losses: np.ndarray, step_s: float, *, publish: bool) -> None:
         if self.obs_stats is None:  # the policy's normaliser, fixed from the first data
             obs = self.buffer.all_arrays()[0]
             self.obs_stats = (obs.mean(0).astype(np.float64), obs.std(0).astype(np.float64) + 1e-3)
         if publish:
             self._publish()
-        self.ctx.emit("model", {
-            "version": self.version, "epoch": self.trainer.epochs,
-            "val_loss": float(np.mean(losses)),
-            "members_stopped": int(self.trainer.stopped.sum()),
-            "transitions": self.buffer.total_added, "trajectories": len(self.starts),
-            "pulled": self._last_pulled, "step_s": time.monotonic() - began})
+        self._record(float(np.mean(losses)), pulled=self._last_pulled, step_s=step_s)
+
+    def _record(self, val_loss: float, *, pulled: int, step_s: float) -> None:
+        trainer = self.trainer
+        self.ctx.emit(*ModelRecord(
+            version=self.version, epoch=trainer.epochs, val_loss=val_loss,
+            members_stopped=int(trainer.stopped.sum()), transitions=self.buffer.total_added,
+            trajectories=len(self.starts), pulled=pulled, step_s=step_s).item())
 
     def _publish(self) -> None:
         self.version += 1
@@ -430,21 +295,24 @@ class ModelWorker:
             for trajectory in TrajectoryJournal(self.ctx.run_dir / "data").load_all():
                 self._add(trajectory)
 
+    def _ready(self) -> bool:
+        """Both splits of the buffer hold a transition (the trainer can fit)."""
+        buffer = self.buffer
+        return len(buffer) > 0 and 0 < buffer.n_validation < len(buffer)
+
     def _refresh(self) -> bool:
         """Give the trainer the new data; False until both splits hold a transition."""
-        buffer = self.buffer
-        if len(buffer) == 0 or buffer.n_validation == 0 or buffer.n_validation == len(buffer):
+        if not self._ready():
             return False
-        self.trainer.notify_new_data(buffer)
+        self.trainer.notify_new_data(self.buffer)
         return True
 
     def _payload(self) -> Params:
-        params = self.trainer.export_params()
-        rows = self.rng.integers(len(self.starts), size=self.config.start_states)
-        params["start_obs"] = np.asarray(self.starts, np.float32)[rows]
-        params["obs_mean"], params["obs_std"] = self.obs_stats
-        params["transitions"] = np.array([self.buffer.total_added], np.int64)
-        return params
+        mean, std = self.obs_stats
+        return ModelPayload(
+            ensemble=self.trainer.export_params(),
+            start_obs=sample_starts(self.starts, self.rng, self.config.start_states).numpy(),
+            obs_mean=mean, obs_std=std, transitions=self.buffer.total_added).to_params()
 
     def _save(self) -> None:
         save_checkpoint(self.checkpoint, {
@@ -462,141 +330,85 @@ class PolicyWorker:
 
     def __init__(self, config: AsyncConfig, servers: Servers, ctx: WorkerContext) -> None:
         self.config, self.servers, self.ctx = config, servers, ctx
-        self.checkpoint = ctx.run_dir / "checkpoints" / "policy.pt"
+        self.checkpoint = ctx.run_dir / "checkpoints" / POLICY_CHECKPOINT
 
     def run(self) -> None:
         config, task = self.config, self.config.load_task()
-        policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
-        ensemble = _ensemble(config).eval().requires_grad_(False)
-        improver = make_improver(config.algo, task.control.horizon_steps)
-        update: dict = {"seed": config.seed}
-        if config.policy_max_kl is not None:  # mbmpo or metrpo (the config validator)
-            update["max_kl"] = config.policy_max_kl
-        improver.config = improver.config.model_copy(update=update)
-        scale = task.torque_limits
-
-        reward_task = task_reward(task)  # targets (m, base frame) and weights, computed once
+        self.policy = policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
+        ensemble = ensemble_of(config).eval().requires_grad_(False)
+        max_kl = {} if config.policy_max_kl is None else {"max_kl": config.policy_max_kl}
+        improver = make_improver(config.algo, task.control.horizon_steps, seed=config.seed,
+                                 **max_kl)
+        scale, reward_task = task.torque_limits, task_reward(task)  # targets, weights: once
 
         def reward_fn(obs, action, next_obs):
             return rewards.reward(obs, action, next_obs, reward_task)
 
-        version, model_version, steps, normalised, start_obs = 0, 0, 0, False, None
-        model_steps = 0  # steps taken on the model of model_version
-        deployed = None  # what evaluation and replay act with (deployed_theta); None: theta
+        self.version = self.steps = 0
+        self.deployed: np.ndarray | None = None  # the checkpoint's deployed_theta; None: theta
+        self.normalised = self._restore()
+        model_version, model_steps, start_obs = 0, 0, None  # model_steps: steps on that model
         model_trajectories = 0.0  # trajectories' worth of transitions the model has seen
-        if self.ctx.resume and self.checkpoint.exists():
-            state = load_checkpoint(self.checkpoint)
-            policy.set_flat_params(state["theta"].numpy())
-            version, steps, normalised = int(state["version"]), int(state["steps"]), True
-            if "deployed_theta" in state:
-                deployed = state["deployed_theta"].numpy()
-            self.servers.policy.push(version, self._payload(policy, None, 0))
         last_checkpoint = time.monotonic()
         while not self.ctx.should_stop():
             got = self.servers.model.pull(newer_than=model_version)  # pull
             if got is not None:
-                model_version, payload, model_steps = got[0], got[1], 0
-                ensemble.import_params({k: v for k, v in payload.items()
-                                        if k not in ("start_obs", "obs_mean", "obs_std",
-                                                     "transitions")})
-                start_obs = torch.as_tensor(payload["start_obs"])
-                model_trajectories = float(payload["transitions"][0]) / task.control.horizon_steps
-                if not normalised:  # fixed once: a moving normaliser shifts the trust region
-                    policy.set_obs_normalizer(payload["obs_mean"], payload["obs_std"])
-                    normalised = True
-            cap = config.policy_steps_per_trajectory
-            if (start_obs is None or (cap is not None and steps >= cap * model_trajectories)
-                    or (config.learning_order == "in_order"
-                        and model_steps >= config.policy_steps_per_model)):
-                # no model yet, ahead of the data, or (in_order) the model worker's turn: wait
+                model_version, model_steps = got[0], 0
+                payload = ModelPayload.from_params(got[1])
+                start_obs = self._take(payload, ensemble)
+                model_trajectories = payload.transitions / task.control.horizon_steps
+            if self._waits(start_obs, model_trajectories, model_steps):
                 time.sleep(self.IDLE_WAIT_S)
                 continue
             began = time.monotonic()
-            stats = improver.step(policy, ensemble, start_obs, reward_fn, scale)  # step
+            stats = improve(improver, policy, ensemble, start_obs, reward_fn, scale)[0]  # step
             # Also when a stop came during the step (about 0.1 s more): the last checkpoint's
             # deployed_theta must be this theta's adaptation, not theta itself.
-            adapted = (improver.adapted_params_all(policy, ensemble, start_obs, reward_fn, scale)
-                       if config.algo == "mbmpo" else None)
-            version, steps, model_steps = version + 1, steps + 1, model_steps + 1
-            payload = self._payload(policy, adapted, model_version, model_steps)
-            self.servers.policy.push(version, payload)
-            deployed = deployed_theta(payload)
-            self.ctx.emit("policy", {
-                "version": version, "model_version": model_version,
-                "staleness": self.servers.model.version - model_version,
-                "step_s": time.monotonic() - began, **{k: float(v) for k, v in stats.items()}})
-            if _checkpoint_due(last_checkpoint, config):
-                self._save(policy, version, steps, deployed)
+            adapted = (member_params(policy, improver.adapted_params_all(
+                policy, ensemble, start_obs, reward_fn, scale)) if improver.adapts else None)
+            self.version, self.steps = self.version + 1, self.steps + 1
+            model_steps += 1
+            payload = PolicyPayload(theta=policy.get_flat_params(), model_version=model_version,
+                                    model_steps=model_steps, adapted=adapted)
+            self.servers.policy.push(self.version, payload.to_params())  # push
+            self.deployed = payload.deployed  # what the evaluator measures
+            self.ctx.emit(*PolicyRecord(
+                version=self.version, model_version=model_version,
+                staleness=self.servers.model.version - model_version,
+                step_s=time.monotonic() - began, stats=stats).item())
+            if checkpoint_due(last_checkpoint, config):
+                self._save()
                 last_checkpoint = time.monotonic()
-        if normalised:
-            self._save(policy, version, steps, deployed)
+        if self.normalised:
+            self._save()
 
-    def _payload(self, policy: GaussianMLPPolicy, adapted, model_version: int,
-                 model_steps: int = 0) -> Params:
-        theta = policy.get_flat_params()
-        payload = {"theta": theta, "model_version": np.array([model_version], np.int64),
-                   "model_steps": np.array([model_steps], np.int64)}
-        if self.config.algo == "mbmpo":
-            payload["adapted"] = (np.stack([policy.flat_params_with(adapted[k])
-                                            for k in sorted(adapted)])
-                                  if adapted else np.tile(theta, (self.config.dynamics.ensemble_size, 1)))
-        return payload
+    def _restore(self) -> bool:
+        """On a resume, the saved policy and its counters (the data workers restore it too, so
+        nothing is pushed until the next step); whether the policy holds a normaliser."""
+        if not (self.ctx.resume and self.checkpoint.exists()):
+            return False
+        _, info = load_policy(self.checkpoint)
+        self.policy.set_flat_params(info["theta"])
+        self.version, self.steps = info["version"], info["steps"]
+        self.deployed = info["deployed_theta"]
+        return True
 
-    def _save(self, policy: GaussianMLPPolicy, version: int, steps: int,
-              deployed: np.ndarray | None) -> None:
-        theta = policy.get_flat_params()
-        save_checkpoint(self.checkpoint, {
-            "theta": torch.as_tensor(theta),  # what a resume trains on
-            "deployed_theta": torch.as_tensor(theta if deployed is None else deployed),
-            "hparams": policy.hparams, "version": version, "steps": steps,
-            "task": self.config.task})
+    def _take(self, payload: ModelPayload, ensemble) -> torch.Tensor:
+        """A new model: its weights into `ensemble`, the normaliser once; its start states."""
+        ensemble.import_params(payload.ensemble)
+        if not self.normalised:  # fixed once: a moving normaliser shifts the trust region
+            self.policy.set_obs_normalizer(payload.obs_mean, payload.obs_std)
+            self.normalised = True
+        return torch.as_tensor(payload.start_obs)
 
+    def _waits(self, start_obs, model_trajectories: float, model_steps: int) -> bool:
+        """No model yet, ahead of the data (policy_steps_per_trajectory), or (in_order) the
+        model worker's turn."""
+        config, cap = self.config, self.config.policy_steps_per_trajectory
+        return (start_obs is None or (cap is not None and self.steps >= cap * model_trajectories)
+                or (config.learning_order == "in_order"
+                    and model_steps >= config.policy_steps_per_model))
 
-# --- evaluation -------------------------------------------------------------------------------
-
-
-class EvalWorker:
-    """Runs the deterministic policy on its own simulated arm (fast pacing) whenever a new
-    version appears, at most every eval_interval_s; its robot time is not the run's."""
-
-    def __init__(self, config: AsyncConfig, servers: Servers, ctx: WorkerContext) -> None:
-        self.config, self.servers, self.ctx = config, servers, ctx
-
-    def run(self) -> None:
-        from robot_app.env import PR2Env
-
-        config, task = self.config, self.config.load_task()
-        policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
-        rng = np.random.default_rng([config.seed, 2000])
-        version, last = 0, -np.inf
-        env = PR2Env(task, pacing="fast")
-        try:
-            while not self.ctx.should_stop():
-                if time.monotonic() - last < config.eval_interval_s:
-                    time.sleep(0.05)
-                    continue
-                counts = self.servers.data.counts()  # the training robot time this policy had
-                got = self.servers.policy.pull(newer_than=version)
-                if got is None:
-                    time.sleep(0.05)
-                    continue
-                last = time.monotonic()
-                version, payload = got
-                policy.set_flat_params(deployed_theta(payload))
-                episodes = []
-                for _ in range(config.eval_episodes):
-                    episode = collect_rollout(env, lambda o: policy.act(o, deterministic=True),
-                                              seed=int(rng.integers(2**31)),
-                                              should_stop=self.ctx.should_stop)
-                    if episode is None:
-                        return
-                    episodes.append(episode)
-                success = float(np.mean([e["success"] for e in episodes]))
-                self.ctx.emit("eval", {
-                    "policy_version": version, "robot_time_s": counts.robot_time_s,
-                    "trajectories": counts.pushed, "env_steps": counts.transitions_pushed,
-                    "success_rate": success,
-                    "final_distance_m": float(np.median([e["final_distance"] for e in episodes])),
-                    "return": float(np.mean([e["return"] for e in episodes]))})
-        finally:
-            env.close()
+    def _save(self) -> None:
+        save_policy(self.checkpoint, self.policy, self.deployed, version=self.version,
+                    steps=self.steps, task=self.config.task)

@@ -23,9 +23,10 @@ def params(value: float) -> dict[str, np.ndarray]:
 def trajectory(worker: int, seq: int, steps: int = 4, end: float = 0.0) -> Trajectory:
     rng = np.random.default_rng(seq)
     obs = rng.normal(size=(steps, 23)).astype(np.float32)
-    return Trajectory(obs, rng.normal(size=(steps, 7)).astype(np.float32), obs + 0.1,
-                      np.ones(steps, np.float32), 0.05, False, steps * 0.1, 3, -1, worker, seq,
-                      end - 1.0, end)
+    return Trajectory(obs=obs, actions=rng.normal(size=(steps, 7)).astype(np.float32),
+                      next_obs=obs + 0.1, rewards=np.ones(steps, np.float32), final_distance_m=0.05,
+                      success=False, robot_time_s=steps * 0.1, policy_version=3, member=-1,
+                      worker=worker, seq=seq, wall_start=end - 1.0, wall_end=end)
 
 
 @pytest.fixture

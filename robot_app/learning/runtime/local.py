@@ -19,8 +19,8 @@ from pathlib import Path
 from robot_app.learning.runtime.base import Runtime, guarded, label, run_worker, worker_names
 from robot_app.learning.servers import (LocalDataServer, ParamLayout, SharedParamServer,
                                         TrajectoryJournal)
-from robot_app.learning.workers import (AsyncConfig, Servers, WorkerContext,
-                                        model_payload_template, policy_payload_template)
+from robot_app.learning.async_config import AsyncConfig, Servers, WorkerContext
+from robot_app.learning.payloads import ModelPayload, PolicyPayload
 
 
 class EventArmSignals:
@@ -77,9 +77,9 @@ class LocalRuntime(Runtime):
         self._servers = Servers(
             data=LocalDataServer(ctx, TrajectoryJournal(self.run_dir / "data"),
                                  initial=self.initial_counts),
-            model=SharedParamServer(ctx, ParamLayout.of(model_payload_template(self.config)),
+            model=SharedParamServer(ctx, ParamLayout.of(ModelPayload.template(self.config)),
                                     params_dir / "model.bin"),
-            policy=SharedParamServer(ctx, ParamLayout.of(policy_payload_template(self.config)),
+            policy=SharedParamServer(ctx, ParamLayout.of(PolicyPayload.template(self.config)),
                                      params_dir / "policy.bin"))
         self._processes: dict[str, mp.Process] = {}
         for kind, index in worker_names(self.config):

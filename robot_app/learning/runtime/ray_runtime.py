@@ -37,8 +37,8 @@ from robot_app.errors import ConfigError
 from robot_app.learning.runtime.base import Runtime, guarded, label, run_worker, worker_names
 from robot_app.learning.servers import (DataCounts, ParamLayout, Params, ServerError, Trajectory,
                                         TrajectoryJournal)
-from robot_app.learning.workers import (AsyncConfig, Servers, WorkerContext,
-                                        model_payload_template, policy_payload_template)
+from robot_app.learning.async_config import AsyncConfig, Servers, WorkerContext
+from robot_app.learning.payloads import ModelPayload, PolicyPayload
 
 STOP_POLL_S = 0.1  # a worker's should_stop() asks the flag actor at most this often
 PULL_POLL_S = 0.02  # pull_all(wait_s) polls the data server this often while it waits
@@ -154,8 +154,8 @@ def make_servers(config: AsyncConfig, run_dir: Path,
     data = ray.remote(_DataServerActor).options(num_cpus=0, scheduling_strategy=here).remote(
         str(Path(run_dir) / "data"), initial)
     param = ray.remote(_ParamServerActor).options(num_cpus=0)
-    model = param.remote(ParamLayout.of(model_payload_template(config)).spec)
-    policy = param.remote(ParamLayout.of(policy_payload_template(config)).spec)
+    model = param.remote(ParamLayout.of(ModelPayload.template(config)).spec)
+    policy = param.remote(ParamLayout.of(PolicyPayload.template(config)).spec)
     return Servers(RayDataServer(data), RayParamServer(model), RayParamServer(policy)), [
         data, model, policy]
 

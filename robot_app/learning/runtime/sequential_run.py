@@ -5,7 +5,10 @@
 
 train_sequential runs in one thread of this process (it is one loop: collect, fit, improve);
 its telemetry goes through the same supervisor as the asynchronous runtimes (metrics, status,
-progress, stop on success), with the arm's e-stop signals as thread events.
+progress, stop on success), with the arm's e-stop signals as thread events. The run folder then
+holds the asynchronous runs' streams with their columns (metrics/data.csv, model.csv,
+policy.csv, eval.csv, safety.csv), which the panel's plots read, and one row per iteration in
+metrics/sequential.csv (IterationStats.to_row, plus the wall_time every record carries).
 """
 
 from __future__ import annotations
@@ -51,7 +54,8 @@ class SequentialRun(Runtime):
         def body() -> None:
             train_sequential(self.config, task=self.task, should_stop=self._stop.is_set,
                              arm=self._arm, emit=emit,
-                             checkpoint_dir=self.run_dir / "checkpoints")
+                             checkpoint_dir=self.run_dir / "checkpoints", run_dir=self.run_dir,
+                             on_iteration=lambda stats: emit("sequential", stats.to_row()))
 
         def main() -> None:
             self._code = 0 if guarded("data", 0, body, emit) else 1

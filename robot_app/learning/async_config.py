@@ -1,0 +1,131 @@
+"""The asynchronous run's configuration, and what the runtime hands every worker.
+
+    config = AsyncConfig(task="reach", algo="mbmpo", total_trajectories=100)
+    ctx = WorkerContext(run_dir, should_stop, emit, resume=False, arm=None)
+    servers = Servers(data=..., model=..., policy=...)      # robot_app.learning.servers
+
+robot_app.learning.workers re-exports all of it (its workers take them).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from robot_app.config import FrozenModel
+from robot_app.control.operator import ArmSignals
+from robot_app.learning.algorithms import Algorithm
+from robot_app.learning.dynamics import DynamicsConfig
+from robot_app.learning.improvers import IMPROVERS
+from robot_app.learning.servers import DataServer, ParamServer
+from robot_app.tasks import Task, load_task
+
+
+class AsyncConfig(FrozenModel):
+    """Everything an asynchronous run needs; saved as the run folder's config.json."""
+
+    task: str = "reach"  # a name in tasks/ or a path
+    algo: Algorithm = "mbmpo"  # a name of the improver registry (learning.improvers)
+    backend: Literal["mujoco", "can"] = "mujoco"
+    calibration: str | None = None  # for the CAN backend (a name in calibration/ or a path)
+    pacing: Literal["realtime", "fast"] = "realtime"  # MuJoCo; the CAN backend is always paced
+    time_scale: float = Field(1.0, gt=0)  # robot seconds per wall second when realtime
+    # A trajectory cap only when asked for (the seed paper's stop criterion); by default the
+    # robot-time budget is the limit, so a resume with a larger budget extends the run.
+    total_trajectories: int | None = Field(None, gt=0)
+    robot_time_budget_s: float = Field(600.0, gt=0)  # or this much training robot time
+    data_workers: int = Field(1, gt=0)  # arms (or simulators) collecting at once
+    stop_on_success: bool = True  # stop once an evaluation reaches success_rate
+    success_rate: float = Field(0.8, gt=0, le=1)
+    eval_episodes: int = Field(5, ge=0)  # per evaluation, on a simulated arm; 0: none
+    eval_interval_s: float = Field(5.0, gt=0)  # wall seconds between evaluations, at least
+    seed: int = 0
+    device: Literal["cpu", "cuda", "auto"] = "cpu"
+    torch_threads: int = Field(1, gt=0)  # per worker: three workers and the loop share 2 cores
+    start_states: int = Field(256, gt=0)  # real start states published with each model
+    buffer_capacity: int = Field(100_000, gt=0)
+    checkpoint_interval_s: float = Field(10.0, gt=0)
+    # The policy worker takes at most this many steps per trajectory the latest model was
+    # trained on (None: as many as the CPU allows, the seed paper's). Not measured yet:
+    # docs/results.md, "Tuning".
+    policy_steps_per_trajectory: float | None = Field(None, gt=0)
+    # Trust region (mean KL per policy step) of MB-MPO and ME-TRPO; None: the improver's
+    # default (MB-MPO 0.03, ME-TRPO 0.01).
+    policy_max_kl: float | None = Field(None, gt=0)
+    # The seed paper's ablations of the framework (its sections 5.2 and 5.3); the defaults are
+    # the fully asynchronous framework.
+    # "in_order" (the paper's "partially asynchronous" mode): the model worker fits to early
+    # stopping (at most model_max_epochs epochs) on the data it has, publishes that one model
+    # and waits while the policy worker takes policy_steps_per_model steps on it; then it fits
+    # again on everything collected meanwhile. Model and policy learning take turns; data
+    # collection still runs beside them. Defaults: the sequential mode's E and G.
+    learning_order: Literal["interleaved", "in_order"] = "interleaved"
+    model_max_epochs: int = Field(50, gt=0)  # in_order: E, per fit
+    policy_steps_per_model: int = Field(5, gt=0)  # in_order: G, per published model
+    # The data worker takes a new policy at most once per this many trajectories (1: before
+    # every trajectory; 5, the sequential mode's N: the paper's batch collection, section 5.3).
+    collection_batch: int = Field(1, gt=0)
+    dynamics: DynamicsConfig = DynamicsConfig()  # its seed follows `seed` unless given
+
+    @model_validator(mode="before")
+    @classmethod
+    def _ensemble_seed_follows_the_run_seed(cls, data):
+        """Seeds differ in the ensemble's initial weights and shuffles too, not only in the
+        policy and the resets: without this every seed trained the same ensemble."""
+        if not isinstance(data, dict):
+            return data
+        seed, dynamics = data.get("seed", 0), data.get("dynamics")
+        if dynamics is None:
+            return {**data, "dynamics": {"seed": seed}}
+        if isinstance(dynamics, dict) and "seed" not in dynamics:
+            return {**data, "dynamics": {**dynamics, "seed": seed}}
+        if isinstance(dynamics, DynamicsConfig) and "seed" not in dynamics.model_fields_set:
+            return {**data, "dynamics": dynamics.model_copy(update={"seed": seed})}
+        return data
+
+    @model_validator(mode="after")
+    def _options_fit_algo_and_order(self):
+        if self.policy_max_kl is not None:
+            with_trust_region = [n for n, (c, _) in IMPROVERS.items() if "max_kl" in c.model_fields]
+            if self.algo not in with_trust_region:
+                raise ValueError(f"policy_max_kl is the trust region of "
+                                 f"{' and '.join(with_trust_region)}; {self.algo} has none "
+                                 f"(leave it unset)")
+        if self.learning_order == "in_order" and self.policy_steps_per_trajectory is not None:
+            # The cap would hold the policy below its G steps on a model, while the model
+            # worker waits for those G steps before it fits the data the cap waits for.
+            raise ValueError("policy_steps_per_trajectory caps the interleaved mode; in_order "
+                             "takes policy_steps_per_model steps per model instead (leave the "
+                             "cap unset)")
+        return self
+
+    def load_task(self) -> Task:
+        return load_task(self.task)
+
+
+@dataclass
+class WorkerContext:
+    """What the runtime gives every worker besides the servers."""
+
+    run_dir: Path
+    should_stop: Callable[[], bool]
+    emit: Callable[[str, dict], None]  # (stream, record): telemetry, one CSV per stream
+    resume: bool = False
+    arm: ArmSignals | None = None  # data workers only
+
+
+@dataclass
+class Servers:
+    data: DataServer
+    model: ParamServer
+    policy: ParamServer
+
+
+def checkpoint_due(last: float, config: AsyncConfig) -> bool:
+    """Has checkpoint_interval_s passed since `last` (time.monotonic())?"""
+    return time.monotonic() - last >= config.checkpoint_interval_s

@@ -1,0 +1,130 @@
+"""Named views over the fixed memory layouts of the model and policy parameter servers.
+
+    payload = ModelPayload(ensemble=trainer.export_params(), start_obs=..., obs_mean=...,
+                           obs_std=..., transitions=n)
+    servers.model.push(version, payload.to_params())        # {name: array}, the server layout
+    got = servers.model.pull(newer_than=seen)
+    payload = ModelPayload.from_params(got[1])               # fields, not string keys
+
+A server holds one ParamLayout (robot_app.learning.servers) fixed at the run's start, so every
+payload of a run has the same names, shapes and dtypes: `template(config)` gives it. The views
+copy nothing; the arrays are the pulled copies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from robot_app.learning.dynamics import DynamicsEnsemble
+from robot_app.learning.improvers import IMPROVERS
+from robot_app.learning.policy import GaussianMLPPolicy
+from robot_app.learning.servers import Params
+from robot_app.types import N_JOINTS, OBS_DIM
+
+
+def ensemble_of(config) -> DynamicsEnsemble:
+    """An (untrained) ensemble of the config's dynamics sizes (config: an AsyncConfig)."""
+    d = config.dynamics
+    return DynamicsEnsemble(d.ensemble_size, d.hidden_sizes, d.activation)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ModelPayload:
+    """What the model worker publishes.
+
+    ensemble: DynamicsEnsemble.export_params() (weights and normalisers, name -> array).
+    start_obs (S, 23) float32: real start states for imagination, drawn from every episode's
+    first observation. obs_mean, obs_std (23,) float64: the policy's observation normaliser,
+    fixed from the first data. transitions: how many the model has been given.
+    """
+
+    ensemble: Params
+    start_obs: np.ndarray
+    obs_mean: np.ndarray
+    obs_std: np.ndarray
+    transitions: int
+
+    EXTRA = ("start_obs", "obs_mean", "obs_std", "transitions")  # the keys beside the ensemble's
+
+    def to_params(self) -> Params:
+        clash = set(self.ensemble) & set(self.EXTRA)
+        if clash:
+            raise ValueError(f"ensemble parameter names {sorted(clash)} clash with the payload's")
+        return {**self.ensemble, "start_obs": np.asarray(self.start_obs, np.float32),
+                "obs_mean": np.asarray(self.obs_mean, np.float64),
+                "obs_std": np.asarray(self.obs_std, np.float64),
+                "transitions": np.array([self.transitions], np.int64)}
+
+    @classmethod
+    def from_params(cls, params: Params) -> ModelPayload:
+        return cls(ensemble={k: v for k, v in params.items() if k not in cls.EXTRA},
+                   start_obs=params["start_obs"], obs_mean=params["obs_mean"],
+                   obs_std=params["obs_std"], transitions=int(params["transitions"][0]))
+
+    @classmethod
+    def template(cls, config) -> Params:
+        """Zeros in the layout of config's (an AsyncConfig's) model server."""
+        return cls(ensemble=ensemble_of(config).export_params(),
+                   start_obs=np.zeros((config.start_states, OBS_DIM), np.float32),
+                   obs_mean=np.zeros(OBS_DIM), obs_std=np.ones(OBS_DIM),
+                   transitions=0).to_params()
+
+
+@dataclass(frozen=True, kw_only=True)
+class PolicyPayload:
+    """What the policy worker publishes.
+
+    theta (P,) float64: the policy's flat parameters (GaussianMLPPolicy.get_flat_params).
+    model_version: the model it was improved on; model_steps: policy steps taken on that model
+    (in_order waits on it). adapted (K, P) float64: every member's adaptation, for an adapting
+    improver (MB-MPO; steps.member_params), else None.
+    """
+
+    theta: np.ndarray
+    model_version: int
+    model_steps: int = 0
+    adapted: np.ndarray | None = None
+
+    @property
+    def deployed(self) -> np.ndarray:
+        """The flat parameters to act with outside training (steps.deploy): the mean of the
+        members' adaptations for MB-MPO, the policy itself otherwise."""
+        return self.adapted.mean(0) if self.adapted is not None else self.theta
+
+    def to_params(self) -> Params:
+        params = {"theta": np.asarray(self.theta, np.float64),
+                  "model_version": np.array([self.model_version], np.int64),
+                  "model_steps": np.array([self.model_steps], np.int64)}
+        if self.adapted is not None:
+            params["adapted"] = np.asarray(self.adapted, np.float64)
+        return params
+
+    @classmethod
+    def from_params(cls, params: Params) -> PolicyPayload:
+        return cls(theta=params["theta"], model_version=int(params["model_version"][0]),
+                   model_steps=int(params["model_steps"][0]), adapted=params.get("adapted"))
+
+    @classmethod
+    def template(cls, config) -> Params:
+        """Zeros in the layout of config's policy server (adapted rows only for an adapting
+        improver)."""
+        size = GaussianMLPPolicy(OBS_DIM, N_JOINTS).num_flat_params
+        adapts = IMPROVERS[config.algo][1].adapts
+        return cls(theta=np.zeros(size), model_version=0,
+                   adapted=np.zeros((config.dynamics.ensemble_size, size)) if adapts else None,
+                   ).to_params()
+
+
+def model_payload_template(config) -> Params:
+    return ModelPayload.template(config)
+
+
+def policy_payload_template(config) -> Params:
+    return PolicyPayload.template(config)
+
+
+def deployed_theta(payload: Params) -> np.ndarray:
+    """PolicyPayload.deployed of a pulled {name: array}."""
+    return PolicyPayload.from_params(payload).deployed

@@ -1,0 +1,200 @@
+"""Typed telemetry: one record class per stream, the same for every trainer.
+
+    record = DataRecord(worker=0, seq=3, ...)
+    emit(*record.item())                 # emit(stream, dict): what the runtimes carry
+    again = DataRecord.from_record(row)  # a dict or a metrics CSV row (extra keys ignored)
+
+`to_record()` gives the dict the runtimes carry and MetricsWriter writes (metrics/<stream>.csv):
+its keys, in field order, are the CSV columns, so an asynchronous run and a sequential one
+write the same columns per stream, which the panel's and the evaluation's plots read. The
+runtimes add "wall_time" (s, time.time()) to every record, the supervisor "total_robot_time_s"
+to data records; from_record ignores keys it does not know.
+
+Units: robot and wall times in s, distances in m, torques in N·m, angles in rad, points in m in
+the arm's base frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import ClassVar
+
+import numpy as np
+
+# Fields whose record key is a Python keyword.
+_KEYS = {"episode_return": "return"}
+_CASTS = {"int": int, "float": float, "str": str, "bool": bool}
+
+
+class _Record:
+    stream: ClassVar[str]
+
+    def to_record(self) -> dict:
+        return {_KEYS.get(f.name, f.name): getattr(self, f.name) for f in fields(self)}
+
+    def item(self) -> tuple[str, dict]:
+        """(stream, record): the two arguments of an emit callable."""
+        return self.stream, self.to_record()
+
+    @classmethod
+    def from_record(cls, record: dict):
+        """The record from its dict (or a CSV row of floats: numbers are cast back to the
+        field's type). Raises KeyError naming a missing key."""
+        values = {}
+        for f in fields(cls):
+            value = record[_KEYS.get(f.name, f.name)]
+            cast = _CASTS.get(str(f.type))
+            values[f.name] = cast(value) if cast is not None else value
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class DataRecord(_Record):
+    """One collected episode ("data"). robot_time_s: this arm's cumulative training robot time;
+    episode_robot_time_s: this episode's, reset included. policy_version: the policy that
+    collected it; member: whose adaptation (-1: the policy itself). staleness: policy versions
+    published meanwhile. safety_events / safety_zeroed / overruns: steps changed by a safety
+    stage / sent as zero torque / control-loop overruns."""
+
+    stream: ClassVar[str] = "data"
+    worker: int
+    seq: int
+    steps: int
+    robot_time_s: float
+    episode_robot_time_s: float
+    episode_return: float
+    final_distance_m: float
+    success: int
+    policy_version: int
+    member: int
+    wall_s: float
+    wall_end: float
+    staleness: int
+    overruns: int
+    safety_events: int
+    safety_zeroed: int
+
+    @classmethod
+    def of(cls, episode, *, worker: int, seq: int, robot_time_s: float,
+           episode_robot_time_s: float, policy_version: int, member: int,
+           staleness: int) -> DataRecord:
+        """The record of one steps.Episode."""
+        return cls(worker=worker, seq=seq, steps=episode.steps, robot_time_s=float(robot_time_s),
+                   episode_robot_time_s=float(episode_robot_time_s),
+                   episode_return=episode.episode_return,
+                   final_distance_m=float(episode.final_distance_m), success=int(episode.success),
+                   policy_version=int(policy_version), member=int(member),
+                   wall_s=episode.wall_end - episode.wall_start, wall_end=episode.wall_end,
+                   staleness=int(staleness), overruns=int(episode.overruns),
+                   safety_events=int(episode.safety_events),
+                   safety_zeroed=int(episode.safety_zeroed))
+
+
+@dataclass(frozen=True)
+class ModelRecord(_Record):
+    """One epoch of the ensemble ("model"), or the model side's last record at the end.
+    val_loss: mean validation MSE over members; transitions / trajectories: what it has been
+    given so far; pulled: trajectories taken since the last record; step_s: the epoch's wall
+    time."""
+
+    stream: ClassVar[str] = "model"
+    version: int
+    epoch: int
+    val_loss: float
+    members_stopped: int
+    transitions: int
+    trajectories: int
+    pulled: int
+    step_s: float
+
+
+@dataclass(frozen=True)
+class PolicyRecord(_Record):
+    """One policy step ("policy"). staleness: model versions published since the one it used.
+    stats: the improver's scalars (imagined_return, kl, entropy, ...), flattened into the record."""
+
+    stream: ClassVar[str] = "policy"
+    version: int
+    model_version: int
+    staleness: int
+    step_s: float
+    stats: dict[str, float] = field(default_factory=dict)
+
+    def to_record(self) -> dict:
+        return {"version": self.version, "model_version": self.model_version,
+                "staleness": self.staleness, "step_s": self.step_s,
+                **{k: float(v) for k, v in self.stats.items()}}
+
+    @classmethod
+    def from_record(cls, record: dict) -> PolicyRecord:
+        named = ("version", "model_version", "staleness", "step_s")
+        return cls(int(record["version"]), int(record["model_version"]),
+                   int(record["staleness"]), float(record["step_s"]),
+                   {k: float(v) for k, v in record.items()
+                    if k not in named and k != "wall_time" and isinstance(v, (int, float))})
+
+
+@dataclass(frozen=True)
+class EvalRecord(_Record):
+    """Deterministic episodes of one policy version on a simulated arm ("eval"), against the
+    training robot time, trajectories and env steps that policy had. success_rate in [0, 1];
+    final_distance_m: the median; episode_return: the mean."""
+
+    stream: ClassVar[str] = "eval"
+    policy_version: int
+    robot_time_s: float
+    trajectories: int
+    env_steps: int
+    success_rate: float
+    final_distance_m: float
+    episode_return: float
+
+    @classmethod
+    def of(cls, episodes, *, policy_version: int, robot_time_s: float, trajectories: int,
+           env_steps: int) -> EvalRecord:
+        """The record of a non-empty list of steps.Episode."""
+        return cls(policy_version=policy_version, robot_time_s=float(robot_time_s),
+                   trajectories=int(trajectories), env_steps=int(env_steps),
+                   success_rate=float(np.mean([e.success for e in episodes])),
+                   final_distance_m=float(np.median([e.final_distance_m for e in episodes])),
+                   episode_return=float(np.mean([e.episode_return for e in episodes])))
+
+
+@dataclass(frozen=True)
+class SafetyRecord(_Record):
+    """An operator event on one arm ("safety"): event "estop" or "reset", at that arm's robot
+    time; reason: why (an e-stop's); tick: the arm's live-block tick it latched at (-1: none).
+    The stream's CSV takes its columns from the first event (an e-stop's)."""
+
+    stream: ClassVar[str] = "safety"
+    worker: int
+    event: str
+    robot_time_s: float
+    reason: str = ""
+    tick: int = -1
+
+    @classmethod
+    def from_record(cls, record: dict) -> SafetyRecord:
+        tick = record.get("tick")  # absent or empty (a CSV cell) for a reset
+        return cls(int(record["worker"]), str(record["event"]), float(record["robot_time_s"]),
+                   str(record.get("reason") or ""), -1 if tick in (None, "") else int(tick))
+
+
+@dataclass(frozen=True)
+class ArmRecord(_Record):
+    """The arm's live state, every control tick ("arm"; for the panel, not written to CSV).
+    state: "active", "e-stop", "fault", ...; q (7,) rad; points and targets (9,) m; torque_sent
+    (7,) N·m."""
+
+    stream: ClassVar[str] = "arm"
+    worker: int
+    state: str
+    q: list[float]
+    points: list[float]
+    targets: list[float]
+    torque_sent: list[float]
+    robot_time_s: float
+
+
+STREAMS: dict[str, type[_Record]] = {cls.stream: cls for cls in (
+    DataRecord, ModelRecord, PolicyRecord, EvalRecord, SafetyRecord, ArmRecord)}

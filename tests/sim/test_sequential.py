@@ -1,0 +1,156 @@
+"""The sequential trainer on MuJoCo (fast pacing): seeded from the run seed, writing the
+asynchronous runs' metrics streams, and built from the same steps as the workers."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+
+import numpy as np
+import pytest
+import torch
+
+from robot_app.env import PR2Env
+from robot_app.evaluation.plots import plot_learning_curves
+from robot_app.learning.async_config import AsyncConfig, Servers, WorkerContext
+from robot_app.learning.checkpoints import save_policy
+from robot_app.learning.payloads import PolicyPayload
+from robot_app.learning.policy import LOG_STD_MIN, GaussianMLPPolicy
+from robot_app.learning.runtime.sequential_run import SequentialRun
+from robot_app.learning.sequential import SequentialConfig, SequentialLearner
+from robot_app.learning.servers import (LocalDataServer, ParamLayout, SharedParamServer,
+                                        TrajectoryJournal)
+from robot_app.learning.steps import collect_episode, evaluate_deterministic
+from robot_app.learning.telemetry import DataRecord, EvalRecord, ModelRecord, PolicyRecord
+from robot_app.learning.workers import DataWorker
+from robot_app.runs import read_metrics, write_run_config
+from robot_app.tasks import load_task
+
+HORIZON = 30  # reach: steps per episode
+TINY = {"task": "reach", "algo": "metrpo", "iterations": 2, "rollouts_per_iteration": 2,
+        "max_epochs": 2, "policy_steps": 1, "eval_episodes": 1, "stop_on_success": False,
+        "pacing": "fast"}
+
+
+def learn(seed: int, iterations: int = 2):
+    """Iterations of the sequential trainer; (learner, history, emitted records)."""
+    records: list[tuple[str, dict]] = []
+    learner = SequentialLearner(SequentialConfig(**TINY, seed=seed), load_task("reach"),
+                                emit=lambda stream, record: records.append((stream, record)))
+    try:
+        history = [learner.iterate(i, should_stop=lambda: False) for i in range(iterations)]
+    finally:
+        learner.close()
+    return learner, history, records
+
+
+def data_rows(records: list[tuple[str, dict]]) -> list[dict]:
+    """The "data" records without their wall-clock fields."""
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "wall_end")}
+            for stream, r in records if stream == "data"]
+
+
+def test_the_run_seed_seeds_the_improver_the_ensemble_and_the_buffer():
+    learner = SequentialLearner(SequentialConfig(**{**TINY, "algo": "mbmpo"}, seed=7),
+                                load_task("reach"))
+    learner.close()
+    assert learner.improver.config.seed == 7
+    assert learner.trainer.config.seed == 7 and learner.buffer.seed == 7
+
+
+def test_the_same_seed_gives_the_same_run_and_another_seed_another():
+    first, first_history, first_records = learn(seed=3)
+    again, again_history, again_records = learn(seed=3)
+    other, _, _ = learn(seed=4, iterations=1)  # its first episodes and step differ already
+
+    observations = first.buffer.all_arrays()[0]
+    assert len(observations) == 2 * 2 * HORIZON
+    np.testing.assert_array_equal(again.buffer.all_arrays()[0], observations)
+    np.testing.assert_array_equal(again.policy.get_flat_params(), first.policy.get_flat_params())
+    np.testing.assert_array_equal(again.deployed, first.deployed)
+    assert [h.eval_final_distance_m for h in again_history] == \
+        [h.eval_final_distance_m for h in first_history]
+    assert data_rows(again_records) == data_rows(first_records)  # returns, distances, members
+
+    assert not np.array_equal(other.buffer.all_arrays()[0], observations[:2 * HORIZON])
+    assert not np.allclose(other.policy.get_flat_params(), first.policy.get_flat_params())
+
+
+def test_a_sequential_run_writes_the_streams_and_columns_of_an_async_run(tmp_path):
+    config = SequentialConfig(**TINY, seed=0)
+    write_run_config(tmp_path, "sequential", config)
+    progress = SequentialRun(config, tmp_path, tensorboard=False).run()
+    assert progress.trajectories == 4 and progress.policy_version == 2
+
+    columns = {"data": DataRecord, "model": ModelRecord, "policy": PolicyRecord,
+               "eval": EvalRecord}
+    for stream, record_class in columns.items():
+        rows = read_metrics(tmp_path, stream)
+        assert rows, f"no metrics/{stream}.csv"
+        parsed = [record_class.from_record(row) for row in rows]  # every column is there
+        assert all(type(p) is record_class for p in parsed)
+    data = [DataRecord.from_record(r) for r in read_metrics(tmp_path, "data")]
+    assert [d.seq for d in data] == [0, 1, 2, 3] and all(d.steps == HORIZON for d in data)
+    assert [d.policy_version for d in data] == [0, 0, 1, 1]  # versions count policy steps
+    policy = [PolicyRecord.from_record(r) for r in read_metrics(tmp_path, "policy")]
+    assert [(p.version, p.model_version) for p in policy] == [(1, 1), (2, 2)]
+    assert "imagined_return" in policy[0].stats
+    model = [ModelRecord.from_record(r) for r in read_metrics(tmp_path, "model")]
+    assert model[-1].transitions == 4 * HORIZON and {m.version for m in model} == {1, 2}
+    assert len(read_metrics(tmp_path, "sequential")) == 2  # one row per iteration, kept
+
+    plotted = plot_learning_curves(tmp_path, tmp_path / "curves.png")
+    assert {"final distance", "model validation loss", "data staleness",
+            "policy staleness"} <= set(plotted["panels"])
+
+
+def test_an_episode_and_the_deterministic_evaluation_on_the_arm():
+    task = load_task("reach")
+    policy = GaussianMLPPolicy()
+    before = policy.get_flat_params()
+    with_noise = before + np.random.default_rng(0).normal(0, 0.05, before.shape)
+    env = PR2Env(task, pacing="fast")
+    try:
+        episode = collect_episode(env, lambda obs: policy.act(obs), seed=1)
+        assert episode.steps == HORIZON and episode.obs.shape == (HORIZON, 23)
+        assert episode.actions.shape == (HORIZON, 7) and np.abs(episode.actions).max() <= 1.0
+        np.testing.assert_array_equal(episode.obs[1:], episode.next_obs[:-1])
+        assert episode.robot_time_s(task.control_period_s) == pytest.approx(HORIZON * 0.1)
+        assert collect_episode(env, lambda obs: policy.act(obs), seed=1,
+                               should_stop=lambda: True) is None
+        played = evaluate_deterministic(env, policy, with_noise, [5, 6])
+        again = evaluate_deterministic(env, policy, with_noise, [5, 6])
+        mine = evaluate_deterministic(env, policy, None, [5])
+    finally:
+        env.close()
+    np.testing.assert_array_equal(policy.get_flat_params(), before)  # a copy acted
+    assert [e.final_distance_m for e in played] == [e.final_distance_m for e in again]
+    assert played[0].final_distance_m != mine[0].final_distance_m  # the given params acted
+
+
+def test_a_resumed_data_worker_collects_its_first_trajectory_with_the_restored_policy(tmp_path):
+    config = AsyncConfig(task="reach", pacing="fast", total_trajectories=1, eval_episodes=0)
+    policy = GaussianMLPPolicy()
+    with torch.no_grad():  # not the initial policy (mean ~0): mean 0.5, next to no noise
+        policy.mean_net[-1].bias.fill_(0.5)
+        policy.log_std.fill_(LOG_STD_MIN)
+    save_policy(tmp_path / "checkpoints" / "policy.pt", policy, None, version=7, steps=7,
+                task="reach")
+    ctx = mp.get_context("spawn")
+    servers = Servers(
+        data=LocalDataServer(ctx, TrajectoryJournal(tmp_path / "data")),
+        model=None,  # a data worker pulls only the policy
+        policy=SharedParamServer(ctx, ParamLayout.of(PolicyPayload.template(config)),
+                                 tmp_path / "policy.bin"))
+    records = []
+    worker_ctx = WorkerContext(tmp_path, lambda: False,
+                               lambda stream, record: records.append((stream, record)),
+                               resume=True)
+    DataWorker(config, 0, servers, worker_ctx).run()
+    (trajectory,) = servers.data.pull_all(wait_s=5.0)
+    servers.data.close()
+    assert trajectory.policy_version == 7 and trajectory.member == -1
+    # the actions are the restored policy's (std 0.0067 of the limits about its mean)
+    np.testing.assert_allclose(trajectory.actions, policy.act(trajectory.obs, deterministic=True),
+                               atol=0.05)
+    data = [DataRecord.from_record(r) for s, r in records if s == "data"]
+    assert [d.policy_version for d in data] == [7] and data[0].staleness == 0

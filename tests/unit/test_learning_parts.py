@@ -1,0 +1,188 @@
+"""The learner's shared parts: the improver registry, the typed payloads over the parameter
+servers' fixed layouts, the telemetry records, the policy checkpoint and the pure steps."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+
+import numpy as np
+import pytest
+import torch
+from pydantic import ValidationError
+
+from robot_app.errors import ConfigError
+from robot_app.learning.algorithms import ALGORITHMS
+from robot_app.learning.async_config import AsyncConfig
+from robot_app.learning.checkpoints import load_policy, save_policy
+from robot_app.learning.dynamics import DynamicsConfig
+from robot_app.learning.gym_learner import GymConfig
+from robot_app.learning.improvers import IMPROVERS, MBMPO, METRPO, make_improver
+from robot_app.learning.payloads import ModelPayload, PolicyPayload
+from robot_app.learning.policy import GaussianMLPPolicy
+from robot_app.learning.sequential import SequentialConfig
+from robot_app.learning.servers import ParamLayout, SharedParamServer, Trajectory
+from robot_app.learning.steps import deploy, member_params, sample_starts
+from robot_app.learning.telemetry import (STREAMS, DataRecord, EvalRecord, ModelRecord,
+                                          PolicyRecord)
+from robot_app.runs import MetricsWriter, RunError, read_metrics, save_checkpoint
+
+SMALL = {"dynamics": DynamicsConfig(ensemble_size=3, hidden_sizes=(8, 8)), "start_states": 4}
+
+
+# --- the registry -------------------------------------------------------------------------------
+
+
+def test_the_registry_names_every_algorithm_once_and_says_which_adapts():
+    assert tuple(IMPROVERS) == ALGORITHMS
+    assert {name: cls.adapts for name, (_, cls) in IMPROVERS.items()} == {
+        "mbmpo": True, "metrpo": False, "meppo": False}
+
+
+def test_make_improver_applies_the_horizon_and_overrides_and_refuses_unknown_ones():
+    improver = make_improver("mbmpo", 30, seed=7, max_kl=0.02)
+    assert isinstance(improver, MBMPO)
+    assert (improver.config.horizon, improver.config.seed, improver.config.max_kl) == (30, 7, 0.02)
+    assert isinstance(make_improver("metrpo", 12), METRPO)
+    with pytest.raises(ConfigError, match="meppo has no option max_kl"):
+        make_improver("meppo", 30, max_kl=0.01)
+    with pytest.raises(ConfigError, match="unknown algorithm 'sac': use one of mbmpo, metrpo, meppo"):
+        make_improver("sac", 30)
+
+
+@pytest.mark.parametrize("config", [SequentialConfig, AsyncConfig, GymConfig])
+def test_every_config_takes_exactly_the_registered_names(config):
+    for name in ALGORITHMS:
+        assert config(algo=name).algo == name
+    with pytest.raises(ValidationError, match="'mbmpo', 'metrpo' or 'meppo'"):
+        config(algo="sac")
+
+
+# --- payloads -------------------------------------------------------------------------------------
+
+
+def test_a_model_payload_crosses_the_shared_server_by_name(tmp_path):
+    config = AsyncConfig(**SMALL)
+    server = SharedParamServer(mp.get_context("spawn"),
+                               ParamLayout.of(ModelPayload.template(config)), tmp_path / "m.bin")
+    template = ModelPayload.from_params(ModelPayload.template(config))
+    sent = ModelPayload(ensemble={k: np.full_like(v, 0.5) for k, v in template.ensemble.items()},
+                        start_obs=np.arange(4 * 23, dtype=np.float32).reshape(4, 23),
+                        obs_mean=np.full(23, 2.0), obs_std=np.full(23, 3.0), transitions=90)
+    server.push(1, sent.to_params())
+    got = ModelPayload.from_params(server.pull()[1])
+    assert got.transitions == 90 and set(got.ensemble) == set(template.ensemble)
+    np.testing.assert_array_equal(got.start_obs, sent.start_obs)
+    np.testing.assert_array_equal(got.obs_std, sent.obs_std)
+    assert all(np.all(v == 0.5) for v in got.ensemble.values())
+
+
+def test_the_policy_layout_carries_adaptations_only_for_an_adapting_improver():
+    assert "adapted" in PolicyPayload.template(AsyncConfig(algo="mbmpo", **SMALL))
+    assert "adapted" not in PolicyPayload.template(AsyncConfig(algo="metrpo", **SMALL))
+    theta, adapted = np.zeros(4), np.array([[1.0, 2, 3, 4], [3.0, 2, 1, 0]])
+    payload = PolicyPayload.from_params(
+        PolicyPayload(theta=theta, model_version=3, model_steps=2, adapted=adapted).to_params())
+    assert (payload.model_version, payload.model_steps) == (3, 2)
+    np.testing.assert_array_equal(payload.deployed, [2.0, 2, 2, 2])  # the members' mean
+    assert PolicyPayload(theta=theta, model_version=1).deployed is theta
+
+
+def test_a_trajectory_is_built_with_keywords_only():
+    with pytest.raises(TypeError):
+        Trajectory(np.zeros((1, 23)), np.zeros((1, 7)), np.zeros((1, 23)), np.zeros(1), 0.1,
+                   False, 0.1, 0, -1, 0, 0, 0.0, 0.0)
+
+
+# --- telemetry ------------------------------------------------------------------------------------
+
+
+def test_records_keep_the_stream_columns_and_survive_a_metrics_csv(tmp_path):
+    data = DataRecord(worker=0, seq=2, steps=30, robot_time_s=9.0, episode_robot_time_s=3.0,
+                      episode_return=-4.5, final_distance_m=0.12, success=0, policy_version=4,
+                      member=1, wall_s=3.1, wall_end=100.0, staleness=1, overruns=0,
+                      safety_events=2, safety_zeroed=0)
+    policy = PolicyRecord(version=5, model_version=3, staleness=1, step_s=0.4,
+                          stats={"kl": 0.01, "imagined_return": -3.0})
+    assert list(data.to_record())[:6] == ["worker", "seq", "steps", "robot_time_s",
+                                         "episode_robot_time_s", "return"]
+    assert policy.to_record() == {"version": 5, "model_version": 3, "staleness": 1,
+                                  "step_s": 0.4, "kl": 0.01, "imagined_return": -3.0}
+    assert set(STREAMS) == {"data", "model", "policy", "eval", "safety", "arm"}
+    writer = MetricsWriter(tmp_path, tensorboard=False)
+    for record in (data, policy):
+        stream, row = record.item()
+        writer.write(stream, {"wall_time": 1.0, **row})  # as the runtimes carry them
+    writer.close()
+    assert DataRecord.from_record(read_metrics(tmp_path, "data")[0]) == data
+    assert PolicyRecord.from_record(read_metrics(tmp_path, "policy")[0]) == policy
+    with pytest.raises(KeyError, match="val_loss"):
+        ModelRecord.from_record({"version": 1, "epoch": 1})
+
+
+def test_an_eval_record_summarises_its_episodes():
+    class Played:  # the fields of steps.Episode that a summary reads
+        def __init__(self, success, distance, ret):
+            self.success, self.final_distance_m, self.episode_return = success, distance, ret
+
+    record = EvalRecord.of([Played(True, 0.01, -1.0), Played(False, 0.2, -3.0),
+                            Played(True, 0.03, -2.0)], policy_version=2, robot_time_s=30.0,
+                           trajectories=10, env_steps=300)
+    assert record.success_rate == pytest.approx(2 / 3)
+    assert (record.final_distance_m, record.episode_return) == (0.03, -2.0)
+    assert record.to_record()["return"] == -2.0
+
+
+# --- the policy checkpoint ------------------------------------------------------------------------
+
+
+def test_a_saved_policy_loads_acting_with_its_deployed_parameters(tmp_path):
+    torch.manual_seed(0)
+    policy = GaussianMLPPolicy()
+    deployed = policy.get_flat_params() + 0.01
+    save_policy(tmp_path / "policy.pt", policy, deployed, version=4, steps=9, task="reach")
+    loaded, info = load_policy(tmp_path / "policy.pt")
+    np.testing.assert_allclose(loaded.get_flat_params(), deployed, atol=1e-7)
+    np.testing.assert_array_equal(info["theta"], policy.get_flat_params())
+    assert (info["version"], info["steps"], info["task"]) == (4, 9, "reach")
+    with pytest.raises(ValueError, match="deployed_params has shape"):
+        save_policy(tmp_path / "bad.pt", policy, deployed[:-1], version=1, steps=1, task="reach")
+
+
+def test_a_checkpoint_of_the_older_format_still_loads(tmp_path):
+    torch.manual_seed(1)
+    policy = GaussianMLPPolicy(hidden_sizes=(32,))
+    save_checkpoint(tmp_path / "old.pt", {  # before deployed_theta; hidden_sizes as a list
+        "theta": torch.as_tensor(policy.get_flat_params()),
+        "hparams": dict(policy.hparams, hidden_sizes=[32]), "version": 3, "steps": 3,
+        "task": "reach"})
+    loaded, info = load_policy(tmp_path / "old.pt")
+    np.testing.assert_allclose(loaded.get_flat_params(), policy.get_flat_params(), atol=1e-7)
+    assert info["hparams"]["hidden_sizes"] == (32,)
+    save_checkpoint(tmp_path / "model.pt", {"trainer": {}, "version": 1})
+    with pytest.raises(RunError, match="not a policy checkpoint"):
+        load_policy(tmp_path / "model.pt")
+
+
+# --- pure steps -----------------------------------------------------------------------------------
+
+
+def test_start_batches_are_drawn_from_the_collected_start_states():
+    starts = [np.full(23, float(i), np.float32) for i in range(3)]
+    batch = sample_starts(starts, np.random.default_rng(0), size=50)
+    assert batch.shape == (50, 23) and batch.dtype == torch.float32
+    assert set(batch[:, 0].tolist()) <= {0.0, 1.0, 2.0}
+    with pytest.raises(ValueError, match="no start states yet"):
+        sample_starts([], np.random.default_rng(0))
+
+
+def test_deploy_acts_with_the_policy_itself_unless_the_improver_adapts():
+    policy = GaussianMLPPolicy()
+    np.testing.assert_array_equal(deploy(make_improver("metrpo", 5), policy),
+                                  policy.get_flat_params())
+    shifted = {k: {name: p.detach() + k for name, p in policy.named_parameters()}
+               for k in (1, 0)}  # member order does not depend on the dict's
+    rows = member_params(policy, shifted)
+    assert rows.shape == (2, policy.num_flat_params)
+    assert rows[1, 0] == pytest.approx(rows[0, 0] + 1)
+    flat = deploy(make_improver("mbmpo", 5), policy, adapted=shifted)
+    np.testing.assert_allclose(flat, rows.mean(0))
