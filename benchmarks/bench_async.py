@@ -41,7 +41,7 @@ from robot_app.evaluation import evaluate_policy_checkpoint
 from robot_app.learning.runtime import LocalRuntime
 from robot_app.learning.sequential import SequentialConfig, train_sequential
 from robot_app.learning.workers import AsyncConfig
-from robot_app.runs import write_json as write_run_json
+from robot_app.runs import write_run_config
 from robot_app.tasks import load_task
 
 
@@ -52,8 +52,7 @@ def run_async(task: str, trajectories: int, seed: int, time_scale: float, out: P
                          stop_on_success=success, eval_episodes=5 if success else 0)
     run_dir = out / f"async-seed{seed}"
     run_dir.mkdir(parents=True)
-    write_run_json(run_dir / "config.json", {"mode": "async", "runtime": "local",
-                                             "config": config.model_dump(mode="json")})
+    write_run_config(run_dir, "async", config, runtime="local")
     launched = time.time()
     p = LocalRuntime(config, run_dir, tensorboard=False).run().snapshot()
     wall = p["learning_ended"] - p["collection_started"]
@@ -72,7 +71,7 @@ def run_sequential(task: str, trajectories: int, seed: int, time_scale: float, o
                               stop_on_success=success, eval_episodes=5 if success else 0)
     run_dir = out / f"sequential-seed{seed}"
     run_dir.mkdir(parents=True)
-    write_run_json(run_dir / "config.json", {"mode": "sequential", "config": config.model_dump()})
+    write_run_config(run_dir, "sequential", config)
     started = time.monotonic()
     history = train_sequential(config, checkpoint_dir=run_dir / "checkpoints")
     wall = time.monotonic() - started

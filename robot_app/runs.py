@@ -3,6 +3,9 @@
     runs/<YYYYmmdd-HHMMSS>-<task>-<mode>/
         config.json         the resolved config (AsyncConfig or SequentialConfig) and its mode
         status.json         state (running, completed, stopped, crashed), reason, counts, times
+        .lock               held (flock) by the process running the run, for its whole life;
+                            its pid inside. "running" in status.json without a holder reads as
+                            "interrupted" (the process died without a clean stop: SIGKILL, power)
         metrics/<stream>.csv  one row per record: data (per trajectory), model (per epoch),
                               policy (per step), eval (per evaluation), run (progress)
         tb/                 the same scalars for TensorBoard (`tensorboard --logdir runs`)
@@ -19,18 +22,130 @@ from __future__ import annotations
 
 import csv
 import datetime
+import fcntl
 import json
 import math
 import os
+import time
 from pathlib import Path
 
 import torch
 
-from robot_app.errors import RobotAppError
+from robot_app.errors import BadInput
+
+LOCK_NAME = ".lock"
+LOCK_WAIT_S = 1.0  # a reader holds the lock shared for microseconds: retry this long first
+LIVE_STATES = ("starting", "running")  # what status.json says while its process is alive
 
 
-class RunError(RobotAppError):
+class RunError(BadInput):
     """A run folder is missing, incomplete or not of the kind asked for."""
+
+
+class RunInUse(RunError):
+    """Another live process (a run, a resume or a panel) holds the run folder."""
+
+
+class RunLock:
+    """A run folder claimed by this process: an exclusive flock on RUN/.lock, with the pid and
+    start time inside. The kernel drops it when the process ends in any way (SIGKILL included),
+    so a reader that can take the lock knows no process runs the run.
+
+        lock = RunLock.acquire(run_dir)   # RunInUse, naming the holder, when one is alive
+        ...                               # run the run
+        lock.release()
+
+    flock (not fcntl/lockf) because its locks belong to the open file: a second open in the same
+    process (the panel listing the run it runs) sees the lock held, and closing that second file
+    does not release the holder's lock. The file descriptor is not inherited by spawned workers.
+    """
+
+    def __init__(self, path: Path, handle) -> None:
+        self.path, self._handle = path, handle
+
+    @classmethod
+    def acquire(cls, run_dir: str | Path, wait_s: float = LOCK_WAIT_S) -> RunLock:
+        run_dir = Path(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        path = run_dir / LOCK_NAME
+        handle = path.open("a+")  # not "w": that would wipe a live holder's pid before we know
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    handle.close()
+                    raise RunInUse(_in_use_message(run_dir, lock_holder(run_dir) or {})) from None
+                time.sleep(0.05)
+        handle.seek(0)
+        handle.truncate()
+        handle.write(json.dumps({"pid": os.getpid(), "started": time.time()}))
+        handle.flush()
+        return cls(path, handle)
+
+    @property
+    def held(self) -> bool:
+        return not self._handle.closed
+
+    def release(self) -> None:
+        """Give the folder back (idempotent). The pid stays in the file: only the flock counts."""
+        if not self._handle.closed:
+            fcntl.flock(self._handle, fcntl.LOCK_UN)
+            self._handle.close()
+
+
+def _in_use_message(run_dir: Path, holder: dict) -> str:
+    pid = holder.get("pid", "?")
+    since = (f", started {datetime.datetime.fromtimestamp(holder['started']):%Y-%m-%d %H:%M:%S}"
+             if isinstance(holder.get("started"), (int, float)) else "")
+    return (f"{run_dir} is in use: a live run holds it (process {pid}{since}). Stop that run "
+            f"first (Ctrl-C where it runs, `kill {pid}`, or Stop in the panel), or wait until it "
+            f"ends; `robot-app runs` shows its state")
+
+
+def refuse_if_in_use(run_dir: str | Path) -> None:
+    """RunInUse, naming the holder's pid, when a live process holds the run folder (check
+    before changing a folder's config.json or starting a resume; RunLock.acquire then claims
+    it)."""
+    holder = lock_holder(run_dir)
+    if holder is not None:
+        raise RunInUse(_in_use_message(Path(run_dir), holder))
+
+
+def lock_holder(run_dir: str | Path) -> dict | None:
+    """{"pid", "started"} of the live process that holds the run folder, or None when none does
+    (never locked, or its process ended). Takes the lock shared for an instant to find out."""
+    path = Path(run_dir) / LOCK_NAME
+    try:
+        handle = path.open("r")
+    except OSError:
+        return None
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = json.loads(handle.read() or "{}")
+            except json.JSONDecodeError:  # the holder is writing its pid this very moment
+                holder = {}
+            return holder if isinstance(holder, dict) else {}
+        fcntl.flock(handle, fcntl.LOCK_UN)
+    return None
+
+
+def run_state(run_dir: str | Path, status: dict) -> str:
+    """The state of a run folder as it is now: "running" while a live process holds its lock;
+    "interrupted" when status.json says running but no process does (it died without a clean
+    stop); "unknown" when it never wrote a status; else the recorded state (completed, stopped,
+    crashed)."""
+    if lock_holder(run_dir) is not None:
+        return "running"  # also while a resume starts, before it writes its status
+    recorded = status.get("state")
+    if recorded in LIVE_STATES:
+        return "interrupted"
+    return recorded or "unknown"
 
 
 def new_run_dir(runs_dir: str | Path, task: str, mode: str) -> Path:
@@ -108,27 +223,69 @@ def _jsonable(value):
 
 
 def read_run(path: str | Path) -> tuple[dict, dict]:
-    """(config.json, status.json) of a run folder; RunError with what is wrong otherwise."""
+    """(config.json, status.json) of a run folder; RunError with what is wrong otherwise.
+
+    status["state"] is the state as it is now (run_state): "interrupted" for a run that says
+    running but whose process is gone; then status["recorded_state"] keeps what the file says.
+    """
     path = Path(path)
     if not path.is_dir():
         raise RunError(f"{path} is not a folder; give a run folder such as runs/<time>-reach-async")
     config = read_json(path / "config.json")
     status = read_json(path / "status.json") if (path / "status.json").exists() else {}
+    state = run_state(path, status)
+    if state != status.get("state"):
+        status = {**status, "state": state, "recorded_state": status.get("state")}
     return config, status
 
 
 def list_runs(runs_dir: str | Path) -> list[dict]:
-    """Every run folder under runs_dir, newest first: name, path, mode, task, status."""
+    """Every run folder under runs_dir, newest first, as it is now (see run_summary)."""
     found = []
     for path in sorted(Path(runs_dir).glob("*/config.json"), reverse=True):
         try:
-            config, status = read_run(path.parent)
+            found.append(run_summary(path.parent))
         except RunError:
             continue
-        found.append({"name": path.parent.name, "path": str(path.parent),
-                      "mode": config.get("mode"), "task": config.get("config", {}).get("task"),
-                      "state": status.get("state", "unknown")})
     return found
+
+
+def run_summary(path: str | Path) -> dict:
+    """One run folder in a line: name, path, mode, task, state (running, interrupted,
+    completed, stopped, crashed, unknown), reason, pid (while running), trajectories,
+    robot_time_s (training robot time, s), success_robot_time_s (training robot time of the
+    first evaluation success, s; None if none) and eval_success_rate (the last evaluation's;
+    None if none). While a run is alive or after it was interrupted, status.json holds only
+    its start, so the figures come from its metrics streams instead."""
+    path = Path(path)
+    config, status = read_run(path)
+    inner = config.get("config", config)  # an older sequential folder holds the bare config
+    summary = {"name": path.name, "path": str(path),
+               "mode": config.get("mode") or status.get("mode"), "task": inner.get("task"),
+               "state": status["state"], "reason": status.get("reason", ""), "pid": None,
+               "trajectories": status.get("trajectories"),
+               "robot_time_s": status.get("robot_time_s"),
+               "success_robot_time_s": status.get("success_robot_time_s"),
+               "eval_success_rate": status.get("eval_success_rate")}
+    if summary["state"] in ("running", "interrupted"):
+        summary.update(_figures_from_metrics(path, inner.get("success_rate", 1.0)))
+        summary["pid"] = (lock_holder(path) or {}).get("pid")
+    return finite_or_null(summary)
+
+
+def _figures_from_metrics(path: Path, success_rate: float) -> dict:
+    """The run's progress from metrics/data.csv and metrics/eval.csv (rows of every session)."""
+    figures: dict = {}
+    data = read_metrics(path, "data")
+    if data:
+        figures["trajectories"] = len(data)
+        figures["robot_time_s"] = data[-1].get("total_robot_time_s", data[-1].get("robot_time_s"))
+    evals = [r for r in read_metrics(path, "eval") if isinstance(r.get("success_rate"), float)]
+    if evals:
+        figures["eval_success_rate"] = evals[-1]["success_rate"]
+        first = next((r for r in evals if r["success_rate"] >= success_rate), None)
+        figures["success_robot_time_s"] = None if first is None else first.get("robot_time_s")
+    return figures
 
 
 def read_metrics(path: str | Path, stream: str) -> list[dict[str, float]]:
@@ -195,3 +352,14 @@ class MetricsWriter:
         if self._tb is not None:
             self._tb.close()
             self._tb = None
+
+
+def write_run_config(run_dir: str | Path, mode: str, config, **extra) -> Path:
+    """Write RUN/config.json, {"mode": mode, **extra, "config": config}, atomically; config is a
+    pydantic model (dumped as JSON: AsyncConfig, SequentialConfig) or a plain dict. extra: e.g.
+    runtime="local". The one writer of config.json: robot_app.learning.launch calls it when it
+    creates a run folder and when a resume changes the saved budgets. Returns the path."""
+    path = Path(run_dir) / "config.json"
+    body = config.model_dump(mode="json") if hasattr(config, "model_dump") else dict(config)
+    write_json(path, {"mode": mode, **extra, "config": body})
+    return path

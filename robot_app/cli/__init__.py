@@ -17,16 +17,26 @@
                                            CAN driver <-> simulated drives session, with faults
     robot-app sim-node [--task T] [--calibration C] [--seconds S]
                                            simulated motor controllers on the calibration's bus
+    robot-app runs [--runs-dir DIR] [--json]
+                                           every run folder: state, task, robot time, success
 
-Bad input prints one clear message and exits with code 2.
+Exit codes: 0 done; 2 bad input (one message that says what to change); 1 a failure (a
+worker crashed, a backend faulted; one message) or a bug (one line, and the file the
+traceback was written to). robot_app.errors.exit_code says which error is which.
 """
 
 from __future__ import annotations
 
+import datetime
+import os
 import sys
+import tempfile
+import traceback
+from pathlib import Path
 
-from robot_app.cli.args import EXIT_BAD_INPUT
-from robot_app.errors import RobotAppError
+from robot_app.errors import EXIT_BAD_INPUT, EXIT_FAILURE, RobotAppError, exit_code
+
+__all__ = ["EXIT_BAD_INPUT", "EXIT_FAILURE", "main"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -37,6 +47,25 @@ def main(argv: list[str] | None = None) -> int:
         return args.handler(args)
     except RobotAppError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return exit_code(exc)
+    except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback in a file
+        first = (str(exc).strip().splitlines() or [""])[0]
+        where = _save_traceback()
+        shown = f"written to {where}" if where else "printed above"
+        print(f"error: unexpected {type(exc).__name__}: {first} (a bug in robot_app, not in "
+              f"your input; the traceback is {shown}; please report it)", file=sys.stderr)
+        return EXIT_FAILURE
 
 
+def _save_traceback() -> Path | None:
+    """The current exception's traceback in a new file under the temp folder (None, with the
+    traceback printed to stderr, when that folder cannot be written)."""
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    path = Path(tempfile.gettempdir()) / f"robot-app-traceback-{stamp}-{os.getpid()}.txt"
+    text = f"robot-app {' '.join(sys.argv[1:])}\n\n{traceback.format_exc()}"
+    try:
+        path.write_text(text)
+    except OSError:
+        print(text, file=sys.stderr)
+        return None
+    return path

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-EXIT_BAD_INPUT = 2  # the input was wrong: the message says what to change
-
 
 def _nonnegative_int(text: str) -> int:
     try:

@@ -1,4 +1,9 @@
-"""The learning commands: run, resume, eval and gym."""
+"""The learning commands: run, resume, eval and gym.
+
+run, resume and gym turn their options into one RunRequest and let
+robot_app.learning.launch.make_run build the run, as the panel does; what is printed here is
+only the progress table and the summary.
+"""
 
 from __future__ import annotations
 
@@ -6,66 +11,48 @@ import argparse
 import json
 from pathlib import Path
 
-
-def _cmd_run(args: argparse.Namespace) -> int:
-    from robot_app.paths import project_root
-    from robot_app.runs import new_run_dir, write_json
-    from robot_app.tasks import load_task
-
-    task = load_task(args.task)
-    runs_dir = Path(args.runs_dir or project_root() / "runs")
-    if args.mode == "sequential":
-        return _run_sequential(args, task, runs_dir)
-    config = _async_config(args, task)
-    run_dir = new_run_dir(runs_dir, task.name, "async")
-    write_json(run_dir / "config.json", {"mode": "async", "runtime": args.runtime,
-                                         "config": config.model_dump(mode="json")})
-    return _run_async(config, run_dir, args.runtime, args.address, resume=False)
+# the options of `robot-app run` that are RunRequest fields of the same name (None: not given)
+_RUN_FIELDS = ("task", "mode", "algo", "runtime", "address", "backend", "calibration", "pacing",
+               "time_scale", "budget_s", "trajectories", "data_workers", "eval_episodes",
+               "learning_order", "collection_batch", "epochs", "policy_steps", "seed", "device",
+               "runs_dir")
 
 
-def _async_config(args: argparse.Namespace, task, base: dict | None = None):
+def run_request(args: argparse.Namespace):
+    """The RunRequest of `robot-app run` options (ConfigError naming the bad option)."""
     from robot_app.config import validate_model
-    from robot_app.learning.workers import AsyncConfig
+    from robot_app.learning.launch import RunRequest
 
-    # A task from tasks/ is saved by name (the run folder stays valid in another checkout).
-    named = "/" not in args.task and not args.task.endswith(".toml")
-    values = dict(base or {"task": task.name if named else str(Path(args.task).resolve())})
-    given = {"algo": args.algo, "backend": getattr(args, "backend", None),
-             "calibration": getattr(args, "calibration", None),
-             "pacing": getattr(args, "pacing", None), "time_scale": getattr(args, "time_scale", None),
-             "total_trajectories": args.trajectories, "robot_time_budget_s": args.budget_s,
-             "data_workers": getattr(args, "data_workers", None),
-             "eval_episodes": getattr(args, "eval_episodes", None),
-             "seed": getattr(args, "seed", None), "device": getattr(args, "device", None),
-             "learning_order": getattr(args, "learning_order", None),
-             "collection_batch": getattr(args, "collection_batch", None),
-             "model_max_epochs": getattr(args, "epochs", None),
-             "policy_steps_per_model": getattr(args, "policy_steps", None)}
-    values.update({k: v for k, v in given.items() if v is not None})
+    values = {name: getattr(args, name, None) for name in _RUN_FIELDS}
+    if args.mode == "sequential":  # the sequential mode's rounds (defaults of the parser)
+        values.update(iterations=args.iterations, rollouts=args.rollouts)
     if getattr(args, "no_stop_on_success", False):
         values["stop_on_success"] = False
-    return validate_model(AsyncConfig, values, "command-line options")
+    return validate_model(RunRequest, {k: v for k, v in values.items() if v is not None},
+                          "command-line options")
 
 
-def _run_async(config, run_dir: Path, runtime: str, address: str | None, *, resume: bool) -> int:
-    from robot_app.learning.runtime import LocalRuntime
+def _cmd_run(args: argparse.Namespace) -> int:
+    from robot_app.learning.launch import make_run
 
-    if runtime == "ray":
-        from robot_app.learning.runtime.ray_runtime import RayRuntime
+    return _drive(make_run(run_request(args)))
 
-        run = RayRuntime(config, run_dir, resume=resume, address=address)
-    else:
-        run = LocalRuntime(config, run_dir, resume=resume)
-    pacing = "realtime" if config.backend == "can" or config.pacing == "realtime" else "fast"
-    print(f"{'resuming' if resume else 'async'} {config.algo} on {run.task.name} "
-          f"({config.backend}, {pacing}{f' x{config.time_scale:g}' if config.time_scale != 1 else ''}"
-          f", {runtime} runtime, {config.data_workers} data worker(s)): until "
-          f"{config.total_trajectories} trajectories or {config.robot_time_budget_s:g} s of robot "
-          f"time{', or evaluation success' if config.stop_on_success else ''}; Ctrl-C stops cleanly")
-    print(f"run folder: {run_dir}")
-    if resume:
-        print(f"already collected: {run.initial_counts.pushed} trajectories, "
-              f"{run.initial_counts.robot_time_s:.1f} s of robot time")
+
+def _cmd_resume(args: argparse.Namespace) -> int:
+    from robot_app.config import validate_model
+    from robot_app.learning.launch import RunRequest, make_run
+
+    values = {"resume": args.run, "budget_s": args.budget_s, "trajectories": args.trajectories,
+              "runtime": args.runtime, "address": args.address}
+    request = validate_model(RunRequest, {k: v for k, v in values.items() if v is not None},
+                             "command-line options")
+    return _drive(make_run(request))
+
+
+def _drive(run) -> int:
+    """Run an async or sequential run to its end in this thread, one table row per
+    trajectory, then the summary. Ctrl-C (or SIGTERM) stops it cleanly."""
+    _header(run)
     print(f"{'robot s':>8s} {'traj':>5s} {'return':>8s} {'final d':>8s} {'model v':>7s} "
           f"{'loss':>6s} {'policy v':>8s} {'stale d/p':>9s} {'eval ok':>7s} {'eval d':>7s}",
           flush=True)
@@ -81,8 +68,36 @@ def _run_async(config, run_dir: Path, runtime: str, address: str | None, *, resu
               f"{_shown(p['eval_success_rate'], '7.0%')} "
               f"{_shown(p['eval_final_distance_m'], '7.4f')}", flush=True)
 
-    progress = run.run(on_record=show)
-    p = progress.snapshot()
+    _summary(run, run.run(on_record=show).snapshot())
+    return 0
+
+
+def _header(run) -> None:
+    config = run.config
+    scale = f" x{config.time_scale:g}" if config.time_scale != 1 else ""
+    until = (f"{config.robot_time_budget_s:g} s of robot time"
+             f"{', or evaluation success' if config.stop_on_success else ''}; Ctrl-C stops "
+             f"cleanly")
+    if run.kind == "sequential":
+        print(f"sequential {config.algo} on {run.task.name} (mujoco, {config.pacing}{scale}): "
+              f"up to {config.iterations} iterations of {config.rollouts_per_iteration} "
+              f"rollouts, {config.max_epochs} model epochs, {config.policy_steps} policy steps; "
+              f"until {until}")
+    else:
+        pacing = "realtime" if config.backend == "can" or config.pacing == "realtime" else "fast"
+        cap = ("" if config.total_trajectories is None
+               else f"{config.total_trajectories} trajectories or ")
+        print(f"{'resuming' if run.resume else 'async'} {config.algo} on {run.task.name} "
+              f"({config.backend}, {pacing}{scale}, {run.runtime_name} runtime, "
+              f"{config.data_workers} data worker(s)): until {cap}{until}")
+    print(f"run folder: {run.run_dir}")
+    if run.resume:
+        print(f"already collected: {run.initial_counts.pushed} trajectories, "
+              f"{run.initial_counts.robot_time_s:.1f} s of robot time")
+
+
+def _summary(run, p: dict) -> None:
+    config, run_dir = run.config, run.run_dir
     span = p["collection_ended"] - p["collection_started"]
     print(f"{p['state']} ({p['reason']}): {p['trajectories']} trajectories, "
           f"{p['robot_time_s']:.1f} s of robot time, {p['env_steps']} env steps")
@@ -99,9 +114,15 @@ def _run_async(config, run_dir: Path, runtime: str, address: str | None, *, resu
         print(f"wall time from the first episode to the end of learning: "
               f"{p['learning_ended'] - p['collection_started']:.1f} s; episodes took "
               f"{p['collection_s']:.1f} s")
-    print(f"metrics in {run_dir / 'metrics'}; evaluate with `robot-app eval {run_dir}`; "
-          f"continue with `robot-app resume {run_dir}`")
-    return 0
+    where = f"metrics in {run_dir / 'metrics'}; evaluate with `robot-app eval {run_dir}`"
+    if run.kind == "sequential":
+        print(where)
+        return
+    # the limit that ended the run is the one to raise on a resume (a new total, not more)
+    raise_it = {"trajectory cap": " --trajectories N", "robot-time budget": " --budget-s S"}
+    flags = "".join(flag for limit, flag in raise_it.items() if limit in p.get("limit", ""))
+    print(f"{where}; continue with `robot-app resume {run_dir}{flags}`"
+          f"{' (a new total, larger than this one)' if flags else ''}")
 
 
 def _shown(value: float, spec: str) -> str:
@@ -110,26 +131,6 @@ def _shown(value: float, spec: str) -> str:
         return format(value, spec)
     width = int("".join(c for c in spec if c.isdigit())[:1] or 1)
     return format("-", f">{width}")
-
-
-def _cmd_resume(args: argparse.Namespace) -> int:
-    from robot_app.config import validate_model
-    from robot_app.learning.workers import AsyncConfig
-    from robot_app.runs import RunError, read_run, write_json
-
-    run_dir = Path(args.run)
-    saved, status = read_run(run_dir)
-    if saved.get("mode") != "async":
-        raise RunError(f"{run_dir} is a {saved.get('mode')!r} run; only asynchronous runs can be "
-                       f"resumed (start a new sequential run instead)")
-    config = validate_model(AsyncConfig, saved["config"], str(run_dir / "config.json"))
-    updates = {"total_trajectories": args.trajectories, "robot_time_budget_s": args.budget_s}
-    updates = {k: v for k, v in updates.items() if v is not None}
-    if updates:
-        config = validate_model(AsyncConfig, {**config.model_dump(), **updates}, "command-line options")
-        write_json(run_dir / "config.json", {**saved, "config": config.model_dump(mode="json")})
-    runtime = args.runtime or saved.get("runtime", "local")
-    return _run_async(config, run_dir, runtime, args.address, resume=True)
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -153,91 +154,27 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_sequential(args: argparse.Namespace, task, runs_dir: Path) -> int:
-    import csv
-
-    from robot_app.config import validate_model
-    from robot_app.learning.sequential import SequentialConfig, train_sequential
-    from robot_app.runs import new_run_dir, write_json
-
-    config = validate_model(SequentialConfig, {
-        "task": task.name, "algo": args.algo, "iterations": args.iterations,
-        "rollouts_per_iteration": args.rollouts, "max_epochs": args.epochs,
-        "policy_steps": args.policy_steps, "robot_time_budget_s": args.budget_s or 600.0,
-        "seed": args.seed, "device": args.device, "pacing": args.pacing or "fast",
-        "time_scale": args.time_scale or 1.0}, "command-line options")
-    run_dir = new_run_dir(runs_dir, task.name, "sequential")
-    write_json(run_dir / "config.json", {"mode": "sequential", "config": config.model_dump()})
-    print(f"sequential {config.algo} on {task.name}: up to {config.iterations} iterations of "
-          f"{config.rollouts_per_iteration} rollouts, {config.max_epochs} model epochs, "
-          f"{config.policy_steps} policy steps; robot-time budget {config.robot_time_budget_s:g} s")
-    print(f"run folder: {run_dir}")
-    print(f"{'iter':>4s} {'robot s':>8s} {'return':>9s} {'final d (m)':>11s} {'success':>7s} "
-          f"{'eval d (m)':>10s} {'eval ok':>7s} {'model loss':>10s} {'epochs':>6s} "
-          f"{'imagined':>9s} {'wall s':>7s}", flush=True)
-    (run_dir / "metrics").mkdir()
-    metrics = (run_dir / "metrics" / "sequential.csv").open("w", newline="")
-    writer = None
-
-    def show(stats) -> None:
-        nonlocal writer
-        row = {k: v for k, v in stats.__dict__.items() if k != "policy_stats"}
-        row.update({f"policy_{k}": v for k, v in stats.policy_stats.items()})
-        if writer is None:
-            writer = csv.DictWriter(metrics, fieldnames=list(row))
-            writer.writeheader()
-        writer.writerow(row)
-        metrics.flush()
-        print(f"{stats.iteration:4d} {stats.robot_time_s:8.1f} {stats.mean_return:9.2f} "
-              f"{stats.final_distance_m:11.4f} {stats.success_rate:7.0%} "
-              f"{stats.eval_final_distance_m:10.4f} {stats.eval_success_rate:7.0%} "
-              f"{stats.model_val_loss:10.4f} {stats.model_epochs:6d} "
-              f"{stats.policy_stats.get('imagined_return', float('nan')):9.2f} "
-              f"{stats.wall_s:7.1f}", flush=True)
-
-    try:
-        history = train_sequential(config, task=task, on_iteration=show,
-                                   checkpoint_dir=run_dir / "checkpoints")
-    finally:
-        metrics.close()
-    last = history[-1]
-    verdict = "reached" if last.eval_success_rate >= config.success_rate else "did not reach"
-    write_json(run_dir / "status.json", {"state": "completed", "mode": "sequential",
-                                         "robot_time_s": last.robot_time_s,
-                                         "eval_success_rate": last.eval_success_rate})
-    print(f"{verdict} an evaluation success rate of {config.success_rate:.0%} after "
-          f"{last.robot_time_s:.1f} s of training robot time ({last.env_steps} env steps; "
-          f"evaluation used {last.eval_robot_time_s:.1f} s more); "
-          f"metrics in {run_dir / 'metrics' / 'sequential.csv'}")
-    return 0
-
-
 def _cmd_gym(args: argparse.Namespace) -> int:
-    from robot_app.learning.gym_learner import (
-        GymConfig,
-        check_env_id,
-        learn,
-        resolve_reward_fn,
-    )
+    from robot_app.config import validate_model
+    from robot_app.learning.launch import RunRequest, make_run
 
-    reward_fn = resolve_reward_fn(check_env_id(args.env_id), args.reward)
-    config = GymConfig(algo=args.algo, env_steps=args.env_steps, seed=args.seed,
-                       eval_episodes=args.eval_episodes)  # the ensemble's seed follows it
-    out = Path(args.out) if args.out else None
+    values = {"mode": "gym", "task": args.env_id, "reward": args.reward, "algo": args.algo,
+              "env_steps": args.env_steps, "seed": args.seed,
+              "eval_episodes": args.eval_episodes, "out": args.out}
+    run = make_run(validate_model(RunRequest, {k: v for k, v in values.items() if v is not None},
+                                  "command-line options"))
 
-    def show(it) -> None:
-        record = {"iteration": it.iteration, "env_steps": it.env_steps,
-                  "train_return": round(it.train_return, 3),
-                  "eval_return": round(it.eval_return, 3), "model_epochs": it.model_epochs,
-                  "wall_s": round(it.wall_s, 2)}
+    def show(stream: str, it: dict, progress) -> None:
+        record = {"iteration": it["iteration"], "env_steps": it["env_steps"],
+                  "train_return": round(it["train_return"], 3),
+                  "eval_return": round(it["eval_return"], 3),
+                  "model_epochs": it["model_epochs"], "wall_s": round(it["wall_s"], 2)}
         print(json.dumps(record) if args.json else
-              f"iteration {it.iteration:3d}  env steps {it.env_steps:6d}  "
-              f"return train {it.train_return:8.2f} eval {it.eval_return:8.2f}  "
-              f"model epochs {it.model_epochs:3d}  {it.wall_s:5.1f} s", flush=True)
+              f"iteration {it['iteration']:3d}  env steps {it['env_steps']:6d}  "
+              f"return train {it['train_return']:8.2f} eval {it['eval_return']:8.2f}  "
+              f"model epochs {it['model_epochs']:3d}  {it['wall_s']:5.1f} s", flush=True)
 
-    learn(args.env_id, reward_fn, config, out=out, on_iteration=show)
-    if out is not None and not args.json:
-        print(f"policy and history in {out}")
+    run.run(on_record=show)
+    if run.run_dir is not None and not args.json:
+        print(f"policy and history in {run.run_dir}")
     return 0
-
-

@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 
 from robot_app.cli.args import _nonnegative_int, _positive_float, _positive_int, _positive_seconds
+from robot_app.learning.algorithms import ALGORITHMS  # the improver registry's names (no torch)
 from robot_app.cli.learn import _cmd_eval, _cmd_gym, _cmd_resume, _cmd_run
-from robot_app.cli.tools import (_cmd_demo, _cmd_hil, _cmd_models_build, _cmd_panel, _cmd_sim_node,
-                                 _cmd_tasks_check, _cmd_tasks_list)
+from robot_app.cli.tools import (_cmd_demo, _cmd_hil, _cmd_models_build, _cmd_panel, _cmd_runs,
+                                 _cmd_sim_node, _cmd_tasks_check, _cmd_tasks_list)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     run = commands.add_parser("run", help="learn a task (asynchronous MB-MPO on MuJoCo by default)")
     run.add_argument("task", help="a task name in tasks/ or a path")
     run.add_argument("--mode", choices=("async", "sequential"), default="async")
-    run.add_argument("--algo", choices=("mbmpo", "metrpo", "meppo"), default="mbmpo")
+    run.add_argument("--algo", choices=ALGORITHMS, default=ALGORITHMS[0])
     run.add_argument("--runtime", choices=("local", "ray"), default="local",
                      help="async: worker processes on this machine, or Ray actors")
     run.add_argument("--address", default=None,
@@ -93,6 +94,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--json", action="store_true", help="print the report as JSON")
     evaluate.set_defaults(handler=_cmd_eval)
 
+    runs = commands.add_parser("runs", help="every run folder: state, task, robot time, success")
+    runs.add_argument("--runs-dir", default=None, help="where the run folders are (default: runs/)")
+    runs.add_argument("--json", action="store_true", help="print the list as JSON")
+    runs.set_defaults(handler=_cmd_runs)
+
     demo = commands.add_parser("demo", help="one scripted episode per task, headless on MuJoCo")
     demo.add_argument("tasks", nargs="*", help="task names or paths (default: all in tasks/)")
     demo.add_argument("--seed", type=int, default=None, help="seed for the reset noise")
@@ -113,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     gym_cmd.add_argument("--reward", default=None, metavar="MODULE:FUNCTION",
                          help="batched reward (obs, action, next_obs) -> reward of torch tensors "
                               "(default: the built-in one of the env; Reacher-v5 has one)")
-    gym_cmd.add_argument("--algo", choices=("mbmpo", "metrpo", "meppo"), default="mbmpo")
+    gym_cmd.add_argument("--algo", choices=ALGORITHMS, default=ALGORITHMS[0])
     gym_cmd.add_argument("--env-steps", type=_positive_int, default=5000, help="collection budget")
     gym_cmd.add_argument("--eval-episodes", type=_positive_int, default=5)
     gym_cmd.add_argument("--seed", type=int, default=0)
@@ -140,6 +146,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="stop after this many seconds (default: until Ctrl-C)")
     node.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
     node.set_defaults(handler=_cmd_sim_node)
+
+    from robot_app.cli.experiments import add_parser as add_experiments_parser
+
+    add_experiments_parser(commands)  # robot-app experiments grid|report|contact
     return parser
 
 

@@ -1,4 +1,4 @@
-"""The other commands: models build, tasks list/check, demo, panel, hil and sim-node."""
+"""The other commands: models build, tasks list/check, demo, panel, hil, sim-node and runs."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from robot_app.cli.args import EXIT_BAD_INPUT
+from robot_app.errors import EXIT_BAD_INPUT
 
 
 def _cmd_models_build(args: argparse.Namespace) -> int:
@@ -138,3 +138,35 @@ def _cmd_sim_node(args: argparse.Namespace) -> int:
     return 0
 
 
+
+
+def _cmd_runs(args: argparse.Namespace) -> int:
+    from robot_app.paths import project_root
+    from robot_app.runs import RunError, list_runs
+
+    runs_dir = Path(args.runs_dir) if args.runs_dir else project_root() / "runs"
+    if args.runs_dir and not runs_dir.is_dir():
+        raise RunError(f"--runs-dir {runs_dir} is not a folder; give the folder that holds the run "
+                       f"folders (what `robot-app run --runs-dir` was given; default runs/)")
+    runs = list_runs(runs_dir) if runs_dir.is_dir() else []
+    if args.json:
+        print(json.dumps(runs, indent=2))
+        return 0
+    if not runs:
+        print(f"no runs in {runs_dir}")
+        return 0
+    width = max(len("run"), *(len(r["name"]) for r in runs))
+    print(f"{'run':{width}s}  {'state':11s} {'task':16s} {'mode':10s} {'robot s':>8s} "
+          f"{'success s':>9s} {'eval ok':>7s}")
+    for r in runs:
+        print(f"{r['name']:{width}s}  {r['state']:11s} {str(r['task']):16s} {str(r['mode']):10s} "
+              f"{_or_dash(r['robot_time_s'], '8.1f')} "
+              f"{_or_dash(r['success_robot_time_s'], '9.1f')} "
+              f"{_or_dash(r['eval_success_rate'], '7.0%')}")
+    return 0
+
+
+def _or_dash(value, spec: str) -> str:
+    """value formatted by spec, or "-" right-aligned to the same width when it is unknown."""
+    width = int(spec.split(".")[0] or 1)
+    return format(value, spec) if isinstance(value, (int, float)) else format("-", f">{width}")

@@ -52,7 +52,7 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
     from robot_app.learning.dynamics import DynamicsConfig
     from robot_app.learning.runtime import LocalRuntime
     from robot_app.learning.workers import AsyncConfig
-    from robot_app.runs import write_json
+    from robot_app.runs import write_run_config
 
     s = cell.settings
     # The ensemble's seed follows the cell's: AsyncConfig.dynamics.seed is 0 unless set.
@@ -66,8 +66,7 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
                          eval_interval_s=EVAL_INTERVAL_ROBOT_S / s.time_scale, dynamics=dynamics,
                          policy_max_kl=max_kl, learning_order=learning_order,
                          collection_batch=collection_batch)
-    write_json(cell.folder / "config.json", {"mode": "async", "runtime": "local",
-                                             "config": config.model_dump(mode="json")})
+    write_run_config(cell.folder, "async", config, runtime="local")
     progress = finished(LocalRuntime(config, cell.folder, tensorboard=False).run())
     return {"config": config.model_dump(mode="json"), "trajectories": progress.trajectories,
             "env_steps": progress.env_steps, "robot_time_s": progress.robot_time_s,
@@ -79,14 +78,14 @@ def run_sequential(cell: Cell, algo: str) -> dict:
     """The sequential baseline (SequentialRun) on the cell, realtime pacing; see cell.Method."""
     from robot_app.learning.runtime.sequential_run import SequentialRun
     from robot_app.learning.sequential import SequentialConfig
-    from robot_app.runs import write_json
+    from robot_app.runs import write_run_config
 
     s = cell.settings
     config = SequentialConfig(task=cell.task, algo=algo, seed=cell.seed, pacing="realtime",
                               time_scale=s.time_scale, iterations=100_000,
                               robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
                               success_rate=SUCCESS_RATE, eval_episodes=s.eval_episodes)
-    write_json(cell.folder / "config.json", {"mode": "sequential", "config": config.model_dump()})
+    write_run_config(cell.folder, "sequential", config)
     # SequentialRun writes the same metrics/eval.csv and status.json as an async run.
     progress = finished(SequentialRun(config, cell.folder, tensorboard=False).run())
     return {"config": config.model_dump(), "trajectories": progress.trajectories,

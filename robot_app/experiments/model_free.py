@@ -91,7 +91,7 @@ def run_model_free(cell: Cell, algo: str) -> dict:
 
     from robot_app.env import PR2Env
     from robot_app.evaluation import episode_seeds
-    from robot_app.runs import MetricsWriter, write_json
+    from robot_app.runs import MetricsWriter, write_json, write_run_config
     from robot_app.tasks import load_task
 
     s = cell.settings
@@ -104,7 +104,7 @@ def run_model_free(cell: Cell, algo: str) -> dict:
     eval_env = PR2Env(task, pacing="fast")
     model, hyper = _sb3_model(algo, env, cell.seed, s.model_free_steps)
     config = _config(cell, algo, model, hyper)
-    write_json(cell.folder / "config.json", {"mode": algo, "config": config})
+    write_run_config(cell.folder, algo, config)
     writer = MetricsWriter(cell.folder, tensorboard=False)
     progress = _Progress()
 

@@ -11,6 +11,8 @@ from pathlib import Path
 import mujoco
 import pytest
 
+from robot_app.runs import read_metrics
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -95,22 +97,27 @@ def test_models_build_writes_mjcf_files_that_compile(tmp_path):
         assert mujoco.MjModel.from_xml_path(str(path)).nu == 7
 
 
-def test_run_sequential_with_a_tiny_budget_learns_nothing_much_but_writes_its_run_folder(tmp_path):
+def test_run_sequential_with_a_tiny_budget_writes_the_async_runs_metrics_streams(tmp_path):
     result = robot_app("run", "reach", "--mode", "sequential", "--algo", "metrpo", "--iterations", "2",
                        "--rollouts", "2", "--epochs", "2", "--policy-steps", "1",
                        "--runs-dir", str(tmp_path), timeout=300)
-    assert result.returncode == 0, result.stderr
+    assert result.returncode == 0, result.stdout + result.stderr
     (run_dir,) = tmp_path.iterdir()
     assert run_dir.name.endswith("-reach-sequential")
-    rows = (run_dir / "metrics" / "sequential.csv").read_text().strip().splitlines()
-    assert len(rows) == 3  # header + 2 iterations
-    header = rows[0].split(",")
-    assert {"robot_time_s", "mean_return", "final_distance_m", "model_val_loss",
-            "eval_success_rate"} <= set(header)
-    robot_time = float(rows[2].split(",")[header.index("robot_time_s")])
-    assert robot_time == pytest.approx(2 * 2 * 30 * 0.1)  # iterations x rollouts x horizon x period
+    assert "sequential metrpo on reach (mujoco, fast): up to 2 iterations of 2 rollouts" \
+        in result.stdout
+    progress_rows = [line for line in result.stdout.splitlines() if line.strip()[:1].isdigit()]
+    assert len(progress_rows) == 4  # one per trajectory, as an async run prints them
+    # The same streams as an async run (the panel's plots read them): one data row per
+    # trajectory, model rows up to the second iteration's model, one policy row per iteration.
+    data = read_metrics(run_dir, "data")
+    assert len(data) == 4 and read_metrics(run_dir, "model")[-1]["version"] == 2
+    assert [row["version"] for row in read_metrics(run_dir, "policy")] == [1, 2]
+    # iterations x rollouts x horizon x period
+    assert data[-1]["total_robot_time_s"] == pytest.approx(2 * 2 * 30 * 0.1)
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["mode"] == "sequential" and saved["config"]["algo"] == "metrpo"
+    assert json.loads((run_dir / "status.json").read_text())["state"] == "completed"
     assert (run_dir / "checkpoints" / "policy.pt").exists()
 
 
@@ -123,7 +130,7 @@ def test_run_async_by_default_shows_progress_and_writes_its_run_folder(tmp_path)
     assert "async mbmpo on reach (mujoco, realtime x10, local runtime" in result.stdout
     progress_rows = [line for line in result.stdout.splitlines() if line.strip()[:1].isdigit()]
     assert len(progress_rows) == 4  # one per trajectory
-    assert "completed (budget reached): 4 trajectories, 12.0 s of robot time" in result.stdout
+    assert "completed (trajectory cap 4 reached): 4 trajectories, 12.0 s of robot time" in result.stdout
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["mode"] == "async" and saved["config"]["pacing"] == "realtime"
 
@@ -142,15 +149,30 @@ def test_run_async_in_order_with_batch_collection_saves_both_in_its_config(tmp_p
 
 @pytest.mark.parametrize("args, message", [
     (("resume", "no/such/run"), "not a folder"),
-    (("run", "reach", "--trajectories", "0"), "total_trajectories"),
+    (("run", "reach", "--trajectories", "0"), "trajectories: Input should be greater than 0"),
+    (("run", "reach", "--seed", "-1"), "seed: Input should be greater than or equal to 0"),
+    (("run", "reach", "--calibration", "sim"), "is for the CAN backend; add backend can"),
+    (("run", "reach", "--backend", "can"), "backend can needs a calibration"),
+    (("run", "reach", "--mode", "sequential", "--runtime", "ray"), "runtime does not apply"),
+    (("run", "juggling"), "unknown task 'juggling'"),
     (("run", "reach", "--budget-s", "nan"), "finite number"),
     (("run", "reach", "--collection-batch", "0"), "must be > 0, got '0'"),
     (("run", "reach", "--learning-order", "sideways"), "invalid choice: 'sideways'"),
 ])
-def test_bad_run_options_exit_with_code_2_and_say_what_is_wrong(args, message):
-    result = robot_app(*args)
+def test_bad_run_options_exit_with_code_2_and_say_what_is_wrong(args, message, tmp_path):
+    runs = tmp_path / "runs"
+    result = robot_app(*args, "--runs-dir", str(runs)) if args[0] == "run" else robot_app(*args)
     assert result.returncode == 2
     assert message in result.stderr
+    assert not runs.exists()  # refused before any run folder was made
+
+
+def test_a_runs_dir_that_is_a_file_is_refused_with_exit_2(tmp_path):
+    file = tmp_path / "runs"
+    file.write_text("")
+    result = robot_app("run", "reach", "--runs-dir", str(file))
+    assert result.returncode == 2
+    assert "is a file, not a folder" in result.stderr
 
 
 def test_panel_off_loopback_prints_a_warning_and_a_generated_token_then_stops_on_ctrl_c():

@@ -5,13 +5,24 @@
     # or, from another thread (the panel): run.request_stop("operator"); run.progress.snapshot()
 
 A runtime only decides where the workers live (processes, Ray actors) and how records reach the
-supervisor. The supervisor writes every telemetry record to the run folder, keeps the progress
-snapshot, stops the run at the budget, at the success criterion, on request or on Ctrl-C, and
-turns a crashed worker into WorkerCrashed after every other worker has saved and exited.
+supervisor. The supervisor holds the run folder's lock (runs.RunLock) while it runs, writes every
+telemetry record to the run folder, keeps the progress snapshot, stops the run at a limit, at the
+success criterion, on request or on Ctrl-C, and turns a crashed worker into WorkerCrashed after
+every other worker has saved and exited.
+
+Progress.reason names what ended the run, and Progress.state follows from it:
+
+    completed   "trajectory cap N reached", "robot-time budget X s reached" (each data worker
+                says which of its shares it used up, in a `_done` record), "iteration cap N
+                reached" (sequential), "evaluation success (...)"
+    stopped     "interrupted (Ctrl-C)", "interrupted (SIGTERM)", or the words of whoever called
+                request_stop (the panel: "operator", "panel closed")
+    crashed     "crashed: <worker> raised <error>" / "crashed: <worker> exited with code N"
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
@@ -29,7 +40,8 @@ from robot_app.errors import RobotAppError
 from robot_app.learning.servers import DataCounts, TrajectoryJournal
 from robot_app.learning.workers import (AsyncConfig, DataWorker, EvalWorker, ModelWorker,
                                         PolicyWorker, Servers, WorkerContext)
-from robot_app.runs import MetricsWriter, read_json, write_json
+from robot_app.runs import (LIVE_STATES, MetricsWriter, RunLock, read_json, refuse_if_in_use,
+                            write_json)
 from robot_app.tasks import load_task
 
 SHUTDOWN_TIMEOUT_S = 60.0  # after a stop, workers finish their step and save within this
@@ -83,6 +95,26 @@ def guarded(kind: str, index: int, body: Callable[[], None],
     return True
 
 
+@contextlib.contextmanager
+def _sigterm_as_ctrl_c():
+    """SIGTERM (a service manager, `kill`) stops as cleanly as Ctrl-C: it raises
+    KeyboardInterrupt in the main thread. Yields a one-item list naming the interruption."""
+    which = ["interrupted (Ctrl-C)"]
+    if threading.current_thread() is not threading.main_thread():
+        yield which  # signals reach the main thread only (the panel runs runs in a thread)
+        return
+
+    def on_sigterm(signum, frame):
+        which[0] = "interrupted (SIGTERM)"
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
+    try:
+        yield which
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def journal_counts(run_dir: Path) -> DataCounts:
     """Counts of the trajectories already in a run folder's journal (for resume)."""
     found = TrajectoryJournal(run_dir / "data").load_all()
@@ -116,6 +148,7 @@ class Progress:
     learning_ended: float = float("nan")  # the last worker finished its step and saved
     ended: float = float("nan")  # every worker process has exited
     error: str = ""
+    limit: str = ""  # what ended collection: "trajectory cap", "robot-time budget", ... or ""
     estop_requested: str = ""  # the operator's reason while an e-stop is requested
     arms: dict = field(default_factory=dict)  # worker -> its latest "arm" record
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -159,8 +192,11 @@ class Runtime(ABC):
         self.task = load_task(config.task)
         self.progress = Progress()
         self._tensorboard = tensorboard
-        self._stop_reason = ""
+        self._stop_reason, self._stop_state = "", ""
         self._stop_lock = threading.Lock()
+        self._lock: RunLock | None = None  # the run folder's, held by run()
+        self._done: dict[str, dict] = {}  # data worker -> its `_done` record (counts, shares)
+        refuse_if_in_use(self.run_dir)  # early, before the journal is read; run() locks it
         self.initial_counts = journal_counts(self.run_dir) if resume else DataCounts()
         self.progress.trajectories = self.initial_counts.pushed
         self.progress.env_steps = self.initial_counts.transitions_pushed
@@ -207,87 +243,133 @@ class Runtime(ABC):
         self._set_arm_signals(estop=False, reset=True)
 
     # -- the run object ----------------------------------------------------------------------------
-    def request_stop(self, reason: str = "requested") -> None:
+    def request_stop(self, reason: str = "operator") -> None:
+        """Stop the run cleanly (state "stopped", reason the given words); from any thread."""
+        self._end(reason, "stopped")
+
+    def _end(self, reason: str, state: str) -> None:
+        """The first call decides the run's reason and final state; workers are told to stop."""
         with self._stop_lock:
             if not self._stop_reason:
-                self._stop_reason = reason
+                self._stop_reason, self._stop_state = reason, state
                 self._signal_stop()
 
     def run(self, on_record: Callable[[str, dict, Progress], None] | None = None) -> Progress:
         """Start, supervise until the end, shut down; returns the final Progress.
 
-        Raises WorkerCrashed when a worker failed (after the others saved and exited).
+        Raises WorkerCrashed when a worker failed (after the others saved and exited), and
+        RunInUse when another live process holds the run folder.
         """
-        writer = MetricsWriter(self.run_dir, tensorboard=self._tensorboard)
-        self._write_status("running")
-        previous_sigterm = None
-        if threading.current_thread() is threading.main_thread():
-            # SIGTERM (a service manager, `kill`) stops as cleanly as Ctrl-C does.
-            def on_sigterm(signum, frame):
-                raise KeyboardInterrupt
-
-            previous_sigterm = signal.signal(signal.SIGTERM, on_sigterm)
-        crashed: list[str] = []
-        stop_since = None
-        self._finished: set[str] = set()
+        self._lock = RunLock.acquire(self.run_dir)  # held until the final status is written
         try:
-            self._launch()
-            self.progress.state = "running"
-            while True:
-                try:
-                    for stream, record in self._records(0.2):
-                        crashed += self._handle(stream, record, writer, on_record)
-                    codes = self._exit_codes()
-                    for name, code in codes.items():
-                        if code not in (None, 0) and not any(name in c for c in crashed):
-                            crashed.append(f"{name} exited with code {code} (killed, or out of "
-                                           f"memory?)")
-                    if crashed:
-                        self.request_stop("crashed")
-                    data_done = all(codes[n] is not None or n in self._finished
-                                    for n in codes if n.startswith("data"))
-                    if data_done and not self._stop_reason:
-                        self.request_stop("budget reached")
-                    if self._stop_reason:
-                        stop_since = stop_since or time.monotonic()
-                        if all(code is not None for code in codes.values()):
-                            break
-                        if time.monotonic() - stop_since > SHUTDOWN_TIMEOUT_S:
-                            crashed.append(f"workers still running {SHUTDOWN_TIMEOUT_S:g} s after "
-                                           f"the stop: {[n for n, c in codes.items() if c is None]}")
-                            self._terminate()
-                            break
-                except KeyboardInterrupt:
-                    self.request_stop("interrupted (Ctrl-C)")
-            for stream, record in self._records(0.0):  # the last records
-                crashed += self._handle(stream, record, writer, on_record)
-        except BaseException as exc:  # the supervisor itself failed (e.g. a worker would not start)
-            crashed.append(f"the supervisor raised {type(exc).__name__}: {exc}")
-            self._stop_reason = self._stop_reason or "crashed"
-            self._signal_stop()
+            writer = MetricsWriter(self.run_dir, tensorboard=self._tensorboard)
+            self._write_status("running")
+        except BaseException:
+            self._lock.release()
             raise
-        finally:
-            if previous_sigterm is not None:
-                signal.signal(signal.SIGTERM, previous_sigterm)
-            writer.close()
-            self._close()
-            self.progress.ended = time.time()
-            self.progress.reason = self._stop_reason
-            self.progress.state = ("crashed" if crashed else
-                                   "stopped" if self._stop_reason.startswith(("interrupted",
-                                                                              "operator"))
-                                   else "completed")
-            self.progress.error = "\n".join(crashed)
-            self._write_status(self.progress.state)
+        crashed: list[str] = []
+        self._finished: set[str] = set()
+        with _sigterm_as_ctrl_c() as interrupt:
+            try:
+                self._launch()
+                self.progress.state = "running"
+                self._supervise(writer, on_record, crashed, interrupt)
+                for stream, record in self._records(0.0):  # the last records
+                    crashed += self._handle(stream, record, writer, on_record)
+            except BaseException as exc:  # the supervisor failed (e.g. a worker would not start)
+                crashed.append(f"the supervisor raised {type(exc).__name__}: {exc}")
+                self._end(f"crashed: {crashed[-1].splitlines()[0]}", "crashed")
+                self._signal_stop()
+                raise
+            finally:
+                writer.close()
+                self._close()
+                self._finish(crashed)
         if crashed:
-            raise WorkerCrashed(f"the run stopped because a worker failed: {crashed[0]}\n"
+            # the first line in the terminal; every traceback in status.json's "error"
+            raise WorkerCrashed(f"the run stopped because a worker failed: "
+                                f"{crashed[0].splitlines()[0]}\n"
+                                f"(tracebacks: \"error\" in {self.run_dir / 'status.json'})\n"
                                 f"everything collected is in {self.run_dir / 'data'}; checkpoints "
                                 f"in {self.run_dir / 'checkpoints'}; continue with "
                                 f"`robot-app resume {self.run_dir}`")
         return self.progress
 
+    def _supervise(self, writer, on_record, crashed: list[str], interrupt: list[str]) -> None:
+        """Hand out records and watch the workers until every one has exited after a stop (or
+        SHUTDOWN_TIMEOUT_S after it, when the rest are killed). Appends failures to crashed."""
+        stop_since = None
+        while True:
+            try:
+                for stream, record in self._records(0.2):
+                    crashed += self._handle(stream, record, writer, on_record)
+                codes = self._exit_codes()
+                for name, code in codes.items():
+                    if code not in (None, 0) and not any(name in c for c in crashed):
+                        crashed.append(f"{name} exited with code {code} (killed, or out of "
+                                       f"memory?)")
+                if crashed:
+                    self._end(f"crashed: {crashed[0].splitlines()[0]}", "crashed")
+                data_done = all(codes[n] is not None or n in self._finished
+                                for n in codes if n.startswith("data"))
+                if data_done and not self._stop_reason:
+                    self.progress.limit, reason = self._limit_reached()
+                    self._end(reason, "completed")
+                if self._stop_reason:
+                    stop_since = stop_since or time.monotonic()
+                    if all(code is not None for code in codes.values()):
+                        return
+                    if time.monotonic() - stop_since > SHUTDOWN_TIMEOUT_S:
+                        crashed.append(f"workers still running {SHUTDOWN_TIMEOUT_S:g} s after "
+                                       f"the stop: {[n for n, c in codes.items() if c is None]}")
+                        self._terminate()
+                        return
+            except KeyboardInterrupt:
+                self._end(interrupt[0], "stopped")
+
+    def _finish(self, crashed: list[str]) -> None:
+        """The final state, reason and status.json; then the run folder's lock goes."""
+        self.progress.ended = time.time()
+        self.progress.reason = self._stop_reason
+        if crashed and self._stop_state != "crashed":  # a worker failed while stopping
+            self.progress.reason = (f"crashed: {crashed[0].splitlines()[0]} (while stopping "
+                                    f"after: {self._stop_reason})")
+        self.progress.state = "crashed" if crashed else self._stop_state or "completed"
+        self.progress.error = "\n".join(crashed)
+        try:
+            self._write_status(self.progress.state)
+        finally:
+            self._lock.release()
+
     # -- helpers -----------------------------------------------------------------------------------
+    def _limit_reached(self) -> tuple[str, str]:
+        """(limit, reason) once every data worker ended on its own: which limit each one used up
+        (its `_done` record: the counts against its share of the cap and of the budget), by
+        name. A trainer that sends no `_done` record (sequential) is judged by the counts."""
+        config, p = self.config, self.progress
+        cap = f"trajectory cap {getattr(config, 'total_trajectories', 0)} reached"
+        budget = f"robot-time budget {config.robot_time_budget_s:g} s reached"
+        found: dict[str, str] = {}  # limit -> reason, in the order found
+        for done in self._done.values():  # a share of None: that limit is not set
+            quota, time_quota_s = done.get("quota"), done.get("time_quota_s")
+            if quota is not None and done["trajectories"] >= quota:
+                found.setdefault("trajectory cap", cap)
+            if time_quota_s is not None and done["robot_time_s"] >= time_quota_s:
+                found.setdefault("robot-time budget", budget)
+        if not self._done:
+            iterations = getattr(config, "iterations", None)
+            if p.robot_time_s >= config.robot_time_budget_s:
+                found["robot-time budget"] = budget
+            elif iterations is not None and p.policy_version >= iterations:
+                found["iteration cap"] = f"iteration cap {iterations} reached"
+        if not found:
+            return "", "the data workers ended without reaching a limit"
+        return " and ".join(found), " and ".join(found.values())
+
     def _handle(self, stream, record, writer, on_record) -> list[str]:
+        if stream == "_done":  # a data worker's last word: which of its shares it used up
+            self._done[f"data{record['worker']}"] = record
+            return []
         if stream == "_error":
             self._finished.add(record["worker"])
             return [f"{record['worker']} raised {record['error']}\n{record['traceback']}"]
@@ -309,7 +391,9 @@ class Runtime(ABC):
             if np.isnan(self.progress.success_robot_time_s):
                 self.progress.success_robot_time_s = record["robot_time_s"]
             if self.config.stop_on_success:
-                self.request_stop("success")
+                self.progress.limit = "success"
+                self._end(f"evaluation success ({record['success_rate']:.0%} of the episodes, "
+                          f"target {self.config.success_rate:.0%})", "completed")
         writer.write(stream, record)
         if on_record is not None:
             on_record(stream, record, self.progress)
@@ -326,8 +410,11 @@ class Runtime(ABC):
             sessions[-1] = session
         else:
             sessions.append(session)
+        for earlier in sessions[:-1]:  # we hold the lock: a session still "running" died
+            if earlier.get("state") in LIVE_STATES:
+                earlier["state"] = "interrupted"
         write_json(path, {"state": state, "mode": self.mode, "runtime": type(self).__name__,
-                          **{k: snap[k] for k in ("reason", "trajectories", "env_steps",
+                          **{k: snap[k] for k in ("reason", "limit", "trajectories", "env_steps",
                                                   "robot_time_s", "success_robot_time_s",
                                                   "eval_success_rate", "eval_final_distance_m",
                                                   "collection_started", "collection_ended",

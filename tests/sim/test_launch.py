@@ -1,0 +1,179 @@
+"""make_run: one validated request builds every kind of run, the same from the CLI and the panel;
+a refused request leaves nothing behind. Runs are built, not run (the runtimes' own tests run
+them), except the short replay and video checks at the end."""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from robot_app.cli.learn import run_request
+from robot_app.cli.parser import build_parser
+from robot_app.errors import ConfigError
+from robot_app.learning.launch import RunRequest, RuntimeRun, make_run
+from robot_app.learning.launch_runs import GymRun, ReplayRun, VideoRun
+from robot_app.learning.runtime import LocalRuntime
+from robot_app.learning.runtime.sequential_run import SequentialRun
+from robot_app.panel.session import StartRequest
+from robot_app.runs import RunError, read_json
+
+POLICY_RUN = "20250101-000000-reach-async"
+
+
+def only_folder(runs: Path) -> Path:
+    (folder,) = runs.iterdir()
+    return folder
+
+
+def test_async_and_sequential_requests_build_their_runtimes_and_write_config_json(tmp_path):
+    run = make_run(RunRequest(task="reach", budget_s=30, runs_dir=str(tmp_path / "a")))
+    assert isinstance(run, RuntimeRun) and isinstance(run.runtime, LocalRuntime)
+    assert run.kind == "async" and run.progress.state == "starting"  # built, not started
+    assert run.run_dir == only_folder(tmp_path / "a") and run.run_dir.name.endswith("-reach-async")
+    saved = read_json(run.run_dir / "config.json")
+    assert (saved["mode"], saved["runtime"]) == ("async", "local")
+    assert saved["config"]["robot_time_budget_s"] == 30 and saved["config"]["task"] == "reach"
+
+    run = make_run(RunRequest(mode="sequential", task="reach", runs_dir=str(tmp_path / "s")))
+    assert isinstance(run.runtime, SequentialRun) and run.kind == "sequential"
+    saved = read_json(only_folder(tmp_path / "s") / "config.json")
+    assert saved["mode"] == "sequential" and saved["config"]["pacing"] == "fast"
+
+
+def test_gym_replay_and_video_requests_build_their_runs(tmp_path, make_policy_run):
+    source = make_policy_run(tmp_path / POLICY_RUN)
+    gym = make_run(RunRequest(mode="gym", task="Reacher-v5", env_steps=100))
+    assert isinstance(gym, GymRun) and gym.run_dir is None and gym.config.env_steps == 100
+    replay = make_run(RunRequest(mode="replay", source=str(source)))
+    assert isinstance(replay, ReplayRun) and replay.task.name == "reach"
+    assert replay.pacing == "realtime"  # the operator watches it
+    video = make_run(RunRequest(mode="video", source=str(source)))
+    assert isinstance(video, VideoRun) and video.path == source / "eval" / "episode.gif"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [POLICY_RUN]  # they write no folder
+
+
+def test_the_ray_runtime_is_built_for_runtime_ray_and_a_failed_build_leaves_no_folder(tmp_path):
+    with socket.socket() as s:  # a port nothing listens on: the connection is refused at once
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    runs = tmp_path / "runs"
+    with pytest.raises(ConfigError, match="could not connect to the Ray cluster"):
+        make_run(RunRequest(runtime="ray", address=f"127.0.0.1:{port}", runs_dir=str(runs)))
+    assert not runs.exists() or not any(runs.iterdir())
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"task": "juggling"}, "unknown task 'juggling'"),
+    ({"backend": "can"}, "backend can needs a calibration"),
+    ({"calibration": "sim"}, "is for the CAN backend"),
+    ({"backend": "can", "calibration": "no_such_arm"}, "no_such_arm"),
+    ({"backend": "can", "calibration": "sim", "time_scale": 3}, "the CAN arm runs in real time"),
+    ({"seed": -1}, "seed"),
+    ({"budget_s": 0}, "budget_s"),
+    ({"mode": "sequential", "backend": "can", "calibration": "sim"}, "MuJoCo backend only"),
+    ({"mode": "sequential", "trajectories": 5}, "trajectories does not apply to a sequential"),
+    ({"mode": "sequential", "runtime": "ray"}, "runtime does not apply"),
+    ({"mode": "replay"}, "needs source"),
+    ({"mode": "gym", "task": "Reacher-v99"}, "unknown gymnasium env 'Reacher-v99'"),
+    ({"collection_batch": 0}, "collection_batch"),
+])
+def test_a_refused_request_raises_config_error_and_creates_no_folder(tmp_path, fields, message):
+    runs = tmp_path / "runs"
+    learning = fields.get("mode", "async") in ("async", "sequential")  # the modes with runs_dir
+    with pytest.raises(ConfigError, match=message):
+        make_run(RunRequest.checked(**({"runs_dir": str(runs)} if learning else {}), **fields))
+    assert not runs.exists()
+
+
+def test_a_runs_dir_that_is_a_file_is_refused_before_anything_is_written(tmp_path):
+    file = tmp_path / "runs"
+    file.write_text("not a folder")
+    with pytest.raises(ConfigError, match="is a file, not a folder"):
+        make_run(RunRequest(runs_dir=str(file)))
+    with pytest.raises(ConfigError, match="is a file"):
+        make_run(RunRequest(mode="sequential", runs_dir=str(file / "below")))
+    assert file.read_text() == "not a folder"
+
+
+def test_a_replay_of_a_run_without_a_policy_is_refused(tmp_path, make_policy_run):
+    empty = tmp_path / "20250101-000001-reach-async"
+    empty.mkdir()
+    with pytest.raises(ConfigError, match="is not a run folder"):
+        make_run(RunRequest(mode="video", source=str(empty)))
+    (empty / "config.json").write_text("{}")
+    with pytest.raises(ConfigError, match="no policy checkpoint"):
+        make_run(RunRequest(mode="replay", source=str(empty)))
+    with pytest.raises(ConfigError, match="no evaluation video and no policy"):
+        make_run(RunRequest(mode="video", source=str(empty)))
+
+
+@pytest.mark.parametrize("mode, cli_extra", [
+    ("async", ["--trajectories", "100000"]),
+    ("sequential", ["--iterations", "100000"]),
+])
+def test_the_cli_and_the_panel_write_the_same_config_json_for_the_same_request(
+        tmp_path, mode, cli_extra):
+    # The panel's choices (budget, time scale, evaluation, real time, no cap) given as options.
+    panel = StartRequest(task="reach", mode=mode, algo="metrpo", budget_s=45.0, time_scale=2.0,
+                         eval_episodes=3).run_request(tmp_path / "panel")
+    args = build_parser().parse_args(
+        ["run", "reach", "--mode", mode, "--algo", "metrpo", "--budget-s", "45", "--time-scale",
+         "2", "--eval-episodes", "3", "--pacing", "realtime", "--runs-dir",
+         str(tmp_path / "cli"), *cli_extra])
+    cli = run_request(args)
+    runs = [make_run(request) for request in (panel, cli)]
+    saved = [json.loads((run.run_dir / "config.json").read_text()) for run in runs]
+    assert saved[0] == saved[1]
+    assert saved[0]["mode"] == mode and saved[0]["config"]["algo"] == "metrpo"
+    assert saved[0]["config"]["robot_time_budget_s"] == 45.0
+
+
+def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):
+    first = make_run(RunRequest(task="reach", budget_s=30, runs_dir=str(tmp_path)))
+    before = read_json(first.run_dir / "config.json")
+    resumed = make_run(RunRequest(resume=str(first.run_dir), budget_s=90, trajectories=7))
+    assert isinstance(resumed, RuntimeRun) and resumed.resume and resumed.run_dir == first.run_dir
+    after = read_json(first.run_dir / "config.json")
+    assert after["config"]["robot_time_budget_s"] == 90 and after["config"]["total_trajectories"] == 7
+    changed = {k for k in before["config"] if before["config"][k] != after["config"][k]}
+    assert changed == {"robot_time_budget_s", "total_trajectories"}
+    assert after["runtime"] == "local"
+    with pytest.raises(ConfigError, match="algo cannot change on resume"):
+        RunRequest.checked(resume=str(first.run_dir), algo="meppo")
+    sequential = make_run(RunRequest(mode="sequential", runs_dir=str(tmp_path / "s")))
+    with pytest.raises(RunError, match="only asynchronous runs can be resumed"):
+        make_run(RunRequest(resume=str(sequential.run_dir)))
+
+
+def test_a_replay_run_drives_the_policy_for_one_episode_and_publishes_every_tick(
+        tmp_path, make_policy_run):
+    source = make_policy_run(tmp_path / POLICY_RUN)
+    run = make_run(RunRequest(mode="replay", source=str(source), pacing="fast"))
+    arms: list[dict] = []
+    progress = run.run(on_record=lambda stream, record, p: arms.append(record)
+                       if stream == "arm" else None)
+    assert (progress.state, progress.reason) == ("completed", "episode done")
+    assert len(arms) >= 30  # reach: 30 control ticks, and the last state
+    assert len(arms[-1]["q"]) == 7 and progress.arms[0] == arms[-1]
+    assert np.isfinite(run.result["final_distance_m"])
+
+
+def test_a_video_run_plays_frames_until_stopped(tmp_path, make_policy_run):
+    source = make_policy_run(tmp_path / POLICY_RUN)
+    run = make_run(RunRequest(mode="video", source=str(source)))
+    shown: list[int] = []
+
+    def show(stream: str, record: dict, progress) -> None:
+        shown.append(record["index"])
+        assert record["image"].shape == (240, 320, 3) and record["frames"] == 31
+        if len(shown) == 3:
+            run.request_stop("enough")  # before the frame's wait: no fourth frame
+
+    progress = run.run(on_record=show)
+    assert shown == [0, 1, 2]
+    assert (progress.state, progress.reason) == ("stopped", "enough")
+    assert run.path.exists()  # recorded once, for the next time
