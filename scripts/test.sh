@@ -1,13 +1,46 @@
 #!/usr/bin/env bash
 # Set up robot_app with its test extra (and Debian's chromium for the panel's browser tests) and
 # run the default test suite (no slow or hardware tests).
+#
+#   scripts/test.sh [--under-load] [PYTEST ARGS...]
+#
+# --under-load: start one busy-loop process per CPU core before the suite and kill them when it
+#   ends (also on Ctrl-C or an error), to check that no test depends on how fast the CPU is.
 # Extra arguments go to pytest. "No tests collected" (pytest exit 5) counts as a failure.
 set -uo pipefail
 cd "$(dirname "$0")/.."
+
+under_load=0
+if [[ "${1:-}" == "--under-load" ]]; then
+  under_load=1
+  shift
+fi
+
 scripts/setup.sh --test || exit $?
 scripts/browser.sh || exit $?   # Debian's chromium for tests/browser (the panel)
+
+hogs=()
+stop_hogs() {
+  for pid in "${hogs[@]}"; do
+    kill "$pid" 2>/dev/null
+    wait "$pid" 2>/dev/null
+  done
+  hogs=()
+}
+if [[ $under_load -eq 1 ]]; then
+  trap stop_hogs EXIT
+  trap 'exit 130' INT TERM   # the EXIT trap then kills the busy loops
+  cores=$(nproc)
+  for ((i = 0; i < cores; i++)); do
+    .venv/bin/python -c "while True: pass" &
+    hogs+=("$!")
+  done
+  echo "under load: ${#hogs[@]} busy-loop processes (pids ${hogs[*]}), one per core" >&2
+fi
+
 .venv/bin/python -m pytest -m "not slow and not hardware" "$@"
 rc=$?
+stop_hogs
 if [[ $rc -eq 5 ]]; then
   echo "error: pytest collected no tests" >&2
   exit 1

@@ -1,14 +1,25 @@
-"""Shared fixtures: the shipped tasks, loaded once per session; a past run folder."""
+"""Shared fixtures: the shipped tasks, loaded once per session; a past run folder.
+
+Hardware tests (marker `hardware`, tests/hardware/) need a real arm: they are deselected unless
+the -m expression names them (`pytest -m hardware`), and then they fail, never skip, when the
+arm is not there. Helpers shared by the tiers live in support/ (this folder is on sys.path).
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
 
-from robot_app.tasks import available_tasks, load_task
+from robot_app.tasks import load_task
 
-TASK_NAMES = ("reach", "shape_matching", "lego_stacking")
+# Property tests judge values, never speed: no per-example deadline (Hypothesis's default
+# 200 ms fails a loaded machine) and no "too slow to generate" health check, for every test.
+settings.register_profile("robot_app", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("robot_app")
+
+TASK_NAMES = ("reach", "shape_matching", "lego_stacking")  # tests/unit/test_tasks.py checks them
 
 
 @pytest.fixture(scope="session", params=TASK_NAMES)
@@ -16,8 +27,15 @@ def task(request):
     return load_task(request.param)
 
 
-def test_the_shipped_tasks_are_exactly_the_three_of_the_product():
-    assert tuple(sorted(available_tasks())) == tuple(sorted(TASK_NAMES))
+def pytest_collection_modifyitems(config, items):
+    """Deselect hardware tests unless -m names the marker: a plain `pytest` on a machine with
+    no arm stays green, and `pytest -m hardware` runs them for real."""
+    if "hardware" in (config.getoption("markexpr") or ""):
+        return
+    hardware = [item for item in items if item.get_closest_marker("hardware")]
+    if hardware:
+        config.hook.pytest_deselected(items=hardware)
+        items[:] = [item for item in items if not item.get_closest_marker("hardware")]
 
 
 @pytest.fixture

@@ -39,22 +39,59 @@ def journal_files(run_dir: Path) -> dict[str, str]:
             for p in (run_dir / "data").glob("*.npz")}
 
 
+def run_until(runtime: LocalRuntime, condition, timeout_s: float, what: str):
+    """Run `runtime` in a thread until `condition()` holds, then stop it; the final Progress.
+
+    How many trajectories the arm collects while the model and policy workers take a step
+    depends on how fast the CPU is (the arm runs in robot time, learning in CPU time), so
+    tests about their interplay run until what they need has happened, not for a fixed count."""
+    outcome: dict = {}
+
+    def run() -> None:
+        try:
+            outcome["progress"] = runtime.run()
+        except Exception as exc:  # noqa: BLE001 - raised again below, in the test's thread
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    try:
+        wait_until(lambda: condition() or not thread.is_alive(), timeout_s, what)
+    finally:
+        runtime.request_stop("the test has seen enough")
+        thread.join(120)
+    assert not thread.is_alive(), "the run did not stop within 120 s of the request"
+    if "error" in outcome:
+        raise outcome["error"]
+    assert condition(), f"the run ended ({outcome['progress'].reason}) before {what}"
+    return outcome["progress"]
+
+
 def test_an_async_run_learns_in_parallel_and_leaves_a_complete_run_folder(tmp_path):
-    config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=12,
+    config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=500,
                          eval_episodes=1, eval_interval_s=0.5, stop_on_success=False,
                          checkpoint_interval_s=1.0)
-    progress = LocalRuntime(config, tmp_path, tensorboard=True).run()
 
-    assert progress.state == "completed" and progress.reason == "budget reached"
+    def learned_while_collecting() -> bool:
+        data = read_metrics(tmp_path, "data")
+        return (len(read_metrics(tmp_path, "policy")) >= 2 and bool(read_metrics(tmp_path, "eval"))
+                and bool(data) and data[-1]["policy_version"] > 0)
+
+    progress = run_until(LocalRuntime(config, tmp_path, tensorboard=True),
+                         learned_while_collecting, 240, "two policy steps, an evaluation and a "
+                         "trajectory collected by a learned policy")
+
+    assert progress.state == "stopped"
     journal = TrajectoryJournal(tmp_path / "data").load_all()
-    assert len(journal) == progress.trajectories == 12
-    assert sum(t.steps for t in journal) == progress.env_steps == 12 * HORIZON
+    collected = len(journal)
+    assert collected == progress.trajectories >= 2
+    assert sum(t.steps for t in journal) == progress.env_steps == collected * HORIZON
     # Every collected transition reached the model side.
-    assert read_metrics(tmp_path, "model")[-1]["transitions"] == 12 * HORIZON
+    assert read_metrics(tmp_path, "model")[-1]["transitions"] == collected * HORIZON
     # The three loops ran side by side: policies improved while the arm collected.
     data = read_metrics(tmp_path, "data")
     policy = read_metrics(tmp_path, "policy")
-    assert len(data) == 12 and len(policy) >= 2
+    assert len(data) == collected and len(policy) >= 2
     assert [r["version"] for r in policy] == sorted({r["version"] for r in policy})
     assert data[-1]["policy_version"] > 0, "the last trajectories were collected by a learned policy"
     assert all(r["staleness"] >= 0 for r in data + policy)
@@ -69,30 +106,58 @@ def test_an_async_run_learns_in_parallel_and_leaves_a_complete_run_folder(tmp_pa
     model = load_checkpoint(tmp_path / "checkpoints" / "model.pt")
     assert model["version"] >= 1 and "trainer" in model
     status = read_json(tmp_path / "status.json")
-    assert status["state"] == "completed" and status["trajectories"] == 12
+    assert status["state"] == "stopped" and status["trajectories"] == collected
     assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
     # The run took about as long as the robot's collection.
     span = progress.ended - progress.collection_started
     assert progress.collection_s > 0 and span >= progress.collection_s
 
 
-def test_policy_steps_per_trajectory_bounds_the_policy_worker(tmp_path):
-    config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=8,
-                         eval_episodes=0, stop_on_success=False, policy_steps_per_trajectory=0.5)
-    LocalRuntime(config, tmp_path, tensorboard=False).run()
-    policy = read_metrics(tmp_path, "policy")
-    # at most 0.5 steps per trajectory the model had seen: 8 trajectories, 4 steps
-    assert 1 <= len(policy) <= 4, len(policy)
+COLLECTION_BATCH = 3  # N of the batch-collection run
+
+
+def policy_changes(versions: list[int]) -> list[int]:
+    """Indices of the trajectories collected by a newer policy than the one before."""
+    return [i for i in range(1, len(versions)) if versions[i] != versions[i - 1]]
+
+
+@pytest.fixture(scope="module")
+def capped_batch_run(tmp_path_factory) -> Path:
+    """One run for two ablations that do not interact (one run's start-up saved): the data
+    worker takes a new policy at most every COLLECTION_BATCH trajectories, the policy worker
+    takes at most 0.5 steps per trajectory the model has seen. It runs until the data worker
+    took a new policy twice (so the policy worker stepped twice), however fast the CPU."""
+    folder = tmp_path_factory.mktemp("capped_batch_run")
+    config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=500,
+                         eval_episodes=0, stop_on_success=False,
+                         collection_batch=COLLECTION_BATCH, policy_steps_per_trajectory=0.5)
+
+    def took_a_new_policy_twice() -> bool:
+        return len(policy_changes([r["policy_version"] for r in read_metrics(folder, "data")])) >= 2
+
+    run_until(LocalRuntime(config, folder, tensorboard=False), took_a_new_policy_twice, 300,
+              "the data worker to take a new policy twice")
+    return folder
+
+
+def test_policy_steps_per_trajectory_bounds_the_policy_worker(capped_batch_run):
+    policy, data = read_metrics(capped_batch_run, "policy"), read_metrics(capped_batch_run, "data")
+    assert len(policy) >= 2
+    # Step k (from 0) starts only while k < 0.5 x the trajectories the model had seen, and the
+    # model never sees more than were collected: with 8 trajectories, at most 4 steps.
+    assert len(policy) - 1 < 0.5 * len(data), (len(policy), len(data))
     assert policy[-1]["version"] == len(policy)
 
 
 def test_in_order_learning_takes_turns_fit_then_policy_steps(tmp_path):
     """The seed paper's partially asynchronous mode (its section 5.2): the model is published
     once per fit to early stopping, and the policy takes exactly G steps on each one."""
-    config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=12,
+    config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=500,
                          eval_episodes=0, stop_on_success=False, learning_order="in_order",
                          policy_steps_per_model=2, model_max_epochs=4)
-    LocalRuntime(config, tmp_path, tensorboard=False).run()
+    run_until(LocalRuntime(config, tmp_path, tensorboard=False),
+              lambda: any(r["model_version"] >= 2 for r in read_metrics(tmp_path, "policy")),
+              240, "a policy step on the second published model")
     model, policy = read_metrics(tmp_path, "model"), read_metrics(tmp_path, "policy")
     published = int(model[-1]["version"])
     assert published >= 2, "at least two fits, so that the turns were taken"
@@ -113,18 +178,25 @@ def test_in_order_refuses_the_policy_step_cap_that_would_deadlock_it():
         AsyncConfig(learning_order="in_order", policy_steps_per_trajectory=1.0)
 
 
-def test_batch_collection_keeps_one_policy_for_n_trajectories(tmp_path):
+def test_batch_collection_keeps_one_policy_for_n_trajectories(capped_batch_run):
     """The paper's batch collection (its section 5.3): a new policy at most every N
     trajectories; with N = 1 (the default) the data worker takes the latest before each one."""
-    config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=14,
-                         eval_episodes=0, stop_on_success=False, collection_batch=3)
-    LocalRuntime(config, tmp_path, tensorboard=False).run()
-    versions = [int(r["policy_version"]) for r in read_metrics(tmp_path, "data")]
-    changes = [i for i in range(1, len(versions)) if versions[i] != versions[i - 1]]
-    assert len(changes) >= 2, versions  # the policy moved on, more than once
-    assert all(b - a >= 3 for a, b in zip(changes, changes[1:])), versions
-    # the policy worker went on stepping in the meantime: the data skipped versions
-    assert any(versions[b] - versions[a] > 1 for a, b in zip(changes, changes[1:])), versions
+    n = COLLECTION_BATCH
+    data = read_metrics(capped_batch_run, "data")
+    versions = [int(r["policy_version"]) for r in data]
+    moved = policy_changes(versions)
+    assert len(moved) >= 2, versions  # the policy moved on, more than once
+    assert all(b - a >= n for a, b in zip(moved, moved[1:])), versions
+    # Whenever it may take a new policy (N trajectories after it last did), it takes the
+    # latest: every version published before the previous trajectory ended (push, then record),
+    # whatever the policy worker's speed; so versions are skipped when the policy is fast.
+    published = [(r["wall_time"], int(r["version"]))
+                 for r in read_metrics(capped_batch_run, "policy")]
+    for b in range(1, len(data)):
+        last = max([i for i in moved if i < b], default=-n)
+        if b - last >= n:
+            latest = max([v for t, v in published if t < data[b - 1]["wall_end"]], default=0)
+            assert versions[b] >= latest, (b, versions, published)
 
 
 def test_a_trust_region_is_refused_for_ppo():
@@ -231,7 +303,7 @@ def test_ctrl_c_or_sigterm_stops_every_worker_cleanly_and_saves_the_checkpoints(
         os.kill(run.pid, signal.SIGTERM)  # what `kill` or a service manager sends
     output, _ = run.communicate(timeout=90)
     assert run.returncode == 0, output
-    assert "stopped (interrupted (Ctrl-C))" in output
+    assert f"stopped (interrupted ({'Ctrl-C' if signum == signal.SIGINT else 'SIGTERM'}))" in output
     assert read_json(run_dir / "status.json")["state"] == "stopped"
     assert load_checkpoint(run_dir / "checkpoints" / "policy.pt")["version"] >= 1
     assert load_checkpoint(run_dir / "checkpoints" / "model.pt")["version"] >= 1
@@ -269,9 +341,10 @@ def test_an_operator_estop_latches_the_arm_within_a_control_period_until_reset(t
         runtime.estop("test")
         wait_until(lambda: seen[-1]["state"] == "e-stop", 5, "the e-stop state")
         first = next(r for r in seen if r["state"] == "e-stop")
-        # Latched at the arm's next tick: within one control period (0.1 s) of the press,
-        # plus the telemetry's way back.
-        assert first["wall_time"] - pressed <= 0.1 + 0.05
+        # Latched at the arm's next tick, counted in ticks (an "arm" record each), not in
+        # seconds: at most the tick under way at the press still reported the arm active.
+        after_press = [r for r in seen if r["wall_time"] >= pressed]
+        assert [r["state"] for r in after_press[:2]].count("e-stop") >= 1, after_press[:3]
         assert first["torque_sent"] == [0.0] * 7
         trajectories = len(read_metrics(tmp_path, "data"))
         time.sleep(1.0)

@@ -79,7 +79,8 @@ def test_a_model_free_cell_writes_its_result_and_the_aggregate_and_a_rerun_skips
     assert steps and steps[0] == 100 and steps == sorted(steps) and steps[-1] <= 200
     assert len(result["final_evaluation"]["final_distances_m"]) == 10
     assert (path.parent / "metrics" / "eval.csv").exists()
-    assert any(row.startswith("| sac | ") for row in (out / "aggregate.md").read_text().splitlines())
+    table = (out / "aggregate.md").read_text().splitlines()
+    assert any(row.startswith("| sac | ") for row in table), table
     assert "| sac |" in done.stdout
     for name in ("curves_reach.png", "time_to_success.png"):
         with Image.open(out / name) as image:

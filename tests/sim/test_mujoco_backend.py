@@ -58,13 +58,19 @@ def test_realtime_pacing_lets_robot_time_follow_the_wall_clock(reach):
     backend = MujocoBackend(reach, pacing="realtime", time_scale=2.0)
     backend.connect()
     backend.activate()
+    # Each read catches robot time up to the wall clock (to one 2 ms step) at some instant
+    # inside the read: bracket both reads with the wall clock, so that no bound depends on how
+    # long simulating or a descheduled thread takes.
+    before_first = time.monotonic()
     start_robot = backend.read().robot_time
-    start_wall = time.monotonic()  # after the read: simulating takes wall time too
+    after_first = time.monotonic()
     time.sleep(0.2)
-    end_wall = time.monotonic()
+    before_second = time.monotonic()
     elapsed_robot = backend.read().robot_time - start_robot
-    # Robot time is caught up to the wall clock at the start of each read (to one 2 ms step).
-    assert 2.0 * (end_wall - start_wall) - 0.01 <= elapsed_robot <= 2.0 * (time.monotonic() - start_wall) + 0.01
+    after_second = time.monotonic()
+    # (lag_s: robot time given up when a read came over MAX_CATCH_UP_S late; 0 unless starved)
+    assert 2.0 * (before_second - after_first) - 0.01 - backend.lag_s <= elapsed_robot
+    assert elapsed_robot <= 2.0 * (after_second - before_first) + 0.01
 
 
 def test_the_drive_watchdog_zeroes_a_held_torque_when_commands_stop(reach):

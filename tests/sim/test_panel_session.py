@@ -56,11 +56,13 @@ def test_replay_runs_the_policy_for_one_episode_and_shows_the_arm(session):
 def test_estop_during_a_replay_zeroes_the_torques_at_once_and_latches(session):
     session.replay(CLIENT, "20250101-000000-reach-async")
     wait_for(lambda: session.snapshot()["arm_state"] == "active", 30, "the replay's arm")
-    pressed = time.monotonic()
+    before = session.snapshot()["arms"][0]["robot_time_s"]  # the arm's newest tick
     session.estop(WATCHER)  # from a client without control
-    wait_for(lambda: session.snapshot()["arm_state"] == "e-stop", 1.0, "the latch")
-    latched_after = time.monotonic() - pressed
-    assert latched_after <= 0.15, f"latched {latched_after:.3f} s after E-STOP (> 1 period)"
+    wait_for(lambda: session.snapshot()["arm_state"] == "e-stop", 10, "the latch")
+    latched = session.snapshot()["arms"][0]["robot_time_s"]
+    # Counted in robot time, not wall time: latched at the arm's next tick (0.1 s period); the
+    # newest tick seen at the press may be one old.
+    assert latched - before <= 2 * 0.1 + 1e-6, f"latched {latched - before:.2f} robot s after"
     time.sleep(0.25)  # two more control periods: the arm stays latched with zero torque
     arm = session.snapshot()["arms"][0]
     assert arm["state"] == "e-stop"
@@ -97,3 +99,65 @@ def test_video_frames_record_the_evaluation_episode_when_the_run_has_none(sessio
     assert frames[0].shape == (240, 320, 3) and frames[0].dtype == np.uint8
     assert not np.array_equal(frames[0], frames[-1])  # the arm (and the caption) moved
     assert (session.runs_dir / "20250101-000000-reach-async" / "eval" / "episode.gif").exists()
+
+
+def test_play_video_returns_at_once_and_shows_the_frames_on_a_thread_of_its_own(session):
+    import threading
+
+    release, seen, threads = threading.Event(), [], set()
+
+    def show(frame) -> None:
+        threads.add(threading.current_thread().name)
+        seen.append(frame.shape)
+        release.wait(30)  # holds the video thread: play_video must have returned already
+
+    session.play_video(WATCHER, "20250101-000000-reach-async", show)  # no control needed
+    wait_for(lambda: seen, 60, "the first frame")
+    assert threads == {f"robot_app-panel-video-{WATCHER}"}
+    assert "play video" in actions(session)
+    # A second video for the same client replaces the first; the first shows no more frames.
+    second: list = []
+    session.play_video(WATCHER, "20250101-000000-reach-async", lambda f: second.append(f))
+    release.set()
+    wait_for(lambda: len(second) >= 2, 30, "the second video's frames")
+    assert len(seen) <= 2  # the frame it was showing, and at most the one after it
+    session.stop_video(WATCHER)
+    session.close(timeout_s=30)
+    assert len(second) < 31  # stopped before its end
+    with pytest.raises(PanelError, match="is not a run folder"):
+        session.play_video(WATCHER, "..", show)
+
+
+def test_a_panel_start_writes_the_config_the_cli_would_and_stops_on_request(session, tmp_path):
+    import json
+
+    from robot_app.cli.learn import run_request
+    from robot_app.cli.parser import build_parser
+    from robot_app.learning.launch import make_run
+
+    run_dir = session.start(CLIENT, StartRequest(task="reach", mode="sequential", budget_s=45,
+                                                 eval_episodes=0))
+    assert run_dir.parent == session.runs_dir and run_dir.name.endswith("-reach-sequential")
+    wait_for(lambda: session.snapshot()["progress"].get("state") == "running", 60, "the run")
+    session.stop(CLIENT)
+    wait_for(lambda: not session.running, 90, "the run to stop")
+    assert session.run.progress.state == "stopped" and session.run_error == ""
+    assert json.loads((run_dir / "status.json").read_text())["state"] == "stopped"
+    args = build_parser().parse_args(["run", "reach", "--mode", "sequential", "--budget-s", "45",
+                                      "--eval-episodes", "0", "--pacing", "realtime",
+                                      "--iterations", "100000", "--runs-dir",
+                                      str(tmp_path / "cli")])
+    cli_run = make_run(run_request(args))
+    assert json.loads((cli_run.run_dir / "config.json").read_text()) == json.loads(
+        (run_dir / "config.json").read_text())
+
+
+def test_a_start_the_panel_cannot_do_is_refused_in_one_line_and_writes_nothing(session):
+    before = sorted(p.name for p in session.runs_dir.iterdir())
+    with pytest.raises(PanelError, match="^start: .*sequential runs use the MuJoCo backend only"):
+        session.start(CLIENT, StartRequest(mode="sequential", backend="can", calibration="sim"))
+    with pytest.raises(PanelError, match="^start: backend can needs a calibration") as refused:
+        session.start(CLIENT, StartRequest(backend="can"))
+    assert "\n" not in str(refused.value)
+    assert sorted(p.name for p in session.runs_dir.iterdir()) == before
+    assert not session.running

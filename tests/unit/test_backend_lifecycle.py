@@ -1,5 +1,6 @@
-"""The Backend base class: its lifecycle rules and its fault state, on a minimal in-memory
-backend (the plumbing under test is the base class; real backends are tested in tests/sim)."""
+"""The Backend base class: its lifecycle rules and its fault state, on the tests' one mock
+backend (support/echo_backend.py; the plumbing under test is the base class; real backends are
+tested in tests/sim)."""
 
 from __future__ import annotations
 
@@ -7,31 +8,9 @@ import numpy as np
 import pytest
 
 from robot_app.errors import BackendFault, BackendStateError
-from robot_app.hal.base import Backend, BackendState
-from robot_app.types import JointState, seal_command
-
-
-class EchoBackend(Backend):
-    """Echoes the last command as the measured torque, like ros2_control's mock system."""
-
-    name = "echo"
-
-    def __init__(self, fail_read: bool = False) -> None:
-        super().__init__()
-        self.fail_read, self.torque, self.enabled = fail_read, np.zeros(7), False
-
-    def _connect(self): pass
-    def _activate(self): self.enabled = True
-    def _deactivate(self): self.torque, self.enabled = np.zeros(7), False
-    def _disconnect(self): pass
-
-    def _read(self):
-        if self.fail_read:
-            raise OSError("bus went away")
-        return JointState(np.zeros(7), np.zeros(7), self.torque.copy(), 0.0, 0.0)
-
-    def _write(self, command):
-        self.torque = np.array(command.torques)
+from robot_app.hal.base import BackendState
+from robot_app.types import seal_command
+from support.echo_backend import EchoBackend
 
 
 def test_the_lifecycle_goes_disconnected_inactive_active_and_back():
@@ -71,12 +50,7 @@ def test_an_error_inside_the_backend_drives_it_to_fault_with_zero_torque():
 
 
 def test_a_reading_that_carries_faults_puts_an_active_backend_in_fault():
-    class Stale(EchoBackend):
-        def _read(self):
-            return JointState(np.zeros(7), np.zeros(7), np.zeros(7), 0.0, 0.0,
-                              faults=("l_wrist_roll_joint: state 0.2 s old",))
-
-    backend = Stale()
+    backend = EchoBackend(faults=("l_wrist_roll_joint: state 0.2 s old",))
     backend.connect()
     backend.activate()
     assert backend.read().faults

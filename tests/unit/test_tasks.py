@@ -190,6 +190,11 @@ def test_available_tasks_lists_exactly_the_toml_files_of_the_tasks_folder() -> N
     assert names == sorted(p.stem for p in tasks_dir().glob("*.toml"))
 
 
+def test_the_shipped_tasks_are_exactly_the_three_of_the_product() -> None:
+    # also the names of the conftest `task` fixture, which every per-task sim test runs over
+    assert tuple(sorted(available_tasks())) == tuple(sorted(SHIPPED))
+
+
 @pytest.mark.parametrize("name", SHIPPED)
 def test_each_shipped_task_loads_the_same_by_name_and_by_path(name: str) -> None:
     by_name = load_task(name)
