@@ -1,7 +1,7 @@
 """Gymnasium environments: one step is one control tick through the safety layer.
 
     import gymnasium as gym
-    import robot_app.env                                         # registers the envs
+    import robot_app                                             # registers one env per task
     env = gym.make("robot_app/PR2Reach-v0")                      # MuJoCo, fast pacing
     env = gym.make("robot_app.env:robot_app/PR2Reach-v0")        # the same, importing for you
     env = gym.make("robot_app/PR2Reach-v0", pacing="realtime")   # robot time = wall time
@@ -16,45 +16,67 @@ action clipped to the task's torque limits, and model-based learners should clip
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import gymnasium as gym
 import numpy as np
 
-from robot_app import rewards
+from robot_app import env_ids, rewards
 from robot_app.control import ControlLoop
 from robot_app.control.pd import PDController
-from robot_app.errors import ConfigError
+from robot_app.errors import ConfigError, FaultLatched
+from robot_app.hal import open_backend
 from robot_app.hal.base import Backend, BackendState
 from robot_app.kinematics import ArmKinematics, task_reward
 from robot_app.safety import SafetyLayer, SafetyLimits
 from robot_app.tasks import Task, load_task
 from robot_app.types import OBS_DIM, POINTS_SLICE
 
-ENV_IDS = {
-    "robot_app/PR2Reach-v0": "reach",
-    "robot_app/PR2ShapeMatching-v0": "shape_matching",
-    "robot_app/PR2LegoStacking-v0": "lego_stacking",
-}
+ENV_IDS = env_ids()  # {id: task name} from tasks/, registered by `import robot_app`
 RESET_MODES = ("teleport", "physical")
 
 
-def make_backend(task: Task, backend: str | Backend = "mujoco", *, pacing: str = "fast",
-                 time_scale: float = 1.0, calibration=None, can_bus=None) -> Backend:
-    """A Backend for `task`: "mujoco", "can" (needs a calibration), or a Backend instance."""
+def make_backend(task: Task, backend: str | Backend = "mujoco", *,
+                 resources: contextlib.ExitStack, pacing: str = "fast", time_scale: float = 1.0,
+                 calibration=None, can_bus=None) -> Backend:
+    """A Backend for `task`: a Backend instance as given, or a name of the HAL registry
+    (robot_app.hal: "mujoco", "can"; "can" needs a calibration, and runs the simulated drives
+    when the calibration's bus is "virtual"), opened in `resources`. Closing `resources`
+    disconnects it and stops whatever it started beside it. Raises ConfigError for an unknown
+    name or options the backend cannot take."""
     if isinstance(backend, Backend):
         return backend
-    if backend == "mujoco":
-        from robot_app.hal.mujoco import MujocoBackend
+    return resources.enter_context(open_backend(backend, task, pacing=pacing,
+                                                time_scale=time_scale, calibration=calibration,
+                                                can_bus=can_bus))
 
-        return MujocoBackend(task, pacing=pacing, time_scale=time_scale)
-    if backend == "can":
-        from robot_app.calibration import load_calibration
-        from robot_app.hal.can.driver import CanBackend
 
-        if calibration is None:
-            raise ConfigError("backend 'can' needs a calibration (a name in calibration/ or a path)")
-        calibration = load_calibration(calibration) if isinstance(calibration, str) else calibration
-        return CanBackend(calibration, bus=can_bus)
-    raise ConfigError(f"unknown backend {backend!r}: use 'mujoco' or 'can'")
+@contextlib.contextmanager
+def make_arm(backend: str, task: str | Task, *, pacing: str = "fast", time_scale: float = 1.0,
+             calibration=None, reset_mode: str | None = None) -> Iterator[PR2Env]:
+    """A ready PR2Env on the named backend of the HAL registry; closed on exit (the backend
+    disconnected: zero torque, drives disabled; simulated drives stopped).
+
+    pacing, time_scale: MuJoCo's (the CAN arm always runs in real time). calibration: a name in
+    calibration/, a path or a Calibration; required by "can", and it tightens the safety limits
+    on any backend. reset_mode: None picks "teleport" where the backend can (MuJoCo), else
+    "physical" (a PD move through the safety layer, taking robot time).
+    """
+    from robot_app.calibration import load_calibration
+
+    task = task if isinstance(task, Task) else load_task(task)
+    if isinstance(calibration, str):  # loaded once, for the backend and the safety limits
+        calibration = load_calibration(calibration)
+    with open_backend(backend, task, pacing=pacing, time_scale=time_scale,
+                      calibration=calibration) as opened:
+        mode = reset_mode or ("teleport" if hasattr(opened, "teleport") else "physical")
+        env = PR2Env(task, backend=opened, pacing=pacing, time_scale=time_scale,
+                     reset_mode=mode, calibration=calibration)
+        try:
+            yield env
+        finally:
+            env.close()
 
 
 class PR2Env(gym.Env):
@@ -79,15 +101,24 @@ class PR2Env(gym.Env):
         self.task = task if isinstance(task, Task) else load_task(task)
         if reset_mode not in RESET_MODES:
             raise ConfigError(f"reset_mode must be one of {RESET_MODES}, got {reset_mode!r}")
-        self.backend = make_backend(self.task, backend, pacing=pacing, time_scale=time_scale,
-                                    calibration=calibration, can_bus=can_bus)
-        if reset_mode == "teleport" and not hasattr(self.backend, "teleport"):
-            raise ConfigError(f"backend {self.backend.name!r} cannot teleport; use reset_mode='physical'")
-        self.reset_mode = reset_mode
         if calibration is not None and isinstance(calibration, str):
             from robot_app.calibration import load_calibration
 
             calibration = load_calibration(calibration)
+        # What the backend started beside it (the simulated drives of a virtual CAN bus):
+        # released by close(), or at once if this constructor fails.
+        self._resources = contextlib.ExitStack()
+        try:
+            self.backend = make_backend(self.task, backend, resources=self._resources,
+                                        pacing=pacing, time_scale=time_scale,
+                                        calibration=calibration, can_bus=can_bus)
+            if reset_mode == "teleport" and not hasattr(self.backend, "teleport"):
+                raise ConfigError(f"backend {self.backend.name!r} cannot teleport; use "
+                                  f"reset_mode='physical'")
+        except BaseException:
+            self._resources.close()
+            raise
+        self.reset_mode = reset_mode
         self.kinematics = ArmKinematics.from_task(self.task)
         self.safety = SafetyLayer(SafetyLimits.from_task(self.task, calibration))
         paced = pacing == "realtime" or self.backend.name != "mujoco"
@@ -115,8 +146,14 @@ class PR2Env(gym.Env):
         if noise > 0:
             q0 = np.clip(q0 + self.np_random.uniform(-noise, noise, q0.shape),
                          self.kinematics.lower, self.kinematics.upper)
-        if not self.safety.estopped:  # an e-stop needs the operator's reset (clear_estop)
-            self.safety.reset()
+        # An episode boundary clears only a fault that a bad policy output alone latched (a
+        # NaN action in simulation). An e-stop, and any fault of the arm (stale joint, drive
+        # fault, bus error), stay latched until the operator's reset (clear_estop).
+        self.safety.clear_policy_fault()
+        if self.loop.fault_latched:
+            why = self.safety.reason or f"backend: {self.backend.fault_reason}"
+            raise FaultLatched(f"the arm has a latched fault ({why}); fix its cause, then the "
+                               f"operator's reset clears it (panel: Reset; code: clear_estop())")
         if self.reset_mode == "teleport":
             if self.backend.state != BackendState.DISCONNECTED:
                 self.loop.stop()
@@ -139,10 +176,12 @@ class PR2Env(gym.Env):
     def step(self, action):
         if self._observation is None:
             raise gym.error.ResetNeeded("call reset() before step()")
-        action = np.asarray(action, dtype=float)
+        # The raw action goes to the safety layer, which refuses anything but 7 real numbers
+        # (a bool, a string or a complex value latches a fault and sends zero torque).
         command = self.loop.act(action, fresh=True)
+        action = np.asarray(command.torques if _not_numeric(action) else action, dtype=float)
         self.loop.wait()
-        _, observation = self.loop.sense()
+        state, observation = self.loop.sense()
         scored = np.clip(np.nan_to_num(action, nan=0.0), -self.task.torque_limits,
                          self.task.torque_limits) if action.shape == (7,) else np.zeros(7)
         reward = float(self.reward_fn(self._observation, scored, observation))
@@ -150,7 +189,9 @@ class PR2Env(gym.Env):
             reward = float(self.reward_fn(self._observation, scored, self._observation))
         self._observation = observation
         self._steps += 1
-        terminated = self.safety.estopped or self.safety.faulted
+        # A reading with faults ends the episode now (the safety layer latches it with the
+        # next command, which is zero torque either way).
+        terminated = self.safety.estopped or self.safety.faulted or not state.ok
         truncated = self._steps >= self.task.control.horizon_steps
         return (observation.astype(np.float32), reward, terminated, truncated,
                 self._info(observation, command))
@@ -158,6 +199,7 @@ class PR2Env(gym.Env):
     def close(self) -> None:
         if self.backend.state != BackendState.DISCONNECTED:
             self.backend.disconnect()
+        self._resources.close()
 
     # -- for model-based learners and operators -------------------------------------------
     def reward_fn(self, obs, action, next_obs):
@@ -165,8 +207,9 @@ class PR2Env(gym.Env):
         return rewards.reward(obs, action, next_obs, self._reward_task)
 
     def clear_estop(self) -> dict:
-        """The operator's explicit reset of a latched e-stop or fault."""
-        return self.safety.reset()
+        """The operator's explicit reset of a latched e-stop or fault (the backend's FAULT too:
+        its drives are disabled, and the next reset() enables them again)."""
+        return self.loop.clear_estop()
 
     # -- helpers ---------------------------------------------------------------------------
     def _info(self, observation: np.ndarray, command) -> dict:
@@ -188,6 +231,8 @@ class PR2Env(gym.Env):
         controller = PDController(self.task, [q_goal])
         start = self.loop.last_state.robot_time
         while self.loop.last_state.robot_time - start < timeout_s:
+            if self.safety.estopped or self.safety.faulted:
+                break  # zero torque is being sent: the move is over (the operator resets)
             q, qd = observation[:7], observation[7:14]
             if np.max(np.abs(q - q_goal)) < tolerance_rad and np.max(np.abs(qd)) < 0.05:
                 break
@@ -197,11 +242,10 @@ class PR2Env(gym.Env):
         return observation
 
 
-def register_envs() -> None:
-    """Register the three task envs with gymnasium (runs when robot_app.env is imported)."""
-    for env_id, task_name in ENV_IDS.items():
-        if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="robot_app.env:PR2Env", kwargs={"task": task_name})
-
-
-register_envs()
+def _not_numeric(action) -> bool:
+    """True unless `action` converts to real numbers without reinterpretation (no bools,
+    strings, complex values or objects)."""
+    try:
+        return np.asarray(action).dtype.kind not in "iuf"
+    except Exception:  # noqa: BLE001 - anything that is not even an array
+        return True

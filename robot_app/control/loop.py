@@ -20,6 +20,7 @@ from robot_app.control.timing import Rate
 from robot_app.errors import RobotAppError
 from robot_app.hal.base import Backend, BackendState
 from robot_app.kinematics import ArmKinematics
+from robot_app.live import ArmStatus
 from robot_app.safety import SafetyLayer
 from robot_app.types import JointState, SafeCommand
 
@@ -64,6 +65,15 @@ class ControlLoop:
         self.last_observation: np.ndarray | None = None
         self.last_command: SafeCommand | None = None
         self.skipped_writes = 0  # ticks where the backend was not ACTIVE (fault, e-stop)
+        # Called before every command is filtered, in every mode (policy step, physical reset,
+        # replay, HIL): the operator's E-STOP and the run's stop act on the tick they are seen
+        # (robot_app.control.operator.ArmWatch registers one). A guard may latch the safety
+        # e-stop (this tick's command is then zero torque) or raise to abandon the move.
+        self._guards: list[Callable[[], None]] = []
+
+    def add_guard(self, guard: Callable[[], None]) -> None:
+        """Run guard() before every command of this loop (see __init__)."""
+        self._guards.append(guard)
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> np.ndarray:
@@ -95,6 +105,8 @@ class ControlLoop:
     def sense(self) -> tuple[JointState, np.ndarray]:
         """read -> observe."""
         state = self._stopping_on_error(self.backend.read)
+        if not state.ok:
+            self.safety.check_state(state)  # a faulty reading latches the fault now
         observation = self.observe(state)
         self.last_state, self.last_observation = state, observation
         return state, observation
@@ -117,6 +129,8 @@ class ControlLoop:
                 self.skipped_writes += 1
             return command
 
+        for guard in self._guards:
+            guard()
         command = self._stopping_on_error(filter_and_write)
         self.last_command = command
         self.recorder.record(state, torques, command)
@@ -136,12 +150,61 @@ class ControlLoop:
 
     def estop(self, reason: str = "operator") -> None:
         """Latch the safety e-stop and send zero torque now (not at the next tick)."""
+        first = not self.safety.estopped
         self.safety.estop(reason)
         if self.last_state is not None and self.backend.state == BackendState.ACTIVE:
-            self.act(np.zeros(7), self.last_state)
+            self.act(np.zeros(7), self.last_state)  # zero torque on the wire first
+        if first:
+            self._hardware_estop()
+
+    def latch_estop(self, reason: str) -> None:
+        """Latch the safety e-stop (every command from now on is zero torque) and trip the
+        backend's own e-stop where it has one (the CAN drives' latched ArmControl ESTOP)."""
+        first = not self.safety.estopped
+        self.safety.estop(reason)
+        if first:
+            self._hardware_estop()
+
+    def _hardware_estop(self) -> None:
+        hardware = getattr(self.backend, "hardware_estop", None)
+        if hardware is not None and self.backend.state != BackendState.DISCONNECTED:
+            hardware()
 
     def timing(self) -> dict[str, float]:
         return self.rate.stats.summary()
+
+    # -- what an observer reads (robot_app.control.operator.ArmWatch) -----------------------
+    @property
+    def estopped(self) -> bool:
+        """The safety layer's e-stop is latched (zero torque until clear_estop())."""
+        return self.safety.estopped
+
+    def clear_estop(self) -> dict[str, str]:
+        """The operator's explicit reset of a latched e-stop or fault; the reasons cleared. A
+        backend in FAULT is deactivated (zero torque, drives disabled); the next start()
+        enables it again. Nothing else clears a fault (robot_app.env's reset does not)."""
+        if self.backend.state == BackendState.FAULT:
+            self.backend.deactivate()
+        return self.safety.reset()
+
+    @property
+    def fault_latched(self) -> bool:
+        """A fault of the arm is latched (the safety layer's, not a bad policy output alone,
+        or the backend's FAULT state): only the operator's reset (clear_estop) clears it."""
+        return self.safety.hardware_faulted or self.backend.state == BackendState.FAULT
+
+    def arm_status(self) -> ArmStatus:
+        """E-stop first, then a fault (safety layer or backend), else the backend's state."""
+        if self.safety.estopped:
+            return ArmStatus.ESTOP
+        if self.safety.faulted or self.backend.state == BackendState.FAULT:
+            return ArmStatus.FAULT
+        return ArmStatus[self.backend.state.name]
+
+    @property
+    def wall_period_s(self) -> float:
+        """Wall seconds between ticks when paced; the control period (s) when not."""
+        return self.rate.period_s or self.period_s
 
     # -- failure handling --------------------------------------------------------------------
     def _stopping_on_error(self, operation):

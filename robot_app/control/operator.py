@@ -1,28 +1,40 @@
-"""The operator's channel to an arm: E-STOP and Reset from the panel, and the arm's live state.
+"""The operator's channel to an arm: E-STOP and Reset, and the arm's live state.
 
-    watch = ArmWatch(env, signals, emit)      # signals: ArmSignals (e.g. two process events)
+    watch = ArmWatch.in_run(loop, target_points(task), run_dir, index=0, emit=emit, arm=signals)
     watch.hold_while_estopped(should_stop)    # between episodes: wait for the operator's reset
     watch.tick()                              # every control tick, before the policy acts
 
-An e-stop latches the env's safety layer at the next tick and sends zero torque at once
-(ControlLoop.estop), so it takes effect within one control period; only the operator's reset
-clears it. The arm's state ("arm" records) is published every tick for the panel.
+Two ways an E-STOP reaches the arm, both read at every tick:
+- `arm` (ArmSignals): events of the process tree that started the run (the panel's own runs);
+- the run folder's E-STOP flag (robot_app.live.EstopFlag): set by any process, e.g. a panel
+  attached to a run started from the command line.
+Either latches the loop's safety e-stop at that tick and sends zero torque at once
+(ControlLoop.estop), so it acts within one control period; only the operator's reset clears
+it (ArmSignals' reset, or the flag's reset once nothing requests the e-stop any more).
+
+Every tick the arm's state goes to the run folder's live block (robot_app.live.LiveWriter:
+q, object points, targets, torque sent, status, robot time) and, for the panel that started
+the run, as an "arm" record through `emit`.
 """
 
 from __future__ import annotations
 
 import time
+import weakref
 from collections.abc import Callable
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
-from robot_app.kinematics import target_points
-from robot_app.types import N_JOINTS
+from robot_app.control.loop import ControlLoop
+from robot_app.errors import RunStopped
+from robot_app.live import EstopFlag, LiveFrame, LiveWriter
+from robot_app.types import N_JOINTS, POINTS_SLICE
 
 
 class ArmSignals(Protocol):
-    """The operator's channel to the arms (the panel's E-STOP and Reset)."""
+    """The operator's channel to the arms of one process tree (the panel's E-STOP and Reset)."""
 
     def estop_requested(self) -> bool: ...  # true from the E-STOP until the operator's reset
     def reset_requested(self) -> bool: ...  # the operator asked to clear a latched e-stop
@@ -30,59 +42,169 @@ class ArmSignals(Protocol):
 
 
 class ArmWatch:
-    """The operator's side of one arm: latches an e-stop at once (zero torque now, not at the
-    next tick), holds the arm between episodes until the reset, and publishes the arm's state
-    ("arm" records: q, object points, targets, torques sent, state) for the panel."""
+    """The operator's side of one arm behind `loop`.
 
-    def __init__(self, env, arm: ArmSignals | None, emit: Callable[[str, dict], None],
-                 index: int = 0) -> None:
-        self.env, self.arm, self.emit, self.index = env, arm, emit, index
-        self._targets = [float(v) for v in target_points(env.task).ravel()]  # m, base frame
+    Args:
+        loop: the arm's ControlLoop (the only thing that touches its backend).
+        targets: (9,) m, base frame: the task's three target points (shown beside the arm).
+        index: the data worker's index (which arm of the run).
+        emit: (stream, record) telemetry: "arm" every tick, "safety" on e-stop and reset.
+        arm: ArmSignals of the process tree that started the run, or None.
+        live: the run folder's live block for this arm, written every tick, or None.
+        estop_flag: the run folder's cross-process E-STOP flag, read every tick, or None.
+    """
 
+    def __init__(self, loop: ControlLoop, targets, *, index: int = 0,
+                 emit: Callable[[str, dict], None] | None = None,
+                 arm: ArmSignals | None = None, live: LiveWriter | None = None,
+                 estop_flag: EstopFlag | None = None,
+                 should_stop: Callable[[], bool] | None = None) -> None:
+        self.loop, self.index, self.arm, self.should_stop = loop, index, arm, should_stop
+        self.emit = emit or (lambda stream, record: None)
+        self.live, self.flag = live, estop_flag
+        self._targets = np.asarray(targets, dtype=float).reshape(9)
+        self._flag = estop_flag.poll() if estop_flag is not None else (False, 0, 0)
+        self._flag_reason = ""
+        self._resets_at_latch = self._flag[2]  # a flag reset after the latch may clear it
+        self._clear_tick, self._clear_mono = -1, float("nan")
+        self._seen_tick, self._seen_presses = -1, 0
+        # A run that ends without close() (a crash, a dropped reference) still marks its block
+        # closed, so the panel stops listing a run whose process lives on (the panel's own).
+        self._finalizer = weakref.finalize(self, live.close) if live is not None else None
+        # Every command of the loop passes _guard, so the E-STOP and the run's stop act on
+        # physical resets and replays too, not only between the policy's steps.
+        loop.add_guard(self._guard)
+
+    @classmethod
+    def in_run(cls, loop: ControlLoop, targets, run_dir: str | Path | None, *, index: int = 0,
+               emit: Callable[[str, dict], None] | None = None,
+               arm: ArmSignals | None = None,
+               should_stop: Callable[[], bool] | None = None) -> ArmWatch:
+        """An ArmWatch publishing to RUN/live/arm-<index>.bin and reading RUN/live/estop.bin
+        (neither when run_dir is None: an arm outside any run folder)."""
+        if run_dir is None:
+            return cls(loop, targets, index=index, emit=emit, arm=arm, should_stop=should_stop)
+        return cls(loop, targets, index=index, emit=emit, arm=arm, should_stop=should_stop,
+                   live=LiveWriter.open(run_dir, index, loop.wall_period_s),
+                   estop_flag=EstopFlag.open(run_dir))
+
+    def close(self) -> None:
+        """Mark the live block closed (the arm is done)."""
+        if self._finalizer is not None:
+            self._finalizer()
+
+    # -- every command -------------------------------------------------------------------------
+    def _guard(self) -> None:
+        """Before every command of the loop: the run's stop abandons the move at zero torque;
+        an operator E-STOP latches the safety layer, so this very command is zero torque."""
+        if self.should_stop is not None and self.should_stop():
+            self.loop.stop()  # zero torque and disable now
+            raise RunStopped("the run was stopped during a move; the arm holds zero torque")
+        requested = self._estop_requested()
+        if requested and not self.loop.estopped:
+            self.loop.latch_estop(requested)  # this very command is zero torque
+            self._resets_at_latch = self._flag[2]
+            self._emit_safety("estop", requested)
+
+    # -- every tick ---------------------------------------------------------------------------
     def tick(self) -> None:
-        env, arm = self.env, self.arm
-        if arm is not None and arm.estop_requested() and not env.safety.estopped:
-            env.loop.estop("operator E-STOP")
-            self.emit("safety", {"worker": self.index, "event": "estop",
-                                 "robot_time_s": float(env.loop.last_state.robot_time)})
-        state, command = env.loop.last_state, env.loop.last_command
+        """Read both E-STOP channels and latch the e-stop now if either asks; publish."""
+        loop = self.loop
+        checked = time.monotonic()
+        requested = self._estop_requested()
+        if requested and not loop.estopped:
+            loop.estop(requested)
+            self._resets_at_latch = self._flag[2]
+            self._emit_safety("estop", requested)
+        state = loop.last_state
         if state is None:
-            return
-        if env.safety.estopped:
-            status = "e-stop"
-        elif env.safety.faulted or env.backend.state.name == "FAULT":
-            status = "fault"
-        else:
-            status = env.backend.state.name.lower()
+            return  # nothing read yet: nothing to show
+        self._note_flag(checked)
+        status = loop.arm_status()
+        command = loop.last_command
+        torque = np.asarray(command.torques if command is not None else np.zeros(N_JOINTS))
+        points = loop.last_observation[POINTS_SLICE]
+        if self.live is not None:
+            self.live.publish(LiveFrame(
+                q=state.q, points=points, targets=self._targets, torque=torque, status=status,
+                robot_time_s=float(state.robot_time), estop_clear_tick=self._clear_tick,
+                estop_clear_mono=self._clear_mono, estop_seen_tick=self._seen_tick,
+                estop_presses=self._seen_presses))
         self.emit("arm", {
-            "worker": self.index, "state": status, "q": [float(v) for v in state.q],
-            "points": [float(v) for v in env.loop.last_observation[14:23]],
-            "targets": self._targets,
-            "torque_sent": [float(v) for v in (command.torques if command is not None
-                                               else np.zeros(N_JOINTS))],
-            "robot_time_s": float(state.robot_time)})
+            "worker": self.index, "state": status.label, "q": [float(v) for v in state.q],
+            "points": [float(v) for v in points], "targets": [float(v) for v in self._targets],
+            "torque_sent": [float(v) for v in torque], "robot_time_s": float(state.robot_time)})
 
+    def _emit_safety(self, event: str, reason: str) -> None:
+        """A "safety" record, keys in the order of robot_app.learning.telemetry.SafetyRecord
+        (the CSV's columns): tick is the live block's tick this event is published at."""
+        state = self.loop.last_state
+        self.emit("safety", {"worker": self.index, "event": event,
+                             "robot_time_s": float(state.robot_time) if state is not None
+                             else float("nan"), "reason": reason,
+                             "tick": self.live.ticks + 1 if self.live is not None else -1})
+
+    def _estop_requested(self) -> str:
+        """Why the operator wants the e-stop ("" when nobody does); reads the flag once."""
+        if self.flag is not None:
+            self._flag = self.flag.poll()
+            if self._flag[0] and not self._flag_reason:
+                got = self.flag.state()
+                self._flag_reason = f"operator E-STOP ({got.who or 'another process'}: " \
+                                    f"{got.reason})"
+            elif not self._flag[0]:
+                self._flag_reason = ""
+        if self._flag_reason:
+            return self._flag_reason
+        if self.arm is not None and self.arm.estop_requested():
+            return "operator E-STOP"
+        return ""
+
+    def _note_flag(self, checked: float) -> None:
+        """The flag's bookkeeping for the tick about to be published (its latency, in ticks)."""
+        if self.live is None or self.flag is None:
+            return
+        latched, presses, _ = self._flag
+        tick = self.live.ticks + 1
+        if not latched:
+            self._clear_tick, self._clear_mono = tick, checked
+        elif presses != self._seen_presses:
+            self._seen_tick, self._seen_presses = tick, presses
+
+    # -- between episodes ---------------------------------------------------------------------
     def hold_while_estopped(self, should_stop: Callable[[], bool]) -> bool:
-        """Between episodes: while the e-stop is latched, collect nothing and hold zero torque
-        until the operator's reset. Returns True when the run was stopped meanwhile."""
-        env, arm = self.env, self.arm
-        if arm is None:
+        """Between episodes: while the e-stop or a fault of the arm is latched, collect nothing
+        and hold zero torque until the operator's reset (an episode boundary clears neither).
+        Returns True when the run was stopped meanwhile."""
+        loop = self.loop
+        if self.arm is None and self.flag is None:
             return False
-        if arm.estop_requested() and not env.safety.estopped:
-            if env.loop.last_state is None:  # before the first episode: latch, nothing to send
-                env.safety.estop("operator E-STOP")
-                env.reset()  # connects (the latch holds: the arm starts at zero torque)
-            self.tick()
-        while env.safety.estopped:
+        requested = self._estop_requested()
+        if requested and not loop.estopped and loop.last_state is None:
+            loop.estop(requested)  # before the first episode: latch, nothing to send yet
+            self._resets_at_latch = self._flag[2]
+            loop.start()  # connects (the latch holds: the arm starts at zero torque)
+        self.tick()
+        if loop.fault_latched and not loop.estopped:
+            self._flag = self.flag.poll() if self.flag is not None else self._flag
+            self._resets_at_latch = self._flag[2]  # only a reset from now on clears it
+            self._emit_safety("fault", loop.safety.reason or "backend fault")
+        while loop.estopped or loop.fault_latched:
             if should_stop():
                 return True
-            if arm.reset_requested() and not arm.estop_requested():
-                env.clear_estop()
-                arm.reset_done()
-                self.emit("safety", {"worker": self.index, "event": "reset",
-                                     "robot_time_s": float(env.loop.last_state.robot_time)})
+            if self._reset_given() and not self._estop_requested():
+                loop.clear_estop()
+                if self.arm is not None and self.arm.reset_requested():
+                    self.arm.reset_done()
+                self._emit_safety("reset", "")
+                self.tick()  # the watchers see the reset now, not at the next episode
                 break
-            env.loop.sense()
+            loop.sense()
             self.tick()
-            time.sleep(env.loop.period_s)
+            time.sleep(loop.period_s)
         return False
+
+    def _reset_given(self) -> bool:
+        if self.arm is not None and self.arm.reset_requested():
+            return True
+        return self.flag is not None and self._flag[2] > self._resets_at_latch

@@ -30,7 +30,7 @@ class FlightRecorder:
         self.entries.append(FlightEntry(
             stamp=state.stamp, robot_time=state.robot_time, q=as_tuple(state.q),
             qd=as_tuple(state.qd), tau_measured=as_tuple(state.tau),
-            tau_policy=as_tuple(tau_policy) if tau_policy is not None else (),
+            tau_policy=_requested(tau_policy),
             tau_sent=as_tuple(command.torques) if command is not None else (),
             safety_stages=tuple(command.stages) if command is not None else (),
             faults=tuple(state.faults)))
@@ -45,3 +45,17 @@ class FlightRecorder:
             lines.append(f"  t={e.robot_time:8.3f}s sent=[{sent}] stages={list(e.safety_stages)} "
                          f"faults={list(e.faults)}")
         return "\n".join(lines)
+
+
+def _requested(tau_policy) -> tuple[float, ...]:
+    """What the policy asked, as floats: NaN where it was not a real number (a bool, a string,
+    a complex value: the safety layer refused it, and the log shows that it was not a number)."""
+    if tau_policy is None:
+        return ()
+    try:
+        arr = np.asarray(tau_policy)
+        if arr.dtype.kind in "iuf":
+            return tuple(float(x) for x in arr.ravel())
+        return (float("nan"),) * arr.size
+    except Exception:  # noqa: BLE001 - the log must never fail on what a policy returned
+        return (float("nan"),)

@@ -13,8 +13,14 @@ port; they hold nothing of the robot's.)
 Shape. viser runs callbacks in a thread pool; every callback here only posts a request to the
 session (start, stop, E-STOP, reset, take control) and returns. One render thread draws the
 session's snapshot for every client ten times a second (the arm, its state, the run's numbers)
-and the learning curves once a second from the run folder's metrics, so a run started headless
-(`robot-app run`) is watched the same way, by opening its folder in "Runs".
+and the learning curves once a second from the run folder's metrics.
+
+Live runs. Every run, of any mode and wherever it was started (`robot-app run`, this panel,
+another panel), publishes its arm into its run folder (robot_app.live). "Live runs" lists the
+folders whose arm has a live writer; attaching shows that arm in 3D (at most ten updates a
+second, only when it ticked) and that run's curves. The E-STOP button also latches the attached
+run's E-STOP flag, which its control loop reads every tick (so it acts within one control
+period); Reset (controlling client only) resets that flag too.
 """
 
 from __future__ import annotations
@@ -30,13 +36,18 @@ from pathlib import Path
 import numpy as np
 
 from robot_app.errors import RobotAppError
+from robot_app.learning.algorithms import ALGORITHMS
+from robot_app.panel.live_view import Attachment, live_runs
+from robot_app.panel.plots import add_plots, numbers, update_plots
 from robot_app.panel.session import PanelError, PanelSession, StartRequest
 from robot_app.paths import calibration_dir
-from robot_app.runs import read_metrics
 from robot_app.tasks import available_tasks, load_task
 
 RENDER_PERIOD_S = 0.1  # arm and status: ten updates a second
 PLOT_PERIOD_S = 1.0  # learning curves
+LIVE_LIST_PERIOD_S = 2.0  # the list of live runs (a glob and a few small reads)
+NO_LIVE_RUN = "(none)"
+RUN_LABEL_SEP = " · "  # between a run folder's name and its state in the Runs list
 POINT_COLORS = ((40, 180, 60), (40, 180, 60), (40, 180, 60))  # object points: green
 TARGET_COLOR = (220, 40, 40)  # targets: red
 
@@ -72,6 +83,7 @@ class ClientView:
     watched_run: Path | None = None  # the folder whose curves it shows
     message: str = ""
     fixture_task: str | None = None  # the task whose fixture is drawn
+    attached: Attachment | None = None  # the live run it watches instead of the panel's own
 
 
 class Panel:
@@ -108,9 +120,7 @@ class Panel:
     def close(self) -> None:
         self._running = False
         self._render_thread.join(5.0)
-        if self.session.running:
-            self.session.run.request_stop("panel closed")
-            self.session._thread.join(60.0)
+        self.session.close()  # every run, replay and video of the session, stopped and joined
         self.server.stop()
 
     # -- connection and token --------------------------------------------------------------------
@@ -137,6 +147,7 @@ class Panel:
     def _on_disconnect(self, client) -> None:
         with self._lock:
             self._views.pop(client.client_id, None)
+        self.session.stop_video(client.client_id)
         self.session.release_control(client.client_id)
 
     # -- one client's page ---------------------------------------------------------------------------
@@ -148,9 +159,16 @@ class Panel:
         view.gui["status"] = gui.add_markdown("**Arm:** -")
         view.gui["estop"] = gui.add_button("E-STOP", color="red", icon=None,
                                            hint="latch zero torque on every arm, until Reset")
-        view.gui["estop"].on_click(lambda _e: self.session.estop(cid))
+        view.gui["estop"].on_click(lambda _e: self._estop(view))
         view.gui["control"] = gui.add_button("Take control")
         view.gui["control"].on_click(lambda _e: self._act(view, self.session.take_control))
+        with gui.add_folder("Live runs"):
+            view.gui["live_runs"] = gui.add_dropdown("Live run", self._live_names())
+            view.gui["attach"] = gui.add_button("Attach")
+            view.gui["attach"].on_click(lambda _e: self._attach(view))
+            view.gui["detach"] = gui.add_button("Detach", disabled=True)
+            view.gui["detach"].on_click(lambda _e: self._detach(view))
+            view.gui["live"] = gui.add_markdown("Not attached: the panel's own run is shown.")
         with gui.add_folder("Run"):
             tasks = tuple(available_tasks())
             view.gui["task"] = gui.add_dropdown("Task", tasks, initial_value="reach")
@@ -159,7 +177,7 @@ class Panel:
             view.gui["calibration"] = gui.add_dropdown("Calibration", calibrations,
                                                        initial_value="sim")
             view.gui["mode"] = gui.add_dropdown("Mode", ("async", "sequential"))
-            view.gui["algo"] = gui.add_dropdown("Algorithm", ("mbmpo", "metrpo", "meppo"))
+            view.gui["algo"] = gui.add_dropdown("Algorithm", ALGORITHMS)
             view.gui["budget"] = gui.add_number("Budget (robot s)", 300.0, min=1.0, step=1.0)
             view.gui["time_scale"] = gui.add_number("Time scale", 1.0, min=0.1, max=20.0,
                                                     step=0.1)
@@ -168,21 +186,20 @@ class Panel:
             view.gui["stop"] = gui.add_button("Stop")
             view.gui["stop"].on_click(lambda _e: self._act(view, self.session.stop))
             view.gui["reset"] = gui.add_button("Reset e-stop")
-            view.gui["reset"].on_click(lambda _e: self._act(view, self.session.reset))
+            view.gui["reset"].on_click(lambda _e: self._act(view, lambda c: self._reset(view, c)))
             view.gui["numbers"] = gui.add_markdown("")
         with gui.add_folder("Learning curves"):
             view.gui["rates"] = gui.add_markdown("")
-            view.plots = _add_plots(gui)
+            view.plots = add_plots(gui)
         with gui.add_folder("Runs", expand_by_default=False):
-            runs = tuple(r["name"] for r in self.session.past_runs()) or ("(none)",)
-            view.gui["runs"] = gui.add_dropdown("Run folder", runs)
+            view.gui["runs"] = gui.add_dropdown("Run folder", self._run_labels())
             view.gui["open"] = gui.add_button("Show its curves")
             view.gui["open"].on_click(lambda _e: self._open_run(view))
             view.gui["refresh"] = gui.add_button("Refresh list")
             view.gui["refresh"].on_click(lambda _e: self._refresh_runs(view))
             view.gui["replay"] = gui.add_button("Run its policy on the simulated arm")
             view.gui["replay"].on_click(lambda _e: self._act(
-                view, lambda c: self.session.replay(c, view.gui["runs"].value)))
+                view, lambda c: self.session.replay(c, self._chosen_run(view))))
             view.gui["play"] = gui.add_button("Play its evaluation video")
             view.gui["play"].on_click(lambda _e: self._play_video(view))
             view.gui["video"] = gui.add_image(np.zeros((240, 320, 3), np.uint8), visible=False)
@@ -217,40 +234,98 @@ class Panel:
                                time_scale=float(g["time_scale"].value))
         view.watched_run = self.session.start(client_id, request)
 
+    # -- live runs ----------------------------------------------------------------------------------
+    def _live_names(self) -> tuple[str, ...]:
+        return tuple(run.name for run in live_runs(self.session.runs_dir)) or (NO_LIVE_RUN,)
+
+    def _attach(self, view: ClientView) -> None:
+        name = view.gui["live_runs"].value
+        folder = self.session.runs_dir / name
+        if name == NO_LIVE_RUN or Path(name).name != name or not folder.is_dir():
+            view.message = "attach: no live run picked (start one, or wait for the list)"
+            return
+        view.attached, view.watched_run = Attachment(folder), folder
+        view.gui["detach"].disabled = False
+        view.message = ""
+        self.session._record(view.client.client_id, "attach", name)
+
+    def _detach(self, view: ClientView) -> None:
+        if view.attached is not None:
+            self.session._record(view.client.client_id, "detach", view.attached.name)
+        view.attached, view.watched_run = None, None
+        view.gui["detach"].disabled = True
+        view.gui["live"].content = "Not attached: the panel's own run is shown."
+
+    def _estop(self, view: ClientView) -> None:
+        """Any client, any time: the attached run's flag first (another process's arm), then
+        the panel's own runs as before."""
+        cid = view.client.client_id
+        if view.attached is not None:
+            view.attached.estop(who=f"panel client {cid}")
+            self.session._record(cid, "E-STOP run", view.attached.name)
+        self.session.estop(cid)
+
+    def _reset(self, view: ClientView, client_id: int) -> None:
+        self.session.reset(client_id)  # refused without control: the flag stays latched
+        if view.attached is not None and view.attached.flag().latched:
+            view.attached.reset(who=f"panel client {client_id}")
+            self.session._record(client_id, "reset run e-stop", view.attached.name)
+
+    def _refresh_live(self, views: list[ClientView]) -> None:
+        names = self._live_names()
+        for view in views:
+            if tuple(view.gui["live_runs"].options) != names:
+                view.gui["live_runs"].options = names
+
+    def _run_labels(self) -> tuple[str, ...]:
+        """One label per run folder: its name and state (completed, interrupted, ...)."""
+        runs = self.session.past_runs()
+        return tuple(f"{r['name']}{RUN_LABEL_SEP}{r['state']}" for r in runs) or ("(none)",)
+
+    @staticmethod
+    def _chosen_run(view: ClientView) -> str:
+        """The run folder name of the dropdown's label (the session checks the name)."""
+        return view.gui["runs"].value.split(RUN_LABEL_SEP)[0]
+
     def _open_run(self, view: ClientView) -> None:
-        name = view.gui["runs"].value
+        name = self._chosen_run(view)
         if name != "(none)":
             view.watched_run = self.session.runs_dir / name
             self.session._record(view.client.client_id, "open run", name)
 
     def _play_video(self, view: ClientView) -> None:
-        """Show the run's evaluation episode (recorded first if it has none) at 10 frames/s."""
-        name = view.gui["runs"].value
+        """Post: show the run's evaluation episode (recorded first if it has none) at 10
+        frames/s. The session plays it on this client's video thread; this callback returns at
+        once, so it never holds a callback thread (or delays an E-STOP)."""
+        image = view.gui["video"]
+
+        def show(frame: np.ndarray) -> None:
+            image.visible = True
+            image.image = frame
+
         try:
-            frames = self.session.video_frames(name)
+            self.session.play_video(view.client.client_id, self._chosen_run(view), show)
         except RobotAppError as exc:
             view.message = str(exc).splitlines()[0]
-            return
-        self.session._record(view.client.client_id, "play video", name)
-        image = view.gui["video"]
-        image.visible = True
-        for frame in frames:
-            image.image = frame
-            time.sleep(0.1)
 
     def _refresh_runs(self, view: ClientView) -> None:
-        runs = tuple(r["name"] for r in self.session.past_runs()) or ("(none)",)
-        view.gui["runs"].options = runs
+        view.gui["runs"].options = self._run_labels()
 
     # -- rendering -----------------------------------------------------------------------------------
     def _render_loop(self) -> None:
-        last_plot = 0.0
+        last_plot = last_list = 0.0
         while self._running:
             began = time.monotonic()
             snap = self.session.snapshot()
             plot_now = began - last_plot >= PLOT_PERIOD_S
             with self._lock:
                 views = list(self._views.values())
+            if began - last_list >= LIVE_LIST_PERIOD_S:
+                last_list = began
+                try:
+                    self._refresh_live(views)
+                except Exception:  # noqa: BLE001 - a client that left, a folder being removed
+                    pass
             for view in views:
                 try:
                     self._render(view, snap, plot_now)
@@ -267,44 +342,55 @@ class Panel:
                    else f"client {holder}")
         progress = snap["progress"]
         run_state = progress.get("state", "no run") if snap["run_dir"] else "no run"
-        view.gui["status"].content = (
-            f"**Arm: {snap['arm_state'].upper()}**  \nrun: {run_state}"
-            f"{' (' + Path(snap['run_dir']).name + ')' if snap['run_dir'] else ''}  \n"
-            f"control: {control}"
+        live = view.attached.read() if view.attached is not None else None
+        if view.attached is not None:
+            arm_state = live.status.label if live is not None else "no tick yet"
+            run_line = f"attached: {view.attached.name}"
+        else:
+            arm_state = snap["arm_state"]
+            run_line = (f"run: {run_state}"
+                        f"{' (' + Path(snap['run_dir']).name + ')' if snap['run_dir'] else ''}")
+        _set(view.gui["status"], (
+            f"**Arm: {arm_state.upper()}**  \n{run_line}  \ncontrol: {control}"
             + (f"  \n*{view.message}*" if view.message else "")
-            + (f"  \nrun error: {snap['run_error'].splitlines()[0]}" if snap["run_error"] else ""))
+            + (f"  \nrun error: {snap['run_error'].splitlines()[0]}" if snap["run_error"] else "")))
         mine = holder == cid
         view.gui["control"].disabled = mine
         for key in ("start", "stop", "reset", "replay"):
             view.gui[key].disabled = not mine
         if progress:
-            view.gui["numbers"].content = _numbers(progress)
+            view.gui["numbers"].content = numbers(progress)
         view.gui["log"].content = "**Operator log**  \n" + "  \n".join(
             f"{e['time'][11:]} client {e['client']}: {e['action']}"
             f"{' — ' + e['detail'] if e['detail'] else ''}" for e in reversed(snap["log"]))
-        arm = next(iter(snap["arms"].values()), None)
-        if arm is not None:
-            self._draw_arm(view, arm, progress)
+        if view.attached is not None:
+            _set(view.gui["live"], view.attached.describe())
+            if live is not None and live.ticks != view.attached.drawn_tick:  # only new ticks
+                view.attached.drawn_tick = live.ticks
+                self._draw_arm(view, live.q, live.points, live.targets, view.attached.task)
+        else:
+            arm = next(iter(snap["arms"].values()), None)
+            if arm is not None:
+                run = self.session.run
+                task = (self.session.replay_task if arm is self.session.replay_arm  # a replay
+                        else run.config.task if run is not None else None)
+                self._draw_arm(view, arm["q"], arm["points"], arm["targets"], task)
         if plot_now:
             folder = view.watched_run or (Path(snap["run_dir"]) if snap["run_dir"] else None)
             if folder is not None:
-                view.gui["rates"].content = _update_plots(view.plots, folder)
+                view.gui["rates"].content = update_plots(view.plots, folder)
 
-    def _draw_arm(self, view: ClientView, arm: dict, progress: dict) -> None:
+    def _draw_arm(self, view: ClientView, q, points, targets, task: str | None) -> None:
+        """q: (7,) rad; points, targets: (9,) m, base frame; task: whose fixture to draw."""
         names = self._urdf_model.actuated_joint_names
         cfg = np.array([self._nominal.get(n, 0.0) for n in names])
-        for name, value in zip(self._arm_joints, arm["q"]):
+        for name, value in zip(self._arm_joints, q):
             cfg[names.index(name)] = value
         view.urdf.update_cfg(cfg)
-        for handle, xyz in zip(view.points, np.reshape(arm["points"], (3, 3))):
-            handle.position = tuple(xyz)
-        for handle, xyz in zip(view.targets, np.reshape(arm["targets"], (3, 3))):
-            handle.position = tuple(xyz)
-        run = self.session.run
-        if arm is self.session.replay_arm:  # a replayed policy's arm, not a run's
-            task = self.session.replay_task
-        else:
-            task = run.config.task if run is not None else None
+        for handle, xyz in zip(view.points, np.reshape(points, (3, 3))):
+            handle.position = tuple(float(v) for v in xyz)
+        for handle, xyz in zip(view.targets, np.reshape(targets, (3, 3))):
+            handle.position = tuple(float(v) for v in xyz)
         if task and view.fixture_task != task:
             _draw_fixture(view.client, task)
             view.fixture_task = task
@@ -320,6 +406,12 @@ class Panel:
         from robot_app.robot.assets import nominal_pose
 
         return nominal_pose()
+
+
+def _set(markdown, content: str) -> None:
+    """Send a markdown's content only when it changed (every update is a message per client)."""
+    if markdown.content != content:
+        markdown.content = content
 
 
 def _load_pr2_urdf():
@@ -351,75 +443,6 @@ def _draw_fixture(client, task_name: str) -> None:
         client.scene.add_box(f"/fixture/g{geom}", color=(150, 120, 90),
                              dimensions=tuple(2 * model.geom_size[geom]),
                              position=tuple(data.geom_xpos[geom]), wxyz=tuple(quat))
-
-
-def _numbers(p: dict) -> str:
-    def shown(value, spec):
-        return "-" if value != value else format(value, spec)
-
-    return (f"robot time {p['robot_time_s']:.1f} s, {p['trajectories']} trajectories  \n"
-            f"last final distance {shown(p['last_final_distance_m'], '.4f')} m, "
-            f"return {shown(p['last_return'], '.1f')}  \n"
-            f"model v{p['model_version']} (loss {shown(p['model_val_loss'], '.3f')}), "
-            f"policy v{p['policy_version']}  \n"
-            f"staleness: data {shown(p['data_staleness'], '.0f')}, "
-            f"policy {shown(p['policy_staleness'], '.0f')}  \n"
-            f"eval: {shown(p['eval_success_rate'], '.0%')} success, "
-            f"{shown(p['eval_final_distance_m'], '.4f')} m")
-
-
-PLOTS = {  # name: (title, x key, [y keys], stream)
-    "distance": ("final distance (m) vs robot time (s)", "total_robot_time_s",
-                 ["final_distance_m"], "data"),
-    "return": ("return vs robot time (s)", "total_robot_time_s", ["return"], "data"),
-    "eval": ("evaluation: final distance (m) vs robot time (s)", "robot_time_s",
-             ["final_distance_m", "success_rate"], "eval"),
-    "model": ("model validation loss vs model version", "version", ["val_loss"], "model"),
-    "policy": ("policy: staleness (model versions) vs policy version", "version",
-               ["staleness", "step_s"], "policy"),
-    "safety": ("safety per trajectory: steps changed / zeroed", "total_robot_time_s",
-               ["safety_events", "safety_zeroed"], "data"),
-}
-
-
-def _add_plots(gui) -> dict:
-    from viser import uplot
-
-    plots = {}
-    for name, (title, x, ys, _) in PLOTS.items():
-        data = tuple(np.zeros(1) for _ in range(1 + len(ys)))
-        series = (uplot.Series(label=x),) + tuple(
-            uplot.Series(label=y, stroke=color, width=2)
-            for y, color in zip(ys, ("#1f77b4", "#d62728")))
-        plots[name] = gui.add_uplot(data, series, title=title, aspect=2.0,
-                                    scales={"x": {"time": False}, "y": {"auto": True}})
-    return plots
-
-
-RATE_WINDOW_S = 30.0  # worker rates over the last half minute of records
-
-
-def _update_plots(plots: dict, folder: Path) -> str:
-    """Redraw the curves from the run folder's metrics; returns the worker-rates line."""
-    cache: dict[str, list[dict]] = {}
-    for name, (_, x, ys, stream) in PLOTS.items():
-        rows = cache.setdefault(stream, read_metrics(folder, stream))
-        rows = [r for r in rows if isinstance(r.get(x), float)]
-        if not rows:
-            continue
-        arrays = [np.array([r[x] for r in rows])] + [
-            np.array([r.get(y, np.nan) if isinstance(r.get(y), float) else np.nan for r in rows])
-            for y in ys]
-        plots[name].data = tuple(arrays)
-    now = time.time()
-
-    def rate(stream: str) -> float:
-        recent = [r for r in cache.get(stream) or read_metrics(folder, stream)
-                  if isinstance(r.get("wall_time"), float) and now - r["wall_time"] <= RATE_WINDOW_S]
-        return len(recent) / RATE_WINDOW_S
-
-    return (f"rates (last {RATE_WINDOW_S:.0f} s): data {60 * rate('data'):.1f} trajectories/min, "
-            f"model {rate('model'):.1f} epochs/s, policy {rate('policy'):.2f} steps/s")
 
 
 def serve(session: PanelSession, host: str, port: int, token: str | None) -> Panel:

@@ -42,6 +42,10 @@ class SafetyLayer:
         self._last_fresh_time: float | None = None  # s, newest fresh command
         self._estop_reason = ""
         self._fault_reason = ""
+        # The latched fault came only from the policy's output (a NaN action): in simulation
+        # an episode boundary may clear it (clear_policy_fault). Any fault of the arm itself (a
+        # stale joint, a drive fault, a bad state) stays latched until the operator's reset().
+        self._fault_from_policy = False
         self._counters = dict.fromkeys(_COUNTERS, 0)
 
     # -- status --------------------------------------------------------------------------------
@@ -52,6 +56,11 @@ class SafetyLayer:
     @property
     def faulted(self) -> bool:
         return bool(self._fault_reason)
+
+    @property
+    def hardware_faulted(self) -> bool:
+        """A fault of the arm or its data (not only a bad policy output) is latched."""
+        return self.faulted and not self._fault_from_policy
 
     @property
     def reason(self) -> str:
@@ -96,12 +105,25 @@ class SafetyLayer:
         """
         cleared = {"estop": self._estop_reason, "fault": self._fault_reason}
         self._estop_reason = self._fault_reason = ""
+        self._fault_from_policy = False
         return cleared
 
-    def _latch_fault(self, reason: str) -> None:
+    def clear_policy_fault(self) -> str:
+        """Clear the fault latch only if a bad policy output alone set it (an episode boundary
+        in simulation does this); return the reason cleared, "" if none. Never touches the
+        e-stop or a fault of the arm itself."""
+        if not (self._fault_reason and self._fault_from_policy):
+            return ""
+        cleared, self._fault_reason, self._fault_from_policy = self._fault_reason, "", False
+        return cleared
+
+    def _latch_fault(self, reason: str, *, from_policy: bool = False) -> None:
         if not self._fault_reason:  # keep the first cause
             self._counters["faults"] += 1
             self._fault_reason = reason
+            self._fault_from_policy = from_policy
+        elif not from_policy:
+            self._fault_from_policy = False  # the arm faulted too: the operator must reset
 
     # -- commands ------------------------------------------------------------------------------
     def filter(self, torques: Any, state: JointState, points: Any = None,
@@ -131,9 +153,17 @@ class SafetyLayer:
         out, stages = pipeline.run(tau, ctx)
         if stages and stages[0] == "finite":
             self._latch_fault("policy torques are not finite (NaN or inf); check the policy "
-                              "output and its inputs")
+                              "output and its inputs", from_policy=True)
             return self._zero(now, stages)
         return self._send(out, stages, now)
+
+    def check_state(self, state: JointState) -> bool:
+        """Latch a fault at once for a reading with faults or non-finite values (the control
+        loop calls this on every read, so a fault latches when it is seen, not with the next
+        command); True when the reading is usable. Raises SafetyError on a wrong-shaped state."""
+        faulted_before = self.faulted
+        self._read_state(state)
+        return not (self.faulted and not faulted_before) and state.ok
 
     def hold(self, state: JointState, now: float | None = None) -> SafeCommand:
         """A damping hold, -velocity_damping * qd, clamped and rate-limited: the command for
@@ -222,5 +252,5 @@ class SafetyLayer:
             return arr.astype(np.float64)  # a copy: the caller may reuse its buffer
         except Exception as exc:  # noqa: BLE001 - a bad policy output must not crash the loop
             self._latch_fault(f"policy torques are not {N_JOINTS} numbers ({exc}); check the "
-                              "policy output")
+                              "policy output", from_policy=True)
             return None

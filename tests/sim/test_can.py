@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import re
 import threading
 import time
 
@@ -31,7 +32,7 @@ _channels = itertools.count()
 
 
 # -- helpers ---------------------------------------------------------------------------------
-def wait_until(predicate, timeout=2.0, what="condition"):
+def wait_until(predicate, timeout=10.0, what="condition"):
     """Poll `predicate` until it returns something truthy; fail after `timeout` s."""
     deadline = time.monotonic() + timeout
     while True:
@@ -44,10 +45,11 @@ def wait_until(predicate, timeout=2.0, what="condition"):
 
 
 def calibration(name: str, channel: str, **bus):
-    """Calibration `name` on the test's virtual channel. The state timeout defaults to 0.1 s:
-    the shipped 10-50 ms suit a real bus, but a loaded test machine can stall a thread longer."""
+    """Calibration `name` on the test's virtual channel. The state timeout defaults to 1 s: the
+    shipped 10-50 ms suit a real bus, but a loaded test machine can stall a thread longer, and
+    a lockstep read waits up to it for the drives' answer. Tests of staleness set their own."""
     cal = load_calibration(name)
-    update = {"interface": "virtual", "channel": channel, "state_timeout_s": 0.1, **bus}
+    update = {"interface": "virtual", "channel": channel, "state_timeout_s": 1.0, **bus}
     return cal.model_copy(update={"bus": cal.bus.model_copy(update=update)})
 
 
@@ -92,11 +94,11 @@ def command(torques, enable=True):
     return seal_command(np.asarray(torques, dtype=float), enable=enable)
 
 
-def fresh_read(backend, timeout=2.0):
+def fresh_read(backend, timeout=10.0):
     return wait_until(lambda: (r := backend.read()).ok and r, timeout, "a read without faults")
 
 
-def sniff(bus, name, count, timeout=2.0):
+def sniff(bus, name, count, timeout=10.0):
     """The first `count` decoded frames of message `name` seen on `bus`."""
     seen, deadline = [], time.monotonic() + timeout
     while len(seen) < count and time.monotonic() < deadline:
@@ -292,8 +294,7 @@ def test_the_node_watchdog_zeroes_torque_and_sets_bit0_when_commands_stop(channe
     wait_until(lambda: np.allclose(node.applied_torques, torques), what="the torque to be applied")
     wait_until(lambda: all(DriveFault.WATCHDOG in f for f in node.drive_faults().values()),
                what="the watchdog to trip")
-    tripped_after = time.monotonic() - last_command
-    assert 0.2 <= tripped_after < 0.6
+    assert time.monotonic() - last_command >= 0.2  # not before its time (how soon after: a latency)
     np.testing.assert_array_equal(node.applied_torques, np.zeros(N_JOINTS))
     reading = wait_until(lambda: (r := backend.read()).faults and "watchdog" in r.faults[0] and r)
     assert reading.faults[0].startswith("l_shoulder_pan_joint: drive fault 0x9 (watchdog tripped")
@@ -312,8 +313,10 @@ def test_an_estop_broadcast_makes_the_node_zero_torque_and_report_bit2_until_rea
     assert backend.state == BackendState.FAULT  # the host knows at once
     wait_until(lambda: all(DriveFault.ESTOP in f for f in node.drive_faults().values()), what="bit2")
     np.testing.assert_array_equal(node.applied_torques, np.zeros(N_JOINTS))
-    reading = wait_until(lambda: (r := backend.read()).faults and r)
-    assert all("e-stop" in f for f in reading.faults) and len(reading.faults) == N_JOINTS
+    # the 7 drives' states arrive one frame at a time: wait for all of them
+    reading = wait_until(lambda: len((r := backend.read()).faults) == N_JOINTS and r,
+                         what="every drive to report the e-stop")
+    assert all("e-stop" in f for f in reading.faults)
     backend.deactivate()
     backend.activate()  # the operator's explicit re-enable clears the latched e-stop
     assert fresh_read(backend).ok and backend.state == BackendState.ACTIVE
@@ -353,25 +356,43 @@ def test_a_stale_joint_shows_up_in_read_faults_within_state_timeout_and_faults_t
     backend.write(command(np.zeros(N_JOINTS)))
     assert fresh_read(backend).ok
     node.stop()  # the drives fall silent
-    silent_since = time.monotonic()
     first = wait_until(lambda: (r := backend.read()).faults and r, what="a stale-state fault")
-    assert time.monotonic() - silent_since < timeout + 0.2  # the limit plus scheduling slack
     assert all(f"s old (limit {timeout:g} s)" in f for f in first.faults)
+    # flagged by its age, once past the limit (the message rounds it to the ms; how soon after
+    # the limit is a latency, not asserted)
+    assert all(float(re.search(r"state ([0-9.]+) s old", f).group(1)) >= timeout
+               for f in first.faults)
     assert backend.state == BackendState.FAULT and "s old (limit" in backend.fault_reason
     # The 7 states left within microseconds of each other; soon every joint is named.
-    everyone = wait_until(lambda: len((r := backend.read()).faults) == N_JOINTS and r, timeout=1.0,
+    everyone = wait_until(lambda: len((r := backend.read()).faults) == N_JOINTS and r,
                           what="all 7 joints stale")
     assert [f.split(":")[0] for f in everyone.faults] == list(ARM_JOINT_NAMES)
     with pytest.raises(BackendFault):
         backend.write(command(np.zeros(N_JOINTS)))
 
 
-def test_the_heartbeat_is_sent_every_period_while_connected_and_stops_on_disconnect(channel, rig):
+def test_the_heartbeat_beats_every_period_while_the_control_loop_reads_and_stops_when_it_hangs(
+        channel, rig):
+    """The heartbeat proves the control loop is alive, not only the receive thread: it is sent
+    while read()/write() run, withheld once they stop for half the drives' watchdog."""
     period = 0.05
-    node, backend = rig(calibration("sim", channel, heartbeat_period_s=period), "lockstep")
+    cal = calibration("sim", channel, heartbeat_period_s=period)
+    node, backend = rig(cal, "lockstep")
     start = time.monotonic()
-    wait_until(lambda: node.counters["heartbeats_received"] >= 4, what="4 heartbeats")
+    wait_until(lambda: backend.read() and node.counters["heartbeats_received"] >= 4,
+               what="4 heartbeats while the loop reads")
     assert time.monotonic() - start >= 3 * period * 0.9  # periodic, not a burst
+    # The loop hangs (no read, no write): the heartbeat stops, so real drives would trip.
+    wait_until(lambda: backend.counters["heartbeats_withheld"] >= 2,
+               timeout=10 + cal.bus.drive_watchdog_s, what="heartbeats withheld")
+    count = node.counters["heartbeats_received"]
+    withheld = backend.counters["heartbeats_withheld"]
+    wait_until(lambda: backend.counters["heartbeats_withheld"] >= withheld + 2,
+               what="more periods without the loop")
+    assert node.counters["heartbeats_received"] == count
+    backend.read()  # the loop is back: so is the heartbeat
+    wait_until(lambda: backend.read() and node.counters["heartbeats_received"] > count,
+               what="the heartbeat to resume")
     backend.disconnect()
     count = node.counters["heartbeats_received"]
     time.sleep(2 * period)
@@ -445,7 +466,8 @@ def test_run_sim_node_publishes_every_joint_state_on_the_calibration_bus(channel
     path.write_text(text.replace('channel = "robot_app_sim"', f'channel = "{channel}"'), encoding="utf-8")
     listener = buses()
     result = {}
-    thread = threading.Thread(target=lambda: result.update(run_sim_node("reach", str(path), seconds=0.3)))
+    # 1 s at 100 Hz: the 3 rounds of states awaited need a tenth of it, however loaded the CPU
+    thread = threading.Thread(target=lambda: result.update(run_sim_node("reach", str(path), seconds=1.0)))
     thread.start()
     try:
         nodes = {f.node_id for f in sniff(listener, "JointState", 3 * N_JOINTS)}

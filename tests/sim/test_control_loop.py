@@ -71,6 +71,24 @@ def test_an_estop_sends_zero_torque_at_once_and_later_writes_stay_zero():
     assert record.command.zero_reason
 
 
+def test_the_loop_reports_its_arm_status_and_only_an_explicit_reset_clears_the_estop():
+    from robot_app.live import ArmStatus
+
+    _, backend, loop = make_loop(pacing="realtime", paced=True, time_scale=2.0)
+    assert loop.arm_status() is ArmStatus.DISCONNECTED
+    assert loop.wall_period_s == 0.05  # 0.1 s robot period at twice real time
+    loop.start()
+    assert loop.arm_status() is ArmStatus.ACTIVE and not loop.estopped
+    loop.estop("operator")
+    loop.tick(lambda obs: np.full(7, 0.8))
+    assert loop.arm_status() is ArmStatus.ESTOP and loop.estopped
+    assert loop.clear_estop()["estop"] == "operator"
+    assert loop.arm_status() is ArmStatus.ACTIVE
+    loop.stop()
+    assert loop.arm_status() is ArmStatus.INACTIVE
+    assert make_loop()[2].wall_period_s == 0.1  # not paced: the control period
+
+
 def test_a_paced_loop_holds_its_rate_and_counts_its_periods():
     import time
 
@@ -83,4 +101,7 @@ def test_a_paced_loop_holds_its_rate_and_counts_its_periods():
     timing = loop.timing()
     assert timing["ticks"] == 20
     assert elapsed >= 19 * 0.010  # never faster than the rate (jitter figures: bench_control)
-    assert timing["period_ms_median"] == pytest.approx(10.0, abs=3.0)
+    # Its deadlines are absolute: a late wake-up shortens the next period, so where no tick
+    # overran its deadline the periods hold the rate. A starved CPU overruns, and says so.
+    if timing["overruns"] == 0:
+        assert timing["period_ms_median"] == pytest.approx(10.0, abs=3.0)

@@ -2,15 +2,22 @@
 
 One background thread receives JointState frames (decoded with the DBC, converted to joint
 units with the calibration) into per-joint latest values with their arrival stamps, and sends
-the heartbeat every `calibration.bus.heartbeat_period_s`. `read()` never hides a problem: a
-joint with no state yet, a state older than `bus.state_timeout_s`, a drive fault bit or a
-receive error is named in `JointState.faults` (the old value is still returned, flagged).
+the heartbeat every `calibration.bus.heartbeat_period_s` while the control loop is alive: only
+while read() or write() ran within half the drives' watchdog (bus.drive_watchdog_s), so a hung
+control loop stops the heartbeat and the drives trip, even though this thread runs on.
+`read()` never hides a problem: a joint with no state yet, a state older than
+`bus.state_timeout_s`, a drive fault bit, a receive error, an error frame or bus-off, or a
+command for our drives that this host did not send (a second commander on the bus, e.g. another
+robot_app process) is named in `JointState.faults` (the old value is still returned, flagged).
+The last three are latched: they stay in every reading until deactivate() (the operator's reset).
 
 Counters (`counters`): frames_received, states_received, dropped (per-joint seq gaps),
 duplicate, out_of_order, late (gap between two states of a joint > state_timeout_s), malformed
 (wrong length, undecodable, out-of-range value, unknown node id in our id range), ignored
 (valid frames not for the host), rx_errors, frames_sent, commands_sent (JointCommand frames),
-heartbeats_sent, saturated (values clamped to their DBC range before sending), send_errors.
+heartbeats_sent, heartbeats_withheld (the control loop was silent), saturated (values clamped to
+their DBC range before sending), send_errors, error_frames, foreign_commands (JointCommand or
+ArmControl frames this host did not send).
 """
 
 from __future__ import annotations
@@ -31,7 +38,8 @@ from robot_app.types import ARM_JOINT_NAMES, N_JOINTS, JointState, SafeCommand
 RECV_POLL_S = 0.02  # s; longest the receive thread blocks before checking for stop/heartbeat
 COUNTER_NAMES = ("frames_received", "states_received", "dropped", "duplicate", "out_of_order",
                  "late", "malformed", "ignored", "rx_errors", "frames_sent", "commands_sent",
-                 "heartbeats_sent", "saturated", "send_errors")
+                 "heartbeats_sent", "heartbeats_withheld", "saturated", "send_errors",
+                 "error_frames", "foreign_commands")
 
 
 class CanBackend(Backend):
@@ -82,7 +90,11 @@ class CanBackend(Backend):
         self._rx_error = ""  # why the newest recv() failed; cleared by the next success
         self._tx_error = ""  # why the newest send() failed; cleared by the next success
         self.last_malformed = ""  # why the newest malformed frame was refused
+        # Latched bus problems (a second commander, error frames, bus-off): a real fault of the
+        # arm's bus, named in every reading until deactivate(), which is the operator's reset.
+        self._bus_faults: dict[str, str] = {}
         self._connected_at = time.monotonic()
+        self._last_io = time.monotonic()  # the control loop's newest read() or write()
 
     # -- public extras -----------------------------------------------------------------------
     @property
@@ -104,6 +116,21 @@ class CanBackend(Backend):
         """The newest fault bits each drive reported (DISABLED included)."""
         with self._cond:
             return {n: DriveFault(int(f)) for n, f in zip(ARM_JOINT_NAMES, self._faults)}
+
+    def deactivate(self) -> None:
+        """Zero torque, disable, and forget the latched bus faults: an explicit deactivate is
+        the operator's reset (entering FAULT on its own never clears them)."""
+        super().deactivate()
+        with self._cond:
+            self._bus_faults.clear()
+
+    def hardware_estop(self) -> None:
+        """The operator's e-stop on the wire: the drives' own latched ArmControl ESTOP (see
+        estop); best effort, never raises (the safety layer already sends zero torque)."""
+        try:
+            self.estop()
+        except Exception:  # noqa: BLE001 - counted in send_errors; zero torque is on its way
+            pass
 
     def estop(self) -> None:
         """Broadcast ArmControl estop at once; if ACTIVE the backend then enters FAULT (zero
@@ -181,6 +208,7 @@ class CanBackend(Backend):
 
     # -- data hooks --------------------------------------------------------------------------
     def _read(self) -> JointState:
+        self._last_io = time.monotonic()
         with self._cond:
             if self.sync_states and self._sync_after is not None:
                 after = self._sync_after
@@ -199,6 +227,7 @@ class CanBackend(Backend):
                           faults=tuple(problems))
 
     def _write(self, command: SafeCommand) -> None:
+        self._last_io = time.monotonic()
         set_ = self._command_set(np.asarray(command.torques, dtype=float), enable=command.enable)
         with self._cond:  # before sending: a fast drive may answer before send() returns
             self._sync_after = self._rx_counts.copy()
@@ -256,7 +285,7 @@ class CanBackend(Backend):
                 bits &= ~DriveFault.DISABLED  # disabled is the normal state while inactive
             if bits:
                 problems.append(f"{name}: drive fault 0x{int(bits):X} ({bits.describe()})")
-        for error in (self._rx_error, self._tx_error):
+        for error in (self._rx_error, self._tx_error, *self._bus_faults.values()):
             if error:
                 problems.append(f"CAN bus {self.calibration.bus.channel}: {error}; check the "
                                 "adapter and wiring")
@@ -265,17 +294,22 @@ class CanBackend(Backend):
     # -- the receive thread --------------------------------------------------------------------
     def _run(self) -> None:
         period = self.calibration.bus.heartbeat_period_s
+        loop_alive_s = 0.5 * self.calibration.bus.drive_watchdog_s
         next_beat = time.monotonic()
         beat = 0
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= next_beat:
-                try:
-                    self._send(frames.heartbeat(beat))
-                    beat += 1
-                except Exception:  # noqa: BLE001 - counted in send_errors; keep receiving
-                    pass
+                if now - self._last_io <= loop_alive_s:
+                    try:
+                        self._send(frames.heartbeat(beat))
+                        beat += 1
+                    except Exception:  # noqa: BLE001 - counted in send_errors; keep receiving
+                        pass
+                else:  # the control loop is silent: no heartbeat, so the drives can trip
+                    self._counters["heartbeats_withheld"] += 1
                 next_beat = max(next_beat + period, now)
+            self._check_bus_state()
             try:
                 msg = self._bus.recv(timeout=max(0.0, min(next_beat - now, RECV_POLL_S)))
                 self._rx_error = ""
@@ -289,17 +323,52 @@ class CanBackend(Backend):
                 except Exception:  # noqa: BLE001 - never crash on a bad frame
                     self._counters["rx_errors"] += 1
 
+    def _foreign_command(self, frame: frames.DecodedFrame) -> bool:
+        """A host->drive frame on our bus that this host did not send (python-can does not
+        deliver a bus's own frames back to it): a JointCommand for one of our drives, or an
+        ArmControl or Heartbeat broadcast, which every drive obeys."""
+        if frame.name == frames.JOINT_COMMAND:
+            return frame.node_id in self._joint_of_node
+        return frame.name in (frames.ARM_CONTROL, frames.HEARTBEAT)
+
+    def _check_bus_state(self) -> None:
+        """Bus-off (python-can's BusState.ERROR) latches a named fault."""
+        try:
+            state = self._bus.state
+        except Exception:  # noqa: BLE001 - an interface that cannot tell
+            return
+        if state == can.BusState.ERROR and "bus_off" not in self._bus_faults:
+            with self._cond:
+                self._bus_faults["bus_off"] = "bus-off (the adapter left the bus after errors)"
+
+    def _latch_bus_fault(self, key: str, reason: str) -> None:
+        with self._cond:
+            self._bus_faults.setdefault(key, reason)
+
     def _on_frame(self, msg: can.Message, now: float) -> None:
         counters = self._counters
         counters["frames_received"] += 1
+        if msg.is_error_frame:
+            counters["error_frames"] += 1
+            self._latch_bus_fault("error_frame", f"error frame received (id 0x{msg.arbitration_id:X}"
+                                  f", data {bytes(msg.data).hex() or '-'}); check termination, "
+                                  f"bitrate and wiring")
+            return
         try:
             frame = frames.decode_message(msg)
         except MalformedFrame as exc:
             counters["malformed"] += 1
             self.last_malformed = str(exc)
             return
+        if frame is not None and self._foreign_command(frame):
+            counters["foreign_commands"] += 1
+            self._latch_bus_fault("foreign", f"a {frame.name} frame for our drives that this "
+                                  f"host did not send (id 0x{msg.arbitration_id:03X}): a second "
+                                  f"commander is on the bus (another robot_app process?); stop "
+                                  f"it before resetting")
+            return
         if frame is None or frame.name != frames.JOINT_STATE:
-            counters["ignored"] += 1  # not ours, or a host->drive frame of another host
+            counters["ignored"] += 1  # not ours
             return
         j = self._joint_of_node.get(frame.node_id)
         if j is None:

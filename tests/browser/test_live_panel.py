@@ -1,0 +1,138 @@
+"""The panel attaches to a run started from the command line, in a real browser: it shows that
+run's live arm, and its E-STOP stops that run at the arm's next control tick.
+
+Headless Chromium (Debian's package) driven by Playwright, against the real panel and a real
+`robot-app run reach` in its own processes: the panel reaches the run only through its folder.
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from playwright.sync_api import expect, sync_playwright
+
+from robot_app.live import ArmStatus, EstopFlag, LiveReader
+from robot_app.panel.app import Panel
+from robot_app.panel.session import PanelSession
+
+ROOT = Path(__file__).resolve().parents[2]
+CHROMIUM = "/usr/bin/chromium"
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+ARTIFACTS = Path(__file__).parent / "artifacts"
+GUI_TIMEOUT_MS = 60_000  # software WebGL draws its first frames slowly (NOTES.md)
+START_TIMEOUT_S = 180.0  # the run's processes import torch, Pinocchio and MuJoCo first
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while not (value := predicate()):
+        assert time.monotonic() < deadline, f"timed out after {timeout_s:g} s waiting for {what}"
+        time.sleep(0.01)
+    return value
+
+
+@pytest.fixture
+def cli_run(tmp_path):
+    """`robot-app run reach` in its own processes, runs folder tmp_path/runs; Ctrl-C after."""
+    runs = tmp_path / "runs"
+    run = subprocess.Popen(
+        [sys.executable, "-m", "robot_app.cli", "run", "reach", "--budget-s", "60", "--pacing",
+         "realtime", "--runs-dir", str(runs)], cwd=ROOT, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    yield runs, run
+    run.send_signal(signal.SIGINT)
+    try:
+        run.communicate(timeout=90)
+    except subprocess.TimeoutExpired:
+        run.kill()
+        run.communicate()
+
+
+def test_the_panel_attaches_to_a_cli_run_shows_its_arm_and_its_estop_stops_it(tmp_path, cli_run):
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium package "
+                    f"(`apt-get install -y chromium`; .ci/run does it)")
+    ARTIFACTS.mkdir(exist_ok=True)
+    runs, run = cli_run
+    runs.mkdir(parents=True, exist_ok=True)
+    session = PanelSession(runs)  # a panel of its own: it started nothing
+    panel = Panel(session, host="127.0.0.1", port=free_port())
+
+    def running():
+        assert run.poll() is None, f"the run exited early:\n{run.stdout.read()}"
+        return next(runs.glob("*/live/arm-0.bin"), None)
+
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.goto(panel.url)  # the page loads while the run starts
+            expect(page.get_by_role("button", name="E-STOP", exact=True)).to_be_visible(
+                timeout=GUI_TIMEOUT_MS)
+            block = wait_for(running, START_TIMEOUT_S, "the run's live block")
+            run_dir, reader = block.parents[1], LiveReader(block)
+            wait_for(lambda: running() and (s := reader.read()) and s.ticks >= 3,
+                     START_TIMEOUT_S, "the run's first ticks")
+
+            # Pick the CLI-started run under "Live runs" and attach.
+            picker = page.get_by_label("Live run")
+            expect(picker).to_have_value(run_dir.name, timeout=GUI_TIMEOUT_MS)
+            page.get_by_role("button", name="Attach", exact=True).click()
+            attached = page.get_by_text(re.compile(rf"Attached: {re.escape(run_dir.name)} \("))
+            expect(attached).to_be_visible(timeout=GUI_TIMEOUT_MS)
+            expect(page.get_by_text("Arm: ACTIVE")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+
+            # Its arm is live on the page: the robot time and the tick shown advance.
+            shown = page.get_by_text(re.compile(r"robot time [0-9.]+ s, tick \d+"))
+            expect(shown).to_be_visible(timeout=GUI_TIMEOUT_MS)
+            first = shown.inner_text()
+            wait_for(lambda: shown.inner_text() != first, 30, "the shown robot time to advance")
+            ticks = [int(re.search(r"tick (\d+)", t).group(1)) for t in (first, shown.inner_text())]
+            assert ticks[1] > ticks[0]
+            page.screenshot(path=str(ARTIFACTS / "panel_live_attached.png"), full_page=True)
+
+            # E-STOP: the run's flag latches; its arm sends zero torque from its next tick.
+            page.get_by_role("button", name="E-STOP", exact=True).click()
+            stopped = wait_for(lambda: running() and (s := reader.read()).status
+                               is ArmStatus.ESTOP and s, 60, "the run's arm to e-stop")
+            flag = EstopFlag.open(run_dir).state()
+            assert flag.latched and flag.who.startswith("panel client")
+            assert stopped.estop_presses == flag.presses
+            assert stopped.estop_clear_mono < flag.set_mono  # the last clear check: before
+            assert stopped.estop_seen_tick == stopped.estop_clear_tick + 1  # the next tick
+            np.testing.assert_array_equal(stopped.torque, np.zeros(7))
+            expect(page.get_by_text("Arm: E-STOP")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+            expect(page.get_by_text(f"zero torque from tick {stopped.estop_seen_tick}")
+                   ).to_be_visible(timeout=GUI_TIMEOUT_MS)
+            held = wait_for(lambda: (s := reader.read()).ticks >= stopped.ticks + 3 and s, 60,
+                            "ticks while held")
+            assert held.status is ArmStatus.ESTOP and not np.any(held.torque)
+            assert any(e["action"] == "E-STOP run" for e in session.log)
+            page.screenshot(path=str(ARTIFACTS / "panel_live_estop.png"), full_page=True)
+
+            # Reset, from the controlling client: the flag clears and the arm runs again.
+            page.get_by_role("button", name="Take control", exact=True).click()
+            wait_for(lambda: session.controller is not None, 30, "control")
+            page.get_by_role("button", name="Reset e-stop", exact=True).click()
+            wait_for(lambda: reader.read().status is ArmStatus.ACTIVE, 60, "the run's reset")
+            assert not EstopFlag.open(run_dir).state().latched
+            expect(page.get_by_text("Arm: ACTIVE")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+            browser.close()
+    finally:
+        panel.close()
