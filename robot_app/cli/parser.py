@@ -18,6 +18,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
+    _add_model_commands(commands)
+    _add_run_command(commands)
+    _add_run_folder_commands(commands)
+    _add_tool_commands(commands)
+    from robot_app.cli.experiments import add_parser as add_experiments_parser
+
+    add_experiments_parser(commands)  # robot-app experiments grid|report|contact
+    return parser
+
+
+def _add_model_commands(commands) -> None:
+    """models build, tasks list|check."""
     models = commands.add_parser("models", help="the PR2 MuJoCo model and task scenes")
     models_commands = models.add_subparsers(dest="models_command", required=True)
     build = models_commands.add_parser("build", help="export the model and scenes as MJCF")
@@ -32,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--json", action="store_true", help="print the report as JSON")
     check.set_defaults(handler=_cmd_tasks_check)
 
+
+def _add_run_command(commands) -> None:
+    """run: learn a task."""
     run = commands.add_parser("run", help="learn a task (asynchronous MB-MPO on MuJoCo by default)")
     run.add_argument("task", help="a task name in tasks/ or a path")
     run.add_argument("--mode", choices=("async", "sequential"), default="async")
@@ -48,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--time-scale", type=_positive_float, default=None,
                      help="robot seconds per wall second in realtime pacing (default 1)")
     run.add_argument("--trajectories", type=int, default=None,
-                     help="async: stop after this many trajectories (default 100)")
+                     help="async: also stop after this many trajectories (default: no cap; the "
+                          "robot-time budget ends the run)")
     run.add_argument("--budget-s", type=_positive_float, default=None,
                      help="stop after this much training robot time (s, default 600)")
     run.add_argument("--data-workers", type=int, default=None, help="async: arms collecting")
@@ -74,10 +90,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--runs-dir", default=None, help="where run folders go (default: runs/)")
     run.set_defaults(handler=_cmd_run)
 
+
+def _add_run_folder_commands(commands) -> None:
+    """resume, eval and runs: what is done with run folders."""
     resume = commands.add_parser("resume", help="continue an asynchronous run from its folder")
     resume.add_argument("run", help="the run folder (runs/<time>-<task>-async)")
     resume.add_argument("--trajectories", type=int, default=None,
-                        help="new total trajectory budget (default: the saved one)")
+                        help="a new total trajectory cap (default: no cap when --budget-s is "
+                             "given, else the saved one)")
     resume.add_argument("--budget-s", type=_positive_float, default=None,
                         help="new total robot-time budget (s)")
     resume.add_argument("--runtime", choices=("local", "ray"), default=None)
@@ -99,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     runs.add_argument("--json", action="store_true", help="print the list as JSON")
     runs.set_defaults(handler=_cmd_runs)
 
+
+def _add_tool_commands(commands) -> None:
+    """demo, panel, gym, hil and sim-node."""
     demo = commands.add_parser("demo", help="one scripted episode per task, headless on MuJoCo")
     demo.add_argument("tasks", nargs="*", help="task names or paths (default: all in tasks/)")
     demo.add_argument("--seed", type=int, default=None, help="seed for the reset noise")
@@ -146,10 +169,3 @@ def build_parser() -> argparse.ArgumentParser:
                       help="stop after this many seconds (default: until Ctrl-C)")
     node.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
     node.set_defaults(handler=_cmd_sim_node)
-
-    from robot_app.cli.experiments import add_parser as add_experiments_parser
-
-    add_experiments_parser(commands)  # robot-app experiments grid|report|contact
-    return parser
-
-

@@ -19,6 +19,7 @@ the run, as an "arm" record through `emit`.
 
 from __future__ import annotations
 
+import threading
 import time
 import weakref
 from collections.abc import Callable
@@ -39,6 +40,30 @@ class ArmSignals(Protocol):
     def estop_requested(self) -> bool: ...  # true from the E-STOP until the operator's reset
     def reset_requested(self) -> bool: ...  # the operator asked to clear a latched e-stop
     def reset_done(self) -> None: ...
+
+
+class EventArmSignals:
+    """ArmSignals over two events the run's owner sets: `estop` (requested until the
+    operator's reset) and `reset` (the operator asked to clear it). threading.Event by default;
+    multiprocessing events for worker processes (pass them in)."""
+
+    def __init__(self, estop=None, reset=None) -> None:
+        self.estop = estop if estop is not None else threading.Event()
+        self.reset = reset if reset is not None else threading.Event()
+
+    def estop_requested(self) -> bool:
+        return self.estop.is_set()
+
+    def reset_requested(self) -> bool:
+        return self.reset.is_set()
+
+    def reset_done(self) -> None:
+        self.reset.clear()
+
+    def set(self, *, estop: bool, reset: bool) -> None:
+        """Post the operator's request: (estop, reset) as the events' new states."""
+        (self.estop.set if estop else self.estop.clear)()
+        (self.reset.set if reset else self.reset.clear)()
 
 
 class ArmWatch:

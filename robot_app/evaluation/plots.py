@@ -78,10 +78,33 @@ def plot_learning_curves(run_dir: str | Path, path: str | Path) -> dict:
                for name in ("data", "model", "policy", "eval", "sequential")}
     if not streams["sequential"]:
         streams["sequential"] = _read_csv(run_dir / "metrics.csv")
+    drawn = [p for p in _panels(streams) if any(s is not None for _, s, _ in p[3])]
+    expected = ("sequential",) if mode == "sequential" else ("data", "model", "policy", "eval")
+    missing = [name for name in expected if not streams[name]]
+    if not drawn:
+        raise RunError(f"{run_dir} has no metrics to plot (looked for metrics/data.csv, "
+                       f"model.csv, policy.csv, eval.csv, sequential.csv and metrics.csv): "
+                       f"the run recorded nothing yet")
+    cols = 2 if len(drawn) > 1 else 1
+    rows = math.ceil(len(drawn) / cols)
+    figure = Figure(figsize=(6.0 * cols, 3.4 * rows + 0.5), dpi=100, layout="constrained")
+    FigureCanvasAgg(figure)
+    figure.suptitle(f"{run_dir.name}  ({config.get('task', '?')}, {mode})")
+    for index, panel in enumerate(drawn):
+        _draw(figure.add_subplot(rows, cols, index + 1), panel, threshold)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    figure.savefig(tmp, format="png")
+    os.replace(tmp, path)
+    return {"path": str(path), "panels": [p[0] for p in drawn], "missing": missing}
+
+
+def _panels(streams: dict[str, list[dict]]) -> list[tuple]:
+    """Every panel: (title, x label, y label, [(label, (x, y) or None, style)], threshold line?,
+    log y?), for async streams and sequential rows alike (absent series are None)."""
     data, model, policy, evals, seq = (streams[k] for k in
                                        ("data", "model", "policy", "eval", "sequential"))
     robot_time = ("total_robot_time_s", "robot_time_s")
-    # (title, x label, y label, [(label, (x, y), style)], threshold line?, log y?)
     panels = []
     distance = [("per trajectory", _series(data, robot_time, "final_distance_m"), "dots"),
                 ("evaluation (median)", _series(evals, ("robot_time_s",), "final_distance_m"),
@@ -115,47 +138,31 @@ def plot_learning_curves(run_dir: str | Path, path: str | Path) -> dict:
     panels.append(("policy staleness", "policy version", "model versions behind",
                    [("per policy step", _series(policy, ("version",), "staleness"), "line")],
                    False, False))
-    drawn = [p for p in panels if any(s is not None for _, s, _ in p[3])]
-    expected = ("sequential",) if mode == "sequential" else ("data", "model", "policy", "eval")
-    missing = [name for name in expected if not streams[name]]
-    if not drawn:
-        raise RunError(f"{run_dir} has no metrics to plot (looked for metrics/data.csv, "
-                       f"model.csv, policy.csv, eval.csv, sequential.csv and metrics.csv): "
-                       f"the run recorded nothing yet")
-
-    cols = 2 if len(drawn) > 1 else 1
-    rows = math.ceil(len(drawn) / cols)
-    figure = Figure(figsize=(6.0 * cols, 3.4 * rows + 0.5), dpi=100, layout="constrained")
-    FigureCanvasAgg(figure)
-    figure.suptitle(f"{run_dir.name}  ({config.get('task', '?')}, {mode})")
-    for index, (title, xlabel, ylabel, series, with_threshold, log_y) in enumerate(drawn):
-        axes = figure.add_subplot(rows, cols, index + 1)
-        positive = True
-        for label, xy, style in series:
-            if xy is None:
-                continue
-            x, y = xy
-            positive &= bool(np.all(y > 0))
-            if style == "dots":
-                axes.plot(x, y, ".", markersize=4, alpha=0.5, label=label)
-            else:
-                axes.plot(x, y, "-o", markersize=3, linewidth=1.5, label=label)
-        if with_threshold and threshold is not None:
-            axes.axhline(threshold, color="tab:red", linestyle="--", linewidth=1,
-                         label=f"success threshold {threshold:g} m")
-        if log_y and positive:
-            axes.set_yscale("log")
-        if title == "success rate":
-            axes.set_ylim(-0.05, 1.05)
-        axes.set_title(title)
-        axes.set_xlabel(xlabel)
-        axes.set_ylabel(ylabel)
-        axes.grid(True, alpha=0.3)
-        axes.legend(fontsize=8)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    figure.savefig(tmp, format="png")
-    os.replace(tmp, path)
-    return {"path": str(path), "panels": [p[0] for p in drawn], "missing": missing}
+    return panels
 
 
+def _draw(axes, panel: tuple, threshold: float | None) -> None:
+    """One panel of _panels on `axes`."""
+    title, xlabel, ylabel, series, with_threshold, log_y = panel
+    positive = True
+    for label, xy, style in series:
+        if xy is None:
+            continue
+        x, y = xy
+        positive &= bool(np.all(y > 0))
+        if style == "dots":
+            axes.plot(x, y, ".", markersize=4, alpha=0.5, label=label)
+        else:
+            axes.plot(x, y, "-o", markersize=3, linewidth=1.5, label=label)
+    if with_threshold and threshold is not None:
+        axes.axhline(threshold, color="tab:red", linestyle="--", linewidth=1,
+                     label=f"success threshold {threshold:g} m")
+    if log_y and positive:
+        axes.set_yscale("log")
+    if title == "success rate":
+        axes.set_ylim(-0.05, 1.05)
+    axes.set_title(title)
+    axes.set_xlabel(xlabel)
+    axes.set_ylabel(ylabel)
+    axes.grid(True, alpha=0.3)
+    axes.legend(fontsize=8)

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from robot_app.config import validate_model
+from robot_app.control.operator import EventArmSignals
 from robot_app.errors import ConfigError, RobotAppError
 from robot_app.learning.launch import OnRecord, Run, RunRequest
 
@@ -155,22 +156,6 @@ def gym_run(request: RunRequest) -> GymRun:
 
 
 # -- replay ------------------------------------------------------------------------------------
-class _Signals:
-    """The ArmSignals (robot_app.control.operator) of a replay's arm: two thread events."""
-
-    def __init__(self) -> None:
-        self.estop, self.reset = threading.Event(), threading.Event()
-
-    def estop_requested(self) -> bool:
-        return self.estop.is_set()
-
-    def reset_requested(self) -> bool:
-        return self.reset.is_set()
-
-    def reset_done(self) -> None:
-        self.reset.clear()
-
-
 class ReplayRun(OwnRun):
     """A past run's deterministic policy for one episode on a simulated arm (MuJoCo), through
     the control loop and the safety layer, publishing "arm" records (also progress.arms[0])
@@ -185,7 +170,7 @@ class ReplayRun(OwnRun):
         super().__init__(source)
         self.policy, self.task = policy, task
         self.pacing, self.time_scale, self.seed = pacing, time_scale, seed
-        self._signals = _Signals()
+        self._signals = EventArmSignals()
         self.result: dict = {}
 
     def estop(self, reason: str = "operator") -> None:

@@ -16,27 +16,12 @@ import sys
 import time
 from pathlib import Path
 
+from robot_app.control.operator import EventArmSignals
 from robot_app.learning.runtime.base import Runtime, guarded, label, run_worker, worker_names
 from robot_app.learning.servers import (LocalDataServer, ParamLayout, SharedParamServer,
                                         TrajectoryJournal)
 from robot_app.learning.async_config import AsyncConfig, Servers, WorkerContext
 from robot_app.learning.payloads import ModelPayload, PolicyPayload
-
-
-class EventArmSignals:
-    """ArmSignals from two multiprocessing events the supervisor sets."""
-
-    def __init__(self, estop_event, reset_event) -> None:
-        self._estop, self._reset = estop_event, reset_event
-
-    def estop_requested(self) -> bool:
-        return self._estop.is_set()
-
-    def reset_requested(self) -> bool:
-        return self._reset.is_set()
-
-    def reset_done(self) -> None:
-        self._reset.clear()
 
 
 def _process_main(kind: str, index: int, config_json: str, servers: Servers, stop_event,
@@ -71,7 +56,7 @@ class LocalRuntime(Runtime):
         self._stop_event = ctx.Event()
         self._arm = EventArmSignals(ctx.Event(), ctx.Event())
         if self.progress.estop_requested:  # an e-stop pressed while the run was starting
-            self._arm._estop.set()
+            self._arm.estop.set()
         self._telemetry = ctx.Queue()
         params_dir = self.run_dir / "params"
         self._servers = Servers(
@@ -114,8 +99,7 @@ class LocalRuntime(Runtime):
     def _set_arm_signals(self, estop: bool, reset: bool) -> None:
         if not hasattr(self, "_arm"):
             return  # not launched yet: _launch reads progress.estop_requested
-        (self._arm._estop.set if estop else self._arm._estop.clear)()
-        (self._arm._reset.set if reset else self._arm._reset.clear)()
+        self._arm.set(estop=estop, reset=reset)
 
     def _terminate(self) -> None:
         for process in self._processes.values():

@@ -17,22 +17,9 @@ import queue
 import threading
 import time
 
+from robot_app.control.operator import EventArmSignals
 from robot_app.learning.runtime.base import Runtime, guarded
 from robot_app.learning.sequential import train_sequential
-
-
-class _ThreadArmSignals:
-    def __init__(self) -> None:
-        self.estop, self.reset = threading.Event(), threading.Event()
-
-    def estop_requested(self) -> bool:
-        return self.estop.is_set()
-
-    def reset_requested(self) -> bool:
-        return self.reset.is_set()
-
-    def reset_done(self) -> None:
-        self.reset.clear()
 
 
 class SequentialRun(Runtime):
@@ -43,7 +30,7 @@ class SequentialRun(Runtime):
     def _launch(self) -> None:
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
-        self._arm = _ThreadArmSignals()
+        self._arm = EventArmSignals()
         if self.progress.estop_requested:
             self._arm.estop.set()
         self._code: int | None = None
@@ -84,8 +71,7 @@ class SequentialRun(Runtime):
     def _set_arm_signals(self, estop: bool, reset: bool) -> None:
         if not hasattr(self, "_arm"):
             return
-        (self._arm.estop.set if estop else self._arm.estop.clear)()
-        (self._arm.reset.set if reset else self._arm.reset.clear)()
+        self._arm.set(estop=estop, reset=reset)
 
     def _terminate(self) -> None:
         pass  # a thread cannot be killed; it checks the stop at every control tick
