@@ -28,6 +28,20 @@ def robot_app(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
                           text=True, timeout=timeout, cwd=ROOT)
 
 
+def in_process(capsys, *args: str) -> tuple[int, str, str]:
+    """robot-app's main() in this process, as the console script calls it: (exit code, stdout,
+    stderr). For refusals, which need no process of their own; the subprocess form above
+    (interpreter start-up included, ~2 s each) is for what does."""
+    from robot_app.cli import main
+
+    try:
+        code = main(list(args))
+    except SystemExit as exc:  # argparse's own usage errors
+        code = exc.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
 def test_help_lists_the_commands():
     result = robot_app("--help")
     assert result.returncode == 0
@@ -52,30 +66,27 @@ def test_tasks_check_reports_a_reachable_target_and_the_start_distance():
     assert report["contacts_at_start"] == 0
 
 
-def test_tasks_check_of_a_malformed_file_exits_2_naming_the_field(tmp_path):
+def test_tasks_check_of_a_malformed_file_exits_2_naming_the_field(tmp_path, capsys):
     text = (ROOT / "tasks" / "reach.toml").read_text().replace("horizon_steps = 30", "horizon_steps = -3")
     bad = tmp_path / "bad_reach.toml"
     bad.write_text(text)
-    result = robot_app("tasks", "check", str(bad))
-    assert result.returncode == 2
-    assert str(bad) in result.stderr and "control.horizon_steps" in result.stderr
-    assert "Traceback" not in result.stderr
+    code, _, err = in_process(capsys, "tasks", "check", str(bad))
+    assert code == 2
+    assert str(bad) in err and "control.horizon_steps" in err and "Traceback" not in err
 
 
-def test_tasks_check_of_an_unreachable_target_exits_2(tmp_path):
+def test_tasks_check_of_an_unreachable_target_exits_2(tmp_path, capsys):
     text = (ROOT / "tasks" / "shape_matching.toml").read_text().replace(
         "object_xyz = [0.6, 0.25, 0.70]", "object_xyz = [2.5, 0.25, 0.70]")
     far = tmp_path / "far.toml"
     far.write_text(text)
-    result = robot_app("tasks", "check", str(far))
-    assert result.returncode == 2
-    assert "not reachable" in result.stderr
+    code, _, err = in_process(capsys, "tasks", "check", str(far))
+    assert code == 2 and "not reachable" in err
 
 
-def test_tasks_check_of_an_unknown_name_lists_the_available_tasks():
-    result = robot_app("tasks", "check", "juggling")
-    assert result.returncode == 2
-    assert "reach" in result.stderr and "juggling" in result.stderr
+def test_tasks_check_of_an_unknown_name_lists_the_available_tasks(capsys):
+    code, _, err = in_process(capsys, "tasks", "check", "juggling")
+    assert code == 2 and "reach" in err and "juggling" in err
 
 
 def test_demo_runs_a_scripted_episode_of_every_task_and_each_succeeds():
@@ -159,20 +170,20 @@ def test_run_async_in_order_with_batch_collection_saves_both_in_its_config(tmp_p
     (("run", "reach", "--collection-batch", "0"), "must be > 0, got '0'"),
     (("run", "reach", "--learning-order", "sideways"), "invalid choice: 'sideways'"),
 ])
-def test_bad_run_options_exit_with_code_2_and_say_what_is_wrong(args, message, tmp_path):
+def test_bad_run_options_exit_with_code_2_and_say_what_is_wrong(args, message, tmp_path,
+                                                                capsys):
     runs = tmp_path / "runs"
-    result = robot_app(*args, "--runs-dir", str(runs)) if args[0] == "run" else robot_app(*args)
-    assert result.returncode == 2
-    assert message in result.stderr
+    code, _, err = in_process(capsys, *args, *(("--runs-dir", str(runs)) if args[0] == "run"
+                                               else ()))
+    assert code == 2 and message in err
     assert not runs.exists()  # refused before any run folder was made
 
 
-def test_a_runs_dir_that_is_a_file_is_refused_with_exit_2(tmp_path):
+def test_a_runs_dir_that_is_a_file_is_refused_with_exit_2(tmp_path, capsys):
     file = tmp_path / "runs"
     file.write_text("")
-    result = robot_app("run", "reach", "--runs-dir", str(file))
-    assert result.returncode == 2
-    assert "is a file, not a folder" in result.stderr
+    code, _, err = in_process(capsys, "run", "reach", "--runs-dir", str(file))
+    assert code == 2 and "is a file, not a folder" in err
 
 
 def test_panel_off_loopback_prints_a_warning_and_a_generated_token_then_stops_on_ctrl_c():
@@ -215,11 +226,27 @@ def test_panel_refuses_a_busy_port_instead_of_moving_to_another():
     assert f"port {port} is busy" in result.stderr
 
 
-def test_eval_of_an_async_run_prints_distance_and_success_and_writes_video_and_plot(tmp_path):
-    result = robot_app("run", "reach", "--time-scale", "10", "--trajectories", "12",
-                       "--eval-episodes", "0", "--runs-dir", str(tmp_path), timeout=300)
-    assert result.returncode == 0, result.stdout + result.stderr
-    (run_dir,) = tmp_path.iterdir()
+def test_eval_of_an_async_run_prints_distance_and_success_and_writes_video_and_plot(
+        tmp_path, make_policy_run):
+    # An async run folder as a run leaves it: its policy checkpoint and a few data and eval
+    # records, written by the run's own MetricsWriter (learning itself is tested elsewhere;
+    # here a learning run would only make the test depend on how fast the CPU learns).
+    from robot_app.runs import MetricsWriter
+
+    run_dir = make_policy_run(tmp_path / "20250101-000000-reach-async")
+    writer = MetricsWriter(run_dir, tensorboard=False)
+    for k in range(3):
+        writer.write("data", {"worker": 0, "seq": k, "steps": 30, "robot_time_s": 3.0 * (k + 1),
+                              "episode_robot_time_s": 3.0, "return": -5.0 + k,
+                              "final_distance_m": 0.2 - 0.05 * k, "success": 0,
+                              "policy_version": k, "member": -1, "wall_s": 3.0,
+                              "wall_end": 3.0 * (k + 1), "staleness": 0, "overruns": 0,
+                              "safety_events": 0, "safety_zeroed": 0,
+                              "total_robot_time_s": 3.0 * (k + 1)})
+    writer.write("eval", {"policy_version": 2, "robot_time_s": 9.0, "trajectories": 3,
+                          "env_steps": 90, "success_rate": 0.0, "final_distance_m": 0.1,
+                          "return": -3.0})
+    writer.close()
     evaluated = robot_app("eval", str(run_dir), "--episodes", "2", timeout=300)
     assert evaluated.returncode == 0, evaluated.stdout + evaluated.stderr
     assert "median final distance" in evaluated.stdout and "success" in evaluated.stdout

@@ -65,19 +65,21 @@ def test_a_running_status_without_a_lock_holder_reads_as_interrupted(tmp_path):
     assert list_runs(tmp_path)[0]["state"] == "interrupted"
 
 
-@pytest.mark.parametrize("limit, reason, hint", [
-    (("--trajectories", "2"), "trajectory cap 2 reached", "--trajectories N"),
-    (("--budget-s", "1"), "robot-time budget 1 s reached", "--budget-s S"),
-], ids=["trajectory-cap", "robot-time-budget"])
-def test_a_run_says_which_limit_ended_it(tmp_path, limit, reason, hint):
-    result = robot_app("run", "reach", *FAST, *limit, "--runs-dir", str(tmp_path))
+def test_a_run_without_a_trajectory_cap_says_the_robot_time_budget_ended_it(tmp_path):
+    """(The trajectory cap's own wording is checked with the resume test below and in
+    test_cli's default run.)"""
+    reason = "robot-time budget 1 s reached"
+    result = robot_app("run", "reach", *FAST, "--budget-s", "1", "--runs-dir", str(tmp_path))
     assert result.returncode == 0, result.stdout + result.stderr
     assert f"completed ({reason}):" in result.stdout
-    assert hint in result.stdout  # the flag to raise on a resume
+    assert "--budget-s S" in result.stdout  # the flag to raise on a resume
     run_dir = only_run_dir(tmp_path)
     status = read_json(run_dir / "status.json")
     assert (status["state"], status["reason"]) == ("completed", reason)
     assert listed(tmp_path)[run_dir.name]["state"] == "completed"
+    config = read_json(run_dir / "config.json")["config"]
+    assert config["total_trajectories"] is None  # no cap unless asked for
+    assert config["robot_time_budget_s"] == 1
 
 
 def test_a_live_run_refuses_a_second_resume_and_lists_as_interrupted_after_sigkill(tmp_path):
@@ -172,6 +174,8 @@ def test_a_resume_with_a_larger_budget_extends_a_run_that_had_reached_its_trajec
     budget must collect more, not print "completed" at once (the cap follows the budget)."""
     first = robot_app("run", "reach", *FAST, "--trajectories", "2", "--runs-dir", str(tmp_path))
     assert first.returncode == 0, first.stdout + first.stderr
+    assert "completed (trajectory cap 2 reached):" in first.stdout
+    assert "--trajectories N" in first.stdout  # the flag to raise on a resume
     run_dir = only_run_dir(tmp_path)
     assert read_json(run_dir / "status.json")["trajectories"] == 2
     resumed = robot_app("resume", str(run_dir), "--budget-s", "12")
@@ -180,10 +184,3 @@ def test_a_resume_with_a_larger_budget_extends_a_run_that_had_reached_its_trajec
     status = read_json(run_dir / "status.json")
     assert status["trajectories"] > 2 and status["robot_time_s"] >= 12.0, status
     assert read_json(run_dir / "config.json")["config"]["total_trajectories"] is None
-
-
-def test_a_new_run_has_no_trajectory_cap_unless_asked_for(tmp_path):
-    result = robot_app("run", "reach", *FAST, "--budget-s", "4", "--runs-dir", str(tmp_path))
-    assert result.returncode == 0, result.stdout + result.stderr
-    config = read_json(only_run_dir(tmp_path) / "config.json")["config"]
-    assert config["total_trajectories"] is None and config["robot_time_budget_s"] == 4
