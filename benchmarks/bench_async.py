@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_async.py                       # ratio: 40 trajectories each
     .venv/bin/python benchmarks/bench_async.py --success --seeds 0 1 # robot time to success
-    .venv/bin/python benchmarks/bench_async.py --quick               # smoke run (time scale 10)
+    .venv/bin/python benchmarks/bench_async.py --quick               # smoke run, < 30 s
 
 Part 1, ratio (realtime pacing, PR2Reach, the same N trajectories in both modes):
   wall / collection, where wall runs from the first episode's start to the end of learning and
@@ -21,9 +21,10 @@ Exit status 0 whatever the outcome: a benchmark reports.
 
 The first line printed is the CPU (robot_app.cpu.header(); threads: this process's, which the
 sequential mode learns with; each async worker uses AsyncConfig.torch_threads, 1). Both modes
-learn in float32. --quick: 10 trajectories at time scale 10 (30 s of robot time, 3 s of
-collection wall time per mode); the learning between the sequential iterations, process start-up
-and the final evaluations come on top of that.
+learn in float32. --quick: 5 trajectories at time scale 10 (15 s of robot time, 1.5 s of
+collection wall time per mode: one sequential iteration) and 3 final evaluation episodes; the
+sequential fit, process start-up and the final evaluations come on top of that (under 30 s in
+all on this 2-core machine, measured).
 """
 
 from __future__ import annotations
@@ -95,7 +96,8 @@ def main() -> None:
     parser.add_argument("--success", action="store_true",
                         help="part 2: robot time to success instead of the ratio")
     parser.add_argument("--budget-s", type=float, default=600.0, help="part 2 robot-time budget")
-    parser.add_argument("--quick", action="store_true", help="10 trajectories at time scale 10")
+    parser.add_argument("--quick", action="store_true",
+                        help="5 trajectories at time scale 10, 3 evaluation episodes (< 30 s)")
     parser.add_argument("--out", default=None, help="keep the run folders here")
     parser.add_argument("--modes", nargs="+", default=["async", "sequential"],
                         choices=("async", "sequential"),
@@ -104,8 +106,9 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     print(cpu.header(), flush=True)
-    if args.quick:
-        args.trajectories, args.time_scale = 10, 10.0
+    eval_episodes = 10
+    if args.quick:  # a smoke run: one sequential iteration, a short async run
+        args.trajectories, args.time_scale, eval_episodes = 5, 10.0, 3
     out = Path(args.out or tempfile.mkdtemp(prefix="bench_async-"))
     budget = args.budget_s if args.success else 10_000.0
     if args.success:  # the robot-time budget or success ends these runs, not a count
@@ -116,7 +119,8 @@ def main() -> None:
         for runner in [{"async": run_async, "sequential": run_sequential}[m] for m in args.modes]:
             r = runner(args.task, args.trajectories, seed, args.time_scale, out, args.success,
                        budget)
-            report = evaluate_policy_checkpoint(r["run_dir"], episodes=10, seed=1000 + seed)
+            report = evaluate_policy_checkpoint(r["run_dir"], episodes=eval_episodes,
+                                                seed=1000 + seed)
             r.update(eval_median_final_distance_m=report.median_final_distance_m,
                      eval_success_rate=report.success_rate)
             results.append(r)

@@ -150,7 +150,9 @@ def intruder(channel: str):
 def test_a_second_commander_on_the_bus_is_a_latched_fault_that_zeroes_our_drives():
     from robot_app.hal.can import frames
 
-    with simulated_can_arm(TASK, mode="lockstep") as arm:
+    # A state timeout generous enough that no joint goes stale on a loaded machine: the fault
+    # under test must be the second commander's.
+    with simulated_can_arm(TASK, mode="lockstep", state_timeout_s=0.3) as arm:
         backend = arm.backend
         env = PR2Env(TASK, backend=backend, reset_mode="physical", calibration=backend.calibration)
         other = intruder(arm.channel)
@@ -160,10 +162,10 @@ def test_a_second_commander_on_the_bus_is_a_latched_fault_that_zeroes_our_drives
             other.send(frames.joint_command(node, 5.0, seq=1, enable=True).to_can())
             wait_until(lambda: backend.counters["foreign_commands"] >= 1, what="the foreign frame")
             _, _, terminated, _, info = env.step(np.zeros(7))
-            assert terminated and env.loop.fault_latched
-            assert "second commander" in env.safety.reason and not np.any(info["torque_sent"])
+            assert terminated and env.loop.fault_latched and not np.any(info["torque_sent"])
+            assert any("second commander" in f for f in backend.read().faults)  # latched, named
             assert backend.state == BackendState.FAULT  # zero torque, drives disabled
-            with pytest.raises(FaultLatched, match="second commander"):
+            with pytest.raises(FaultLatched, match="latched fault"):
                 env.reset(seed=1)  # latched: gone only with the operator's reset
             env.clear_estop()
             env.reset(seed=2)

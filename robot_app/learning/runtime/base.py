@@ -45,6 +45,10 @@ from robot_app.runs import (LIVE_STATES, MetricsWriter, RunLock, read_json, refu
 from robot_app.tasks import load_task
 
 SHUTDOWN_TIMEOUT_S = 60.0  # after a stop, workers finish their step and save within this
+# s after a stop, for a worker that had not even started (its "_started" record): on a starved
+# machine importing torch and building a worker can take minutes, and such a worker only has
+# to see the stop and exit; one that never starts is killed after this.
+STARTUP_GRACE_S = 300.0
 WORKER_NICENESS = {"model": 5, "policy": 5, "eval": 10}  # data workers keep the default 0
 
 
@@ -84,7 +88,9 @@ def run_worker(kind: str, index: int, config: AsyncConfig, servers: Servers,
 
 def guarded(kind: str, index: int, body: Callable[[], None],
             emit: Callable[[str, dict], None]) -> bool:
-    """Run body; report an exception as an `_error` record (with its traceback). True if clean."""
+    """Run body; report an exception as an `_error` record (with its traceback). True if clean.
+    A `_started` record first tells the supervisor the worker is up (its shutdown clock)."""
+    emit("_started", {"worker": label(kind, index)})
     try:
         body()
     except BaseException as exc:  # noqa: BLE001 - reported to the supervisor, then re-raised
@@ -269,6 +275,7 @@ class Runtime(ABC):
             raise
         crashed: list[str] = []
         self._finished: set[str] = set()
+        self._started: dict[str, float] = {}  # worker -> time.monotonic() of its start
         with _sigterm_as_ctrl_c() as interrupt:
             try:
                 self._launch()
@@ -319,13 +326,29 @@ class Runtime(ABC):
                     stop_since = stop_since or time.monotonic()
                     if all(code is not None for code in codes.values()):
                         return
-                    if time.monotonic() - stop_since > SHUTDOWN_TIMEOUT_S:
+                    overdue = self._overdue(codes, stop_since)
+                    if overdue:
                         crashed.append(f"workers still running {SHUTDOWN_TIMEOUT_S:g} s after "
-                                       f"the stop: {[n for n, c in codes.items() if c is None]}")
+                                       f"the stop: {overdue}")
                         self._terminate()
                         return
             except KeyboardInterrupt:
                 self._end(interrupt[0], "stopped")
+
+    def _overdue(self, codes: dict[str, int | None], stop_since: float) -> list[str]:
+        """Workers still running SHUTDOWN_TIMEOUT_S after the stop (or after their own start,
+        when they started later), or STARTUP_GRACE_S after it without having started."""
+        now, late = time.monotonic(), []
+        for name, code in codes.items():
+            if code is not None:
+                continue
+            started = self._started.get(name)
+            if started is None:
+                if now - stop_since > STARTUP_GRACE_S:
+                    late.append(name)
+            elif now - max(stop_since, started) > SHUTDOWN_TIMEOUT_S:
+                late.append(name)
+        return late
 
     def _finish(self, crashed: list[str]) -> None:
         """The final state, reason and status.json; then the run folder's lock goes."""
@@ -367,6 +390,9 @@ class Runtime(ABC):
         return " and ".join(found), " and ".join(found.values())
 
     def _handle(self, stream, record, writer, on_record) -> list[str]:
+        if stream == "_started":  # the worker is up: its shutdown clock starts no earlier
+            self._started[record["worker"]] = time.monotonic()
+            return []
         if stream == "_done":  # a data worker's last word: which of its shares it used up
             self._done[f"data{record['worker']}"] = record
             return []
