@@ -91,14 +91,15 @@ def _cmd_panel(args: argparse.Namespace) -> int:
     token = resolve_token(args.host, args.token)
     session = PanelSession(Path(args.runs_dir or project_root() / "runs"))
     panel = serve(session, args.host, args.port, token)
-    print(f"robot_app panel on {panel.url}  (operator log: {session.log_path})", flush=True)
-    if not is_loopback(args.host):
-        print(f"warning: the panel listens on {args.host}, not only this machine; anyone who can "
-              f"reach port {panel.port} sees the page, and only the token opens it", flush=True)
-    if token is not None:
-        print(f"access token: {token}", flush=True)
-    print("Ctrl-C stops the panel (and any run it started, after it saved)", flush=True)
-    try:
+    try:  # from here on, Ctrl-C (even during the first prints) closes the panel cleanly
+        print(f"robot_app panel on {panel.url}  (operator log: {session.log_path})", flush=True)
+        if not is_loopback(args.host):
+            print(f"warning: the panel listens on {args.host}, not only this machine; anyone "
+                  f"who can reach port {panel.port} sees the page, and only the token opens it",
+                  flush=True)
+        if token is not None:
+            print(f"access token: {token}", flush=True)
+        print("Ctrl-C stops the panel (and any run it started, after it saved)", flush=True)
         while True:
             time.sleep(0.5)
     except KeyboardInterrupt:
