@@ -28,13 +28,16 @@ class Counts:
     can_repeats: int
     jitter_ticks: dict  # rate_hz -> ticks per run (Rate and sleep baseline alike)
     jitter_repeats: int  # runs of each (rate, pacing), interleaved
+    estop_trials: int = 30  # HIL E-STOP requests per channel (section 4)
 
 
 DEFAULT_COUNTS = Counts(rollout_ticks=3000, tick_repeats=5, can_exchanges=1500,
                         backend_exchanges=500, can_repeats=5,
-                        jitter_ticks={100.0: 200, 10.0: 30}, jitter_repeats=3)
+                        jitter_ticks={100.0: 200, 10.0: 30}, jitter_repeats=3,
+                        estop_trials=30)
 QUICK_COUNTS = Counts(rollout_ticks=200, tick_repeats=3, can_exchanges=150, backend_exchanges=40,
-                      can_repeats=3, jitter_ticks={100.0: 40, 10.0: 4}, jitter_repeats=2)
+                      can_repeats=3, jitter_ticks={100.0: 40, 10.0: 4}, jitter_repeats=2,
+                      estop_trials=5)
 
 
 def summarize(samples: list[float]) -> dict:

@@ -125,6 +125,8 @@ def print_report(console: Console, results: dict) -> None:
                   "(period - nominal) over a run, median over runs; ± here in ms (half the "
                   "min-max range over runs)")
 
+    _estop_table(console, results["estop"])
+
     for mode, p in c["problems"].items():
         if any(p.values()):
             console.print(f"WARNING CAN {mode}: {p}")
@@ -137,3 +139,26 @@ def print_report(console: Console, results: dict) -> None:
                   f"({'quick' if meta['quick'] else 'default'} run, {meta['wall_s']:.1f} s; "
                   f"medians over {meta['counts']['tick_repeats']} / {meta['counts']['can_repeats']}"
                   f" / {meta['counts']['jitter_repeats']} repeats; ± is half the min-max range)")
+
+
+def _estop_table(console: Console, estop: dict) -> None:
+    """Section 4: the HIL E-STOP, request -> first zero-torque command set on the bus."""
+    period = next(iter(estop.values()))["period_ms"]
+    table = Table(title=f"4. E-STOP in HIL: request at a random instant -> first zero-torque "
+                        f"command set on the virtual bus (realtime drives, {1e3 / period:g} Hz "
+                        f"loop)", box=box.SIMPLE_HEAD, title_justify="left")
+    for column in ("request channel", "trials", "median ms", "p95 ms", "max ms",
+                   "non-zero sets after", "ticks begun after", "goal"):
+        table.add_column(column, justify="left" if column == "request channel" else "right",
+                         no_wrap=column in ("request channel", "goal"))
+    for entry in estop.values():
+        lat = entry["latency_ms"]
+        table.add_row(entry["label"], str(len(entry["trials"])), f"{lat['median']:.1f}",
+                      f"{lat['p95']:.1f}", f"{lat['max']:.1f}",
+                      str(entry["nonzero_sets_after_request"]),
+                      str(entry["ticks_begun_after_request"]),
+                      f"p95 <= {entry['goal_p95_ms']:g}: {_verdict(entry['pass'])}")
+    console.print(table)
+    console.print("both channels are read before every command: a request waits for the next "
+                  "tick (uniform over one period), then that tick's e-stop trips the drives' "
+                  "ESTOP and sends zero torque; worst counts over the trials")

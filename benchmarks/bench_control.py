@@ -10,6 +10,9 @@
    frames. Also CanBackend.write -> read against SimMotorNode in lockstep (with physics).
 3. Jitter of robot_app.control.timing.Rate at 100 Hz and 10 Hz with a real tick (read, observe,
    safety, MuJoCo fast-paced write); baseline: time.sleep(period) after each tick.
+4. E-STOP in HIL: from the operator's request (posted at a random instant) to the first
+   zero-torque command set on the virtual bus, against realtime simulated drives, per request
+   channel (in-process events, the run folder's flag); goal: p95 <= one control period.
 
 This machine is shared and noisy, so every number is the median over repeats, and each
 measurement is interleaved with its baseline (A, B, A, B, ...) so that a burst of load from
@@ -19,11 +22,12 @@ assert). See benchmarks/README.md.
 
 The first line printed is the CPU (robot_app.cpu.header()); nothing here uses bf16 or
 torch.compile. --quick: 200 recorded ticks instead of 3,000, 150 / 40 CAN exchanges instead of
-1,500 / 500, 40 / 4 paced ticks instead of 200 / 30, 2-3 repeats instead of 3-5; under 30 s.
+1,500 / 500, 40 / 4 paced ticks instead of 200 / 30, 2-3 repeats instead of 3-5, 5 E-STOP
+trials per channel instead of 30; under 30 s.
 
 The sections live beside this script: _control_tick.py (1), _control_can.py (2),
-_control_pacing.py (3), _control_report.py (the tables), _control_common.py (counts, goals,
-statistics).
+_control_pacing.py (3), _control_estop.py (4), _control_report.py (the tables),
+_control_common.py (counts, goals, statistics).
 """
 
 from __future__ import annotations
@@ -54,6 +58,7 @@ from rich.console import Console  # noqa: E402
 from robot_app import cpu  # noqa: E402
 from robot_app.tasks import load_task  # noqa: E402
 from _control_can import bench_can  # noqa: E402
+from _control_estop import bench_estop  # noqa: E402
 from _control_common import (CAN_MEDIAN_GOAL_MS, CAN_P99_GOAL_MS, DEFAULT_COUNTS,  # noqa: E402
                              JITTER_P99_GOAL_MS, QUICK_COUNTS, TICK_GOAL_MS)
 from _control_pacing import bench_jitter  # noqa: E402
@@ -82,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         "tick": bench_tick(task, counts, rng, args.seed),
         "can": bench_can(task, counts, rng),
         "jitter": bench_jitter(task, counts),
+        "estop": bench_estop(task, counts, args.seed),
     }
     goals = {
         f"observe + safety median <= {TICK_GOAL_MS:g} ms": results["tick"]["pass"],
@@ -91,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     for hz, entry in results["jitter"].items():
         if "pass" in entry:
             goals[f"Rate jitter p99 at {hz} Hz <= {JITTER_P99_GOAL_MS:g} ms"] = entry["pass"]
+    for channel, entry in results["estop"].items():
+        goals[f"HIL E-STOP ({channel}) p95 <= {entry['goal_p95_ms']:g} ms"] = entry["pass"]
     results["meta"] = {
         "quick": args.quick, "seed": args.seed, "task": args.task,
         "counts": {**asdict(counts), "jitter_ticks": {f"{k:g}": v for k, v in

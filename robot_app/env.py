@@ -120,7 +120,8 @@ class PR2Env(gym.Env):
             raise
         self.reset_mode = reset_mode
         self.kinematics = ArmKinematics.from_task(self.task)
-        self.safety = SafetyLayer(SafetyLimits.from_task(self.task, calibration))
+        self.safety = SafetyLayer(SafetyLimits.from_task(self.task, calibration),
+                                  check_state_age=not self.backend.physics_waits_for_commands)
         paced = pacing == "realtime" or self.backend.name != "mujoco"
         self.loop = ControlLoop(self.backend, self.kinematics, self.safety,
                                 rate_hz=self.task.control.rate_hz, paced=paced,

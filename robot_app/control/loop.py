@@ -5,26 +5,37 @@ every mode (closed-loop `tick`, the gymnasium env's `act`, physical reset). Back
 not exceptions here: the safety layer latches them and sends zero torque, and the loop keeps
 running. Any exception (a bug, a lost backend) zeroes the torque, deactivates the backend and
 is re-raised as ControlLoopError carrying the flight log of the last ticks.
+
+Every reading is checked by the safety layer: its faults (check_state) and, while ACTIVE, its
+measured torques against the commands sent (check_torque); a fault latched by a reading of an
+ACTIVE backend sends zero torque at once, as an e-stop does, not with the next command.
+When the safety layer latches an e-stop or a fault (or an exception stops the loop), the
+flight log of the last `recorder_size` ticks is written to `fault_dir` (if set; a run's
+ArmWatch sets RUN/faults/) as <UTC time>-<kind>.json, kind being SafetyLayer.fault_kind (see
+robot_app.control.recorder).
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from robot_app.control.recorder import FlightRecorder
+from robot_app.control.recorder import FlightRecorder, state_record, write_fault_log
 from robot_app.control.timing import Rate
 from robot_app.errors import RobotAppError
 from robot_app.hal.base import Backend, BackendState
 from robot_app.kinematics import ArmKinematics
 from robot_app.live import ArmStatus
 from robot_app.safety import SafetyLayer
-from robot_app.types import JointState, SafeCommand
+from robot_app.types import N_JOINTS, JointState, SafeCommand
 
 Policy = Callable[[np.ndarray], np.ndarray]
+log = logging.getLogger(__name__)
 
 
 class ControlLoopError(RobotAppError):
@@ -52,11 +63,13 @@ class ControlLoop:
         rate_hz: control rate (Hz).
         paced: sleep to hold the rate (True on a real arm and for realtime simulation).
         time_scale: robot seconds per wall second; the wall period is 1 / (rate_hz * time_scale).
+        recorder_size: ticks kept in the flight recorder (and written on a fault).
+        fault_dir: where the flight log is written on a safety fault (None: nowhere).
     """
 
     def __init__(self, backend: Backend, kinematics: ArmKinematics, safety: SafetyLayer, *,
                  rate_hz: float = 10.0, paced: bool = True, time_scale: float = 1.0,
-                 recorder_size: int = 200) -> None:
+                 recorder_size: int = 200, fault_dir: str | Path | None = None) -> None:
         self.backend, self.kinematics, self.safety = backend, kinematics, safety
         self.period_s = 1.0 / rate_hz
         self.rate = Rate(self.period_s / time_scale if paced else 0.0)
@@ -65,6 +78,9 @@ class ControlLoop:
         self.last_observation: np.ndarray | None = None
         self.last_command: SafeCommand | None = None
         self.skipped_writes = 0  # ticks where the backend was not ACTIVE (fault, e-stop)
+        self.fault_dir = None if fault_dir is None else Path(fault_dir)
+        self.fault_logs: list[Path] = []  # the flight-log files written, oldest first
+        self._logged_reason = ""  # the safety reason whose flight log was written
         # Called before every command is filtered, in every mode (policy step, physical reset,
         # replay, HIL): the operator's E-STOP and the run's stop act on the tick they are seen
         # (robot_app.control.operator.ArmWatch registers one). A guard may latch the safety
@@ -92,6 +108,7 @@ class ControlLoop:
         """Zero torque and deactivate (the backend stays connected)."""
         if self.backend.state in (BackendState.ACTIVE, BackendState.FAULT):
             self.backend.deactivate()
+            self.safety.unsent()  # the drives output zero torque from now on
 
     # -- the two halves of a tick ----------------------------------------------------------
     def observe(self, state: JointState) -> np.ndarray:
@@ -105,10 +122,16 @@ class ControlLoop:
     def sense(self) -> tuple[JointState, np.ndarray]:
         """read -> observe."""
         state = self._stopping_on_error(self.backend.read)
+        faulted_before = self.safety.faulted
         if not state.ok:
             self.safety.check_state(state)  # a faulty reading latches the fault now
+        elif self.backend.state == BackendState.ACTIVE:
+            self.safety.check_torque(state)  # does the arm apply what we commanded?
         observation = self.observe(state)
         self.last_state, self.last_observation = state, observation
+        if self.safety.faulted and not faulted_before and self.backend.state == BackendState.ACTIVE:
+            self.act(np.zeros(N_JOINTS), state)  # zero torque on the wire now, as an e-stop
+        self._log_new_fault()
         return state, observation
 
     def act(self, torques, state: JointState | None = None, *, fresh: bool = True) -> SafeCommand:
@@ -127,6 +150,7 @@ class ControlLoop:
                 self.backend.write(command)
             else:
                 self.skipped_writes += 1
+                self.safety.unsent()
             return command
 
         for guard in self._guards:
@@ -134,6 +158,7 @@ class ControlLoop:
         command = self._stopping_on_error(filter_and_write)
         self.last_command = command
         self.recorder.record(state, torques, command)
+        self._log_new_fault()
         return command
 
     def wait(self) -> None:
@@ -185,6 +210,7 @@ class ControlLoop:
         enables it again. Nothing else clears a fault (robot_app.env's reset does not)."""
         if self.backend.state == BackendState.FAULT:
             self.backend.deactivate()
+            self.safety.unsent()
         return self.safety.reset()
 
     @property
@@ -207,6 +233,34 @@ class ControlLoop:
         return self.rate.period_s or self.period_s
 
     # -- failure handling --------------------------------------------------------------------
+    def _log_new_fault(self) -> None:
+        """Write the flight log once per newly latched e-stop or fault (see the module doc)."""
+        reason = self.safety.reason
+        if reason == self._logged_reason:
+            return
+        self._logged_reason = reason
+        if reason:
+            self.write_flight_log(self.safety.fault_kind, reason)
+
+    def write_flight_log(self, kind: str, reason: str) -> Path | None:
+        """The last ticks, the newest reading and the counters, to fault_dir/<time>-<kind>.json;
+        the path, or None without a fault_dir or when it cannot be written (logged: a full
+        disk must not stop the arm's zero-torque commands)."""
+        if self.fault_dir is None:
+            return None
+        try:
+            path = write_fault_log(
+                self.fault_dir, kind, reason, self.recorder.dump(),
+                state=state_record(self.last_state), safety=self.safety.counters,
+                backend={"name": self.backend.name, "state": self.backend.state.name,
+                         "fault_reason": self.backend.fault_reason,
+                         "counters": getattr(self.backend, "counters", {})})
+        except Exception as exc:  # noqa: BLE001 - never in the way of the zero-torque path
+            log.error("could not write the flight log of %s to %s: %s", kind, self.fault_dir, exc)
+            return None
+        self.fault_logs.append(path)
+        return path
+
     def _stopping_on_error(self, operation):
         try:
             return operation()
@@ -215,7 +269,7 @@ class ControlLoop:
                 if self.backend.state != BackendState.DISCONNECTED:
                     self.backend.deactivate()  # zero torque and disable at once
             finally:
-                log = self.recorder.dump()
+                self.write_flight_log("exception", f"{type(exc).__name__}: {exc}")
                 raise ControlLoopError(
                     f"control loop stopped the arm after {type(exc).__name__}: {exc}\n"
-                    f"last ticks:\n{self.recorder.format_tail()}", log) from exc
+                    f"last ticks:\n{self.recorder.format_tail()}", self.recorder.dump()) from exc

@@ -106,7 +106,10 @@ class ArmWatch:
                arm: ArmSignals | None = None,
                should_stop: Callable[[], bool] | None = None) -> ArmWatch:
         """An ArmWatch publishing to RUN/live/arm-<index>.bin and reading RUN/live/estop.bin
-        (neither when run_dir is None: an arm outside any run folder)."""
+        (neither when run_dir is None: an arm outside any run folder). The loop's flight log
+        goes to RUN/faults/ on every safety fault (unless the loop has a fault_dir already)."""
+        if run_dir is not None and loop.fault_dir is None:
+            loop.fault_dir = Path(run_dir) / "faults"
         if run_dir is None:
             return cls(loop, targets, index=index, emit=emit, arm=arm, should_stop=should_stop)
         return cls(loop, targets, index=index, emit=emit, arm=arm, should_stop=should_stop,

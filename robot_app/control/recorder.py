@@ -1,9 +1,23 @@
-"""Flight recorder: the last N ticks (state, command, what the safety layer did)."""
+"""Flight recorder: the last N ticks (state, command, what the safety layer did).
+
+On a safety fault the control loop writes them to a JSON file (`write_fault_log`):
+
+    {"fault": kind, "reason": ..., "wall_time": ISO 8601, "stamp": monotonic s,
+     "state": the newest reading, "counters": {...}, "entries": [oldest .. newest tick]}
+
+each entry a FlightEntry (SI units; NaN and inf written as null, so any JSON reader takes it).
+"""
 
 from __future__ import annotations
 
+import datetime
+import json
+import math
+import os
+import re
 from collections import deque
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -59,3 +73,48 @@ def _requested(tau_policy) -> tuple[float, ...]:
         return (float("nan"),) * arr.size
     except Exception:  # noqa: BLE001 - the log must never fail on what a policy returned
         return (float("nan"),)
+
+
+def _plain(value):
+    """JSON-able: tuples and arrays as lists, numpy scalars as numbers, NaN and inf as None."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def state_record(state) -> dict | None:
+    """A JointState as plain numbers (None for no state)."""
+    if state is None:
+        return None
+    return _plain({"stamp": state.stamp, "robot_time": state.robot_time, "q": state.q,
+                   "qd": state.qd, "tau_measured": state.tau, "faults": state.faults})
+
+
+def write_fault_log(folder: str | Path, kind: str, reason: str, entries: list[dict],
+                    **extra) -> Path:
+    """Write FOLDER/<UTC time>-<kind>.json (see the module docstring) and return its path; a
+    second file of the same name gets -2, -3, ... Raises OSError when it cannot be written."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    now = datetime.datetime.now(datetime.timezone.utc)
+    slug = re.sub(r"[^a-z0-9_]+", "_", (kind or "fault").lower()).strip("_") or "fault"
+    stem = f"{now.strftime('%Y%m%dT%H%M%S.%fZ')}-{slug}"
+    path, n = folder / f"{stem}.json", 1
+    while path.exists():
+        n += 1
+        path = folder / f"{stem}-{n}.json"
+    record = {"fault": slug, "reason": reason, "wall_time": now.isoformat(), **extra,
+              "entries": entries}
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(_plain(record), f, indent=1, allow_nan=False)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path

@@ -33,6 +33,10 @@ class Backend(ABC):
     """Base of every backend. Subclasses implement the `_underscored` hooks only."""
 
     name = "backend"
+    # True for a simulator whose physics advances only when the loop commands it (MuJoCo): its
+    # state cannot go stale while the process waits for the CPU, so the safety layer's
+    # state-age check (wall time) does not apply; False for a real arm, whose physics goes on.
+    physics_waits_for_commands = False
 
     def __init__(self) -> None:
         self.state = BackendState.DISCONNECTED

@@ -38,6 +38,7 @@ class MujocoBackend(Backend):
     """
 
     name = "mujoco"
+    physics_waits_for_commands = True  # the simulation steps only on the loop's command
 
     def __init__(self, task: Task, *, pacing: str = "realtime", time_scale: float = 1.0,
                  watchdog_s: float = 0.25) -> None:

@@ -6,6 +6,17 @@ through `filter()` (or `hold()`), which never raises on a bad policy output: a w
 non-finite command latches a fault and sends zero torque. A wrong-shaped JointState or points
 array is a programming error: it latches a fault too, then raises SafetyError.
 
+Two checks of the arm's data besides the pipeline:
+- a command is built only from a state younger than limits.max_state_age_s (its `stamp` vs
+  `now`): an older (or future-stamped) state gets zero torque, stage "stale_state". This is a
+  hold, not a latch: the loop was late, the data is not wrong, and the next fresh state is used
+  again (ramping up from zero). The drives' command watchdog covers a loop that stops.
+- `check_torque(state)`, on every reading: a measured torque outside the envelope of the
+  recent commands (see SafetyLimits) in torque_mismatch_periods consecutive readings latches a
+  fault of the arm ("torque_mismatch"): a drive applies a torque we did not command.
+Each latched fault has a kind (`fault_kind`): policy_output, joint_state, torque_mismatch,
+internal; the control loop names its flight-log files after it.
+
 Forced zero torque (e-stop, fault) is sent at once, not rate-limited, with enable=False (the
 drives are asked to disable; the PR2 arm is counterbalanced, so zero torque holds it).
 """
@@ -13,6 +24,7 @@ drives are asked to disable; the PR2 arm is counterbalanced, so zero torque hold
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -21,21 +33,31 @@ import numpy as np
 from robot_app.errors import SafetyError
 from robot_app.safety import pipeline
 from robot_app.safety.limits import SafetyLimits
-from robot_app.types import N_JOINTS, N_POINTS, JointState, SafeCommand, seal_command
+from robot_app.types import (ARM_JOINT_NAMES, N_JOINTS, N_POINTS, JointState, SafeCommand,
+                             seal_command)
 
 _COUNTERS = (*pipeline.STAGE_NAMES, "watchdog_trips", "holds", "estops", "faults", "zeroed",
-             "commands")
+             "commands", "stale_states", "torque_mismatches")
+# Commands whose envelope a measured torque is checked against: the newest and the two before,
+# as a state read at one tick may have been measured before the last one or two commands
+# reached a drive (a drive thread late under load; a real drive publishing on its own clock).
+RECENT_COMMANDS = 3
 
 
 class SafetyLayer:
     """Filters every command to the arm. Times (`now`) are seconds on a monotonic clock."""
 
-    def __init__(self, limits: SafetyLimits, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, limits: SafetyLimits, clock: Callable[[], float] = time.monotonic, *,
+                 check_state_age: bool = True) -> None:
+        """check_state_age: False for a backend whose physics waits for the commands (a
+        simulator: Backend.physics_waits_for_commands), where a state's wall-clock age says
+        nothing about the arm (a loaded CPU would otherwise zero torques at random)."""
         if not isinstance(limits, SafetyLimits):
             raise SafetyError(f"SafetyLayer needs SafetyLimits, got {type(limits).__name__}; "
                               "build them with SafetyLimits.from_task(task, calibration)")
         self.limits = limits
         self._clock = clock
+        self.check_state_age = check_state_age
         self._last = np.zeros(N_JOINTS)  # N·m, last command sent
         self._last.flags.writeable = False
         self._last_time: float | None = None  # s, when it was built
@@ -46,6 +68,12 @@ class SafetyLayer:
         # an episode boundary may clear it (clear_policy_fault). Any fault of the arm itself (a
         # stale joint, a drive fault, a bad state) stays latched until the operator's reset().
         self._fault_from_policy = False
+        self._fault_kind = ""
+        # The newest commands sent, oldest first ((7,) N·m each): a measured torque is checked
+        # against their envelope (a state may predate the newest commands' arrival).
+        self._recent: deque[np.ndarray] = deque([self._last], maxlen=RECENT_COMMANDS)
+        self._mismatch_run = np.zeros(N_JOINTS, dtype=int)  # consecutive disagreeing readings
+        self._checked_time: float | None = None  # robot_time of the newest reading checked
         self._counters = dict.fromkeys(_COUNTERS, 0)
 
     # -- status --------------------------------------------------------------------------------
@@ -61,6 +89,12 @@ class SafetyLayer:
     def hardware_faulted(self) -> bool:
         """A fault of the arm or its data (not only a bad policy output) is latched."""
         return self.faulted and not self._fault_from_policy
+
+    @property
+    def fault_kind(self) -> str:
+        """What latched: "estop" while e-stopped, else the fault's kind (policy_output,
+        joint_state, torque_mismatch, internal), "" when nothing is latched."""
+        return "estop" if self._estop_reason else self._fault_kind
 
     @property
     def reason(self) -> str:
@@ -97,6 +131,18 @@ class SafetyLayer:
         last = np.zeros(N_JOINTS)
         last.flags.writeable = False
         self._last, self._last_time, self._last_fresh_time = last, None, None
+        self._recent.clear()
+        self._recent.append(last)
+        self._mismatch_run[:] = 0
+
+    def unsent(self) -> None:
+        """The last command was not written (the backend was not ACTIVE: its drives output
+        zero torque): compare measured torques, and rate-limit, from zero again."""
+        last = np.zeros(N_JOINTS)
+        last.flags.writeable = False
+        self._last = last
+        self._recent.clear()
+        self._recent.append(last)
 
     def reset(self) -> dict[str, str]:
         """Clear the e-stop and the fault; return the reasons cleared ("" where none was).
@@ -104,8 +150,9 @@ class SafetyLayer:
         The next command ramps up from the zero torque sent meanwhile (rate limit).
         """
         cleared = {"estop": self._estop_reason, "fault": self._fault_reason}
-        self._estop_reason = self._fault_reason = ""
+        self._estop_reason = self._fault_reason = self._fault_kind = ""
         self._fault_from_policy = False
+        self._mismatch_run[:] = 0
         return cleared
 
     def clear_policy_fault(self) -> str:
@@ -115,13 +162,16 @@ class SafetyLayer:
         if not (self._fault_reason and self._fault_from_policy):
             return ""
         cleared, self._fault_reason, self._fault_from_policy = self._fault_reason, "", False
+        self._fault_kind = ""
         return cleared
 
-    def _latch_fault(self, reason: str, *, from_policy: bool = False) -> None:
+    def _latch_fault(self, reason: str, *, from_policy: bool = False,
+                     kind: str = "joint_state") -> None:
         if not self._fault_reason:  # keep the first cause
             self._counters["faults"] += 1
             self._fault_reason = reason
             self._fault_from_policy = from_policy
+            self._fault_kind = "policy_output" if from_policy else kind
         elif not from_policy:
             self._fault_from_policy = False  # the arm faulted too: the operator must reset
 
@@ -144,6 +194,11 @@ class SafetyLayer:
         tau = self._read_torques(torques)
         if tau is None:
             return self._zero(now, ("finite",))
+        if not np.isfinite(tau).all():  # a bad policy output latches, stale state or not
+            return self._policy_not_finite(now)
+        stale = self._stale(state, now)
+        if stale:
+            return self._zero(now, ("stale_state",), stale)
         if fresh:
             self._last_fresh_time = now
         elif self._last_fresh_time is None or not now - self._last_fresh_time < self.limits.watchdog_s:
@@ -152,10 +207,13 @@ class SafetyLayer:
         ctx = pipeline.StageContext(q, qd, points, self._last, self.limits)
         out, stages = pipeline.run(tau, ctx)
         if stages and stages[0] == "finite":
-            self._latch_fault("policy torques are not finite (NaN or inf); check the policy "
-                              "output and its inputs", from_policy=True)
-            return self._zero(now, stages)
+            return self._policy_not_finite(now)
         return self._send(out, stages, now)
+
+    def _policy_not_finite(self, now: float) -> SafeCommand:
+        self._latch_fault("policy torques are not finite (NaN or inf); check the policy "
+                          "output and its inputs", from_policy=True)
+        return self._zero(now, ("finite",))
 
     def check_state(self, state: JointState) -> bool:
         """Latch a fault at once for a reading with faults or non-finite values (the control
@@ -165,6 +223,42 @@ class SafetyLayer:
         self._read_state(state)
         return not (self.faulted and not faulted_before) and state.ok
 
+    def check_torque(self, state: JointState) -> bool:
+        """Compare the measured torques (state.tau, N·m) with the commands sent; the control
+        loop calls this once per reading while the backend is ACTIVE. A joint whose measured
+        torque lies outside the envelope of the last RECENT_COMMANDS commands (a state may
+        predate the newest commands' arrival: drives publish on their own clock) by more than
+        limits.torque_tolerance_nm, in limits.torque_mismatch_periods consecutive new readings,
+        latches a fault of the arm (kind "torque_mismatch"). A reading whose robot_time did not
+        advance (no new measurement), with faults (they latch on their own) or without a
+        measured torque (NaN: no torque sensing) counts nothing. True while no such fault is
+        latched."""
+        try:
+            tau = np.asarray(state.tau, dtype=np.float64)
+            robot_time = float(state.robot_time)
+        except (AttributeError, TypeError, ValueError):
+            return True
+        if (tau.shape != (N_JOINTS,) or state.faults or not np.isfinite(tau).all()
+                or robot_time == self._checked_time):
+            return not self._fault_kind == "torque_mismatch"
+        self._checked_time = robot_time
+        tolerance = self.limits.torque_tolerance_nm
+        recent = np.array(self._recent)
+        off = (tau < recent.min(axis=0) - tolerance) | (tau > recent.max(axis=0) + tolerance)
+        self._mismatch_run = np.where(off, self._mismatch_run + 1, 0)
+        self._counters["torque_mismatches"] += int(off.any())
+        bad = np.flatnonzero(self._mismatch_run >= self.limits.torque_mismatch_periods)
+        if bad.size:
+            joints = "; ".join(f"{ARM_JOINT_NAMES[j]}: measured {tau[j]:+.3f} N·m, commanded "
+                               f"{self._last[j]:+.3f} N·m" for j in bad)
+            self._latch_fault(f"measured torque disagrees with the command in "
+                              f"{self.limits.torque_mismatch_periods} readings ({joints}; "
+                              f"tolerance {', '.join(f'{tolerance[j]:.2f}' for j in bad)} N·m): a "
+                              "drive applies a torque we did not command (a second commander, "
+                              "a drive fault or a wrong calibration); check the drive and its "
+                              "wiring before the reset", kind="torque_mismatch")
+        return not self._fault_kind == "torque_mismatch"
+
     def hold(self, state: JointState, now: float | None = None) -> SafeCommand:
         """A damping hold, -velocity_damping * qd, clamped and rate-limited: the command for
         reset pauses and while no policy is running. Zero torque if e-stopped or faulted."""
@@ -172,6 +266,9 @@ class SafetyLayer:
         q, qd = self._read_state(state)
         if self._estop_reason or self._fault_reason:
             return self._zero(now, ("estop",) if self._estop_reason else ("fault",))
+        stale = self._stale(state, now)
+        if stale:
+            return self._zero(now, ("stale_state",), stale)
         self._counters["holds"] += 1
         return self._hold(q, qd, now, "hold")
 
@@ -188,7 +285,8 @@ class SafetyLayer:
         # Defense in depth (libfranka's last step): the stages guarantee this, a bug must not
         # reach the drives. NaN compares False, so this also checks that tau is finite.
         if not (np.abs(tau) <= self.limits.torque_limit_nm).all():
-            self._latch_fault(f"internal: the pipeline produced {tau}; report this bug")
+            self._latch_fault(f"internal: the pipeline produced {tau}; report this bug",
+                              kind="internal")
             return self._zero(now, ("fault",))
         counters = self._counters
         for name in stages:
@@ -196,11 +294,28 @@ class SafetyLayer:
                 counters[name] += 1
         return self._record(tau, stages, "", True, now)
 
-    def _zero(self, now: float, stages: tuple[str, ...]) -> SafeCommand:
+    def _zero(self, now: float, stages: tuple[str, ...], why: str = "") -> SafeCommand:
         self._counters["zeroed"] += 1
         if "finite" in stages:
             self._counters["finite"] += 1
-        return self._record(np.zeros(N_JOINTS), stages, self.reason, False, now)
+        return self._record(np.zeros(N_JOINTS), stages, why or self.reason, False, now)
+
+    def _stale(self, state: JointState, now: float) -> str:
+        """Why the state is too old to build a command from ("" when it is fresh enough)."""
+        if not self.check_state_age:
+            return ""
+        limit = self.limits.max_state_age_s
+        try:
+            age = now - float(state.stamp)
+        except (TypeError, ValueError):
+            age = float("nan")
+        if -limit <= age <= limit:  # NaN compares False: a state without a stamp is stale
+            return ""
+        self._counters["stale_states"] += 1
+        when = (f"{age:.3f} s old" if age > 0 else
+                f"stamped {-age:.3f} s in the future (another clock?)" if age < 0 else "no stamp")
+        return (f"stale state: {when}, limit {limit:g} s; the control loop was late (or the "
+                "backend stamps states with another clock than time.monotonic())")
 
     def _record(self, tau: np.ndarray, stages: tuple[str, ...], zero_reason: str, enable: bool,
                 now: float) -> SafeCommand:
@@ -208,6 +323,7 @@ class SafetyLayer:
         last = command.torques.copy()
         last.flags.writeable = False
         self._last, self._last_time = last, now
+        self._recent.append(last)
         self._counters["commands"] += 1
         return command
 

@@ -22,6 +22,15 @@ Default numbers and why:
   so the hold slows every mode monotonically, without reversing it, in sample-and-hold at 10 Hz.
   A held object only adds inertia, which keeps this true.
 - position_margin_rad = 0.05 rad (2.9°), watchdog_periods = 2, control_period_s = 0.1 s.
+- state_timeout_s = None: a command may be built only from a state younger than
+  DEFAULT_STATE_AGE_PERIODS = 3 control periods (0.3 s at 10 Hz); an older one gets zero torque
+  (a hold, not a latch: the next fresh state is used again). The CAN driver checks each
+  joint's frame age against the calibration's tighter bus.state_timeout_s when it reads.
+- torque_mismatch: a measured joint torque outside the envelope of the last three commands
+  sent (the state may predate the newest commands' arrival at the drive) by more than
+  torque_mismatch_nm = 10 % of torque_limit_nm + 0.25 N·m (+ two torque quantization steps
+  of the CAN protocol with a calibration: gear_ratio * 2 mN·m) in torque_mismatch_periods = 3
+  consecutive new readings latches a fault: a drive applies a torque that we did not command.
 """
 
 from __future__ import annotations
@@ -46,6 +55,13 @@ DEFAULT_TORQUE_RATE_LIMIT_NM_PER_S = (100.0, 100.0, 100.0, 100.0, 30.0, 30.0, 30
 DEFAULT_DAMPING_NM_S_PER_RAD = (2.0, 3.0, 0.1, 0.4, 0.04, 0.06, 0.03)
 DEFAULT_WATCHDOG_PERIODS = 2
 DEFAULT_CONTROL_PERIOD_S = 0.1
+DEFAULT_STATE_AGE_PERIODS = 3  # control periods
+DEFAULT_TORQUE_MISMATCH_FRACTION = 0.1  # of torque_limit_nm
+DEFAULT_TORQUE_MISMATCH_FLOOR_NM = 0.25  # N·m
+DEFAULT_TORQUE_MISMATCH_PERIODS = 3  # consecutive readings
+# Motor N·m per step of JointCommand.torque and JointState.torque in models/pr2/pr2_arm.dbc
+# (a test checks it against robot_app.hal.can.frames; safety/ does not import the HAL).
+CAN_TORQUE_STEP_MOTOR_NM = 0.001
 
 _HINT = ("a NaN, inf, zero or negative limit is a config error, never 'no limit'; fix the task, "
          "the calibration or the override that gave it")
@@ -114,6 +130,9 @@ class SafetyLimits:
     control_period_s: float = DEFAULT_CONTROL_PERIOD_S  # s
     workspace_lower_m: np.ndarray | None = None  # (3,) m, base frame; None: no workspace box
     workspace_upper_m: np.ndarray | None = None  # (3,) m, base frame
+    state_timeout_s: float | None = None  # s, oldest state for a command; None: 3 periods
+    torque_mismatch_nm: np.ndarray | None = None  # N·m, measured vs commanded; None: the default
+    torque_mismatch_periods: int = DEFAULT_TORQUE_MISMATCH_PERIODS  # consecutive readings
 
     # Derived once here so that the hot path only compares and clips.
     upper_guard_rad: np.ndarray = field(init=False, repr=False)  # upper - margin
@@ -122,6 +141,8 @@ class SafetyLimits:
     limit_damping_saturation_rad_s: np.ndarray = field(init=False, repr=False)
     velocity_damping_saturation_rad_s: np.ndarray = field(init=False, repr=False)
     watchdog_s: float = field(init=False, repr=False)
+    max_state_age_s: float = field(init=False, repr=False)  # s, state_timeout_s or 3 periods
+    torque_tolerance_nm: np.ndarray = field(init=False, repr=False)  # (7,) N·m, mismatch limit
 
     def __post_init__(self) -> None:
         def put(name: str, value: Any) -> None:
@@ -173,6 +194,24 @@ class SafetyLimits:
         put("velocity_damping_saturation_rad_s",
             frozen(self.torque_limit_nm / self.velocity_damping_nm_s_per_rad))
         put("watchdog_s", self.watchdog_periods * self.control_period_s)
+        # None stays None in the field (so replace() derives it again from the new limits);
+        # the values the layer uses are the derived max_state_age_s and torque_tolerance_nm.
+        timeout = (DEFAULT_STATE_AGE_PERIODS * self.control_period_s
+                   if self.state_timeout_s is None else self.state_timeout_s)
+        put("max_state_age_s", _positive_scalar("state_timeout_s", timeout, "s"))
+        if self.torque_mismatch_nm is None:
+            mismatch = frozen(DEFAULT_TORQUE_MISMATCH_FRACTION * self.torque_limit_nm
+                              + DEFAULT_TORQUE_MISMATCH_FLOOR_NM)
+        else:
+            mismatch = _joint_array("torque_mismatch_nm", self.torque_mismatch_nm)
+            put("torque_mismatch_nm", mismatch)
+        _positive("torque_mismatch_nm", mismatch, "N·m")
+        put("torque_tolerance_nm", mismatch)
+        periods = self.torque_mismatch_periods
+        if isinstance(periods, bool) or not isinstance(periods, (int, np.integer)) or periods < 1:
+            raise SafetyError(f"SafetyLimits.torque_mismatch_periods must be a whole number >= 1 "
+                              f"(consecutive readings), got {periods!r}")
+        put("torque_mismatch_periods", int(periods))
 
     @property
     def has_workspace(self) -> bool:
@@ -190,8 +229,9 @@ class SafetyLimits:
         torque_limit_nm = min(task, calibration, URDF effort); velocity_limit_rad_s =
         min(calibration, URDF velocity); positions from the URDF; control_period_s from the task.
         Overrides of those limits can only tighten them (elementwise min, or max for
-        position_lower_rad); any other field is replaced. Raises SafetyError on an unknown
-        override or an invalid value.
+        position_lower_rad); any other field is replaced. With a calibration the default
+        torque_mismatch_nm also allows the CAN protocol's quantization (see the module doc).
+        Raises SafetyError on an unknown override or an invalid value.
         """
         allowed = {f.name for f in dataclasses.fields(cls) if f.init}
         unknown = sorted(set(overrides) - allowed)
@@ -219,4 +259,11 @@ class SafetyLimits:
             if name in tighten:  # NaN propagates through min/max and is refused below
                 value = tighten[name](values[name], _joint_array(name, value))
             values[name] = value
+        if calibration is not None and "torque_mismatch_nm" not in overrides:
+            # + one quantization step for the command and one for the measured torque, in
+            # joint N·m (a drive's torque step is gear_ratio times its motor step)
+            values["torque_mismatch_nm"] = (
+                DEFAULT_TORQUE_MISMATCH_FRACTION * np.asarray(values["torque_limit_nm"], float)
+                + DEFAULT_TORQUE_MISMATCH_FLOOR_NM
+                + 2 * CAN_TORQUE_STEP_MOTOR_NM * np.asarray(calibration.gear_ratios, float))
         return cls(**values)

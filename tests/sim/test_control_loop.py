@@ -105,3 +105,42 @@ def test_a_paced_loop_holds_its_rate_and_counts_its_periods():
     # overran its deadline the periods hold the rate. A starved CPU overruns, and says so.
     if timing["overruns"] == 0:
         assert timing["period_ms_median"] == pytest.approx(10.0, abs=3.0)
+
+
+def test_a_policy_slower_than_the_state_age_limit_gets_zero_torque_for_that_tick():
+    import time
+
+    task, backend, loop = make_loop()
+    loop.start()
+    limit = loop.safety.limits.max_state_age_s
+
+    def slow(observation):  # the state this command is built from ages while it thinks
+        time.sleep(1.5 * limit)
+        return np.full(7, 0.5)
+
+    record = loop.tick(slow)
+    assert record.command.stages == ("stale_state",) and not np.any(record.command.torques)
+    assert "stale state" in record.command.zero_reason and not record.command.enable
+    assert not loop.safety.faulted and loop.safety.counters["stale_states"] == 1  # a hold
+    assert not np.any(backend.sim.data.ctrl)  # zero torque reached the arm
+
+
+def test_a_mujoco_arm_applying_other_torques_than_commanded_latches_a_named_fault():
+    task, backend, loop = make_loop()
+    loop.start()
+    limits = loop.safety.limits
+    for _ in range(3):  # agreeing: MuJoCo applies what it is given
+        loop.tick(lambda observation: np.full(7, 0.2))
+    assert not loop.safety.faulted
+    real_step = backend.sim.step
+    backend.sim.step = lambda torques, n_steps=None: real_step(torques + np.eye(7)[2], n_steps)
+    ticks, record = 0, None
+    while not loop.safety.faulted:
+        record = loop.tick(lambda observation: np.full(7, 0.2))
+        ticks += 1
+    # counted in readings, not in time: the first faulty torque is read at the next tick, and
+    # the tick whose reading makes it N sends zero torque already
+    assert ticks == 1 + limits.torque_mismatch_periods and not np.any(record.command.torques)
+    assert loop.safety.fault_kind == "torque_mismatch" and loop.fault_latched
+    assert "l_upper_arm_roll_joint: measured" in loop.safety.reason
+    assert not np.any(loop.tick(lambda observation: np.full(7, 0.2)).command.torques)

@@ -157,3 +157,21 @@ def test_gym_make_with_the_module_prefix_registers_the_envs_in_a_fresh_interpret
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "(23,)"
+
+
+def test_a_simulated_state_never_goes_stale_while_the_process_waits_for_the_cpu():
+    """MuJoCo's physics advances only on the loop's commands, so a state read 0.45 s ago (a
+    descheduled process on a loaded machine) is still the arm's state: no stale-state zero
+    torque, which made simulated runs depend on CPU load. A real arm's layer checks the age."""
+    import time
+
+    env = PR2Env("reach", pacing="fast")
+    try:
+        assert env.backend.physics_waits_for_commands and not env.safety.check_state_age
+        env.reset(seed=0)
+        time.sleep(1.5 * env.safety.limits.max_state_age_s)  # older than the CAN arm allows
+        _, _, _, _, info = env.step(np.full(7, 0.5))
+        assert info["safety"]["zero_reason"] == "" and np.any(info["torque_sent"] != 0)
+        assert env.safety.counters["stale_states"] == 0
+    finally:
+        env.close()

@@ -90,14 +90,17 @@ def test_the_same_torques_give_the_same_trajectory_in_mujoco_and_over_can_in_loc
         backend.activate()
         safety_direct = SafetyLayer(SafetyLimits.from_task(TASK, cal))
         safety_can = SafetyLayer(SafetyLimits.from_task(TASK, cal))
-        state_direct, state_can = direct.read(), backend.read()
+        state_can, state_direct = backend.read(), direct.read()
         for tau in torques:
             command_direct = safety_direct.filter(tau, state_direct)
             command_can = safety_can.filter(tau, state_can)
             assert command_direct.stages == () and command_can.stages == ()  # sent unchanged
             direct.write(command_direct)
             backend.write(command_can)
-            state_direct, state_can = direct.read(), backend.read()
+            # the CAN read first: it waits for the drives' answer, which a loaded machine can
+            # delay beyond the safety layer's state age limit, and the direct state is read
+            # after it, so neither state is old when its command is built
+            state_can, state_direct = backend.read(), direct.read()
             assert state_can.ok, state_can.faults
             # Rounding to the DBC's state steps (half a motor step each) is the only difference.
             position_error = np.abs(state_can.q - state_direct.q)
@@ -286,3 +289,29 @@ def test_a_hil_session_reports_ticks_round_trips_counters_and_finite_timing():
     assert report["injected"] == dict.fromkeys(FAULT_KINDS, 0)
     assert {"faulted", "reason", "zeroed", "commands"} <= set(report["safety"])
     assert report["safety"]["commands"] == report["ticks"]
+
+
+# -- the E-STOP on the wire (issue 14: request -> first zero-torque frame <= one period) --------
+@pytest.mark.parametrize("request_at, channel", [("policy", "signals"), ("between", "flag")])
+def test_an_estop_request_makes_the_next_command_set_on_the_bus_zero_torque(request_at, channel):
+    from robot_app.hil import estop_latency
+
+    report = estop_latency(trials=2, request=request_at, channel=channel)
+    for trial in report["trials"]:
+        # counted in frames and ticks: not one non-zero command set reached the bus after the
+        # request; a request during a tick zeroes that tick's command, one between two ticks
+        # the next one
+        assert trial["nonzero_sets_after_request"] == 0, trial
+        assert trial["ticks_begun_after_request"] == (0 if request_at == "policy" else 1)
+        assert trial["latency_ms"] >= 0
+
+
+def test_an_estop_at_any_instant_reaches_the_bus_within_one_control_tick():
+    from robot_app.hil import estop_latency
+
+    report = estop_latency(trials=3, request="timer", seed=3)
+    # at most the command already past its guard when the request came is sent non-zero, and
+    # the next tick's is zero: within one control period (bench_control.py measures it in ms)
+    assert report["nonzero_sets_after_request"] <= 1
+    assert report["ticks_begun_after_request"] <= 1
+    assert report["period_ms"] == pytest.approx(TASK.control_period_s * 1e3)

@@ -211,3 +211,34 @@ def test_the_operator_estop_also_trips_the_drives_own_latched_estop():
             assert not np.any(arm.node.applied_torques) and env.safety.estopped
         finally:
             env.close()
+
+
+def test_a_drive_applying_another_torque_than_commanded_is_a_latched_named_fault():
+    # issue 14: "a measured torque that disagrees with the commanded one for more than N
+    # periods is a fault". The drives report what they apply in every JointState frame.
+    with simulated_can_arm(TASK, mode="lockstep", state_timeout_s=0.3) as arm:
+        backend = arm.backend
+        env = PR2Env(TASK, backend=backend, reset_mode="physical", calibration=backend.calibration)
+        try:
+            env.reset(seed=0)
+            for _ in range(3):
+                assert not env.step(np.zeros(7))[2]  # the drives apply what we command
+            periods = env.safety.limits.torque_mismatch_periods
+            arm.node.torque_error_nm[1] = 3.0  # the shoulder-lift drive pushes 3 N·m extra
+            steps = 0
+            while not env.step(np.zeros(7))[2]:
+                steps += 1
+                assert steps < periods, "the disagreement went on without a fault"
+            assert steps + 1 == periods  # one reading per step: the N-th latched it
+            assert env.loop.fault_latched and env.safety.fault_kind == "torque_mismatch"
+            assert "l_shoulder_lift_joint: measured +3" in env.safety.reason
+            wait_until(lambda: not np.any(arm.node.applied_torques),
+                       what="the drives at zero torque (output off)")
+            with pytest.raises(FaultLatched, match="measured torque disagrees"):
+                env.reset(seed=1)  # an episode boundary clears nothing
+            arm.node.torque_error_nm[1] = 0.0  # the drive mended
+            env.clear_estop()  # the operator's reset
+            env.reset(seed=2)
+            assert not env.step(np.zeros(7))[2] and not env.loop.fault_latched
+        finally:
+            env.close()

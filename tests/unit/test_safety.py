@@ -32,15 +32,17 @@ def middle_q() -> np.ndarray:
     return q
 
 
-def state(q=None, qd=None, faults=()) -> JointState:
+def state(q=None, qd=None, faults=(), at: float = 0.0) -> JointState:
+    """A reading taken at monotonic time `at` (s): pass the `now` of the command built from
+    it, so the state is fresh (the layer zeroes commands built from old states)."""
     q = middle_q() if q is None else np.asarray(q, float)
     qd = np.zeros(N_JOINTS) if qd is None else np.asarray(qd, float)
-    return JointState(q, qd, np.zeros(N_JOINTS), 0.0, 0.0, tuple(faults))
+    return JointState(q, qd, np.zeros(N_JOINTS), at, at, tuple(faults))
 
 
 def ramp_up(layer: SafetyLayer, tau: np.ndarray, steps: int = 20) -> np.ndarray:
     for k in range(steps):
-        out = layer.filter(tau, state(), now=0.1 * k).torques
+        out = layer.filter(tau, state(at=0.1 * k), now=0.1 * k).torques
     return out
 
 
@@ -61,7 +63,8 @@ def test_any_torques_in_any_finite_state_give_finite_torques_within_the_limits(s
     layer = SafetyLayer(lim)
     previous = np.zeros(N_JOINTS)
     for k, (tau, q, qd) in enumerate(steps):
-        command = layer.filter(np.array(tau), state(q, qd), points=np.full(9, 0.5), now=0.1 * k)
+        command = layer.filter(np.array(tau), state(q, qd, at=0.1 * k), points=np.full(9, 0.5),
+                               now=0.1 * k)
         out = command.torques
         assert command.sealed and out.shape == (N_JOINTS,) and np.isfinite(out).all()
         assert (np.abs(out) <= lim.torque_limit_nm).all()
@@ -78,14 +81,14 @@ def test_a_nan_torque_gives_zero_torque_and_a_fault_that_stays_until_reset():
     ramp_up(layer, np.full(N_JOINTS, 0.5))
     bad = np.full(N_JOINTS, 0.5)
     bad[3] = np.nan
-    command = layer.filter(bad, state(), now=10.0)
+    command = layer.filter(bad, state(at=10.0), now=10.0)
     assert (command.torques == 0).all() and command.stages == ("finite",)
     assert layer.faulted and "not finite" in command.zero_reason
     for k in range(20):
-        later = layer.filter(np.full(N_JOINTS, 0.5), state(), now=10.1 + 0.1 * k)
+        later = layer.filter(np.full(N_JOINTS, 0.5), state(at=10.1 + 0.1 * k), now=10.1 + 0.1 * k)
         assert (later.torques == 0).all() and later.zero_reason
     assert "not finite" in layer.reset()["fault"] and not layer.faulted
-    assert (layer.filter(np.full(N_JOINTS, 0.5), state(), now=20.0).torques == 0.5).all()
+    assert (layer.filter(np.full(N_JOINTS, 0.5), state(at=20.0), now=20.0).torques == 0.5).all()
     assert layer.counters["faults"] == 1 and layer.counters["finite"] == 1
 
 
@@ -105,10 +108,10 @@ def test_an_estop_sends_zero_at_once_and_stays_latched_until_reset():
     assert np.allclose(full, lim.torque_limit_nm)  # far more than one rate-limit step from zero
     assert (layer.estop("operator pressed the button", now=5.0).torques == 0).all()
     for k in range(50):
-        command = layer.filter(lim.torque_limit_nm, state(), now=5.1 + 0.1 * k)
+        command = layer.filter(lim.torque_limit_nm, state(at=5.1 + 0.1 * k), now=5.1 + 0.1 * k)
         assert (command.torques == 0).all() and "operator" in command.zero_reason
     assert layer.estopped and layer.reset() == {"estop": "operator pressed the button", "fault": ""}
-    after = layer.filter(lim.torque_limit_nm, state(), now=20.0).torques
+    after = layer.filter(lim.torque_limit_nm, state(at=20.0), now=20.0).torques
     assert np.allclose(after, lim.max_step_nm)  # ramps up again from zero
 
 
@@ -184,12 +187,13 @@ def test_the_watchdog_holds_with_damping_after_two_periods_without_a_fresh_comma
     layer = SafetyLayer(lim)
     tau, qd = np.full(N_JOINTS, 0.5), np.full(N_JOINTS, 0.4)
     assert layer.filter(tau, state(qd=qd), now=0.0, fresh=True).torques.tolist() == tau.tolist()
-    stale = layer.filter(tau, state(qd=qd), now=0.1, fresh=False)
+    stale = layer.filter(tau, state(qd=qd, at=0.1), now=0.1, fresh=False)
     assert stale.torques.tolist() == tau.tolist() and layer.counters["watchdog_trips"] == 0
-    tripped = layer.filter(tau, state(qd=qd), now=0.2, fresh=False)
+    tripped = layer.filter(tau, state(qd=qd, at=0.2), now=0.2, fresh=False)
     assert tripped.stages == ("watchdog",) and layer.counters["watchdog_trips"] == 1
     assert np.allclose(tripped.torques, -lim.velocity_damping_nm_s_per_rad * 0.4)
-    assert layer.filter(tau, state(qd=qd), now=0.3, fresh=True).torques.tolist() == tau.tolist()
+    fresh_again = layer.filter(tau, state(qd=qd, at=0.3), now=0.3, fresh=True)
+    assert fresh_again.torques.tolist() == tau.tolist()
     never_fresh = SafetyLayer(lim).filter(tau, state(qd=qd), now=0.0, fresh=False)
     assert never_fresh.stages == ("watchdog",)
 
@@ -199,7 +203,7 @@ def test_hold_is_a_damping_command_within_the_torque_limit():
     layer = SafetyLayer(lim)
     fast = np.full(N_JOINTS, 1e6)
     for k in range(10):
-        command = layer.hold(state(qd=fast), now=0.1 * k)
+        command = layer.hold(state(qd=fast, at=0.1 * k), now=0.1 * k)
     assert command.stages[0] == "hold" and np.allclose(command.torques, -lim.torque_limit_nm)
     assert layer.counters["holds"] == 10 and not command.zero_reason
 
@@ -210,7 +214,7 @@ def test_the_stages_name_what_changed_the_command_in_pipeline_order():
     ramp_up(layer, -lim.torque_limit_nm)
     q = middle_q()
     q[0] = lim.position_upper_rad[0]
-    command = layer.filter(np.full(N_JOINTS, 1e300), state(q), now=5.0)
+    command = layer.filter(np.full(N_JOINTS, 1e300), state(q, at=5.0), now=5.0)
     assert command.stages == ("joint_limit", "clamp", "rate_limit")
     assert list(command.stages) == sorted(command.stages, key=STAGE_NAMES.index)
     expected = np.minimum(lim.max_step_nm - lim.torque_limit_nm, lim.torque_limit_nm)
@@ -231,7 +235,7 @@ def test_a_faulty_or_non_finite_joint_state_latches_a_fault_with_its_reason(bad,
     layer = SafetyLayer(limits())
     command = layer.filter(np.full(N_JOINTS, 0.5), state(**bad), now=0.0)
     assert (command.torques == 0).all() and layer.faulted and why in layer.reason
-    assert (layer.filter(np.full(N_JOINTS, 0.5), state(), now=0.1).torques == 0).all()
+    assert (layer.filter(np.full(N_JOINTS, 0.5), state(at=0.1), now=0.1).torques == 0).all()
 
 
 def test_a_wrong_shaped_joint_state_is_a_programming_error_that_raises_and_latches():
@@ -239,6 +243,91 @@ def test_a_wrong_shaped_joint_state_is_a_programming_error_that_raises_and_latch
     with pytest.raises(SafetyError, match=r"shape \(7,\)"):
         layer.filter(np.zeros(N_JOINTS), state(q=np.zeros(6)), now=0.0)
     assert layer.faulted
+
+
+# --- the state's age and the measured torque (issue 14, item 12) ----------------------------
+
+def test_a_command_built_from_a_state_older_than_the_limit_is_zero_torque_named_and_not_latched():
+    lim = limits()
+    assert lim.max_state_age_s == pytest.approx(3 * lim.control_period_s)  # a few periods
+    layer = SafetyLayer(lim)
+    ramp_up(layer, np.full(N_JOINTS, 0.5))
+    old = state(at=5.0 - 5.0)  # a reading taken 5 s before the command
+    for command in (layer.filter(np.full(N_JOINTS, 0.5), old, now=5.0), layer.hold(old, now=5.1)):
+        assert (command.torques == 0).all() and command.stages == ("stale_state",)
+        assert not command.enable and "stale state: 5" in command.zero_reason
+    for bad in (state(at=10.0), state(at=np.nan)):  # stamped in the future, or not at all
+        command = layer.filter(np.full(N_JOINTS, 0.5), bad, now=5.2)
+        assert (command.torques == 0).all() and command.stages == ("stale_state",)
+    assert layer.counters["stale_states"] == 4 and not layer.faulted  # a hold, not a latch
+    fresh = layer.filter(np.full(N_JOINTS, 0.5), state(at=5.3), now=5.3 + 0.9 * lim.watchdog_s)
+    assert np.allclose(fresh.torques, np.minimum(0.5, lim.max_step_nm))  # ramps up from zero
+
+
+def test_a_state_stamped_by_the_real_clock_5_s_ago_gets_no_torque():
+    import time
+
+    reading = state()
+    reading = JointState(reading.q, reading.qd, reading.tau, time.monotonic() - 5.0, 0.0)
+    command = SafetyLayer(limits()).filter(np.full(N_JOINTS, 0.5), reading)  # now: the clock
+    assert (command.torques == 0).all() and "stale state" in command.zero_reason
+
+
+class Readings:
+    """Readings with a measured torque, each one new (its robot_time advances)."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self, tau, new: bool = True) -> JointState:
+        self.t += 0.1 if new else 0.0
+        reading = state(at=self.t)
+        return JointState(reading.q, reading.qd, np.asarray(tau, float), self.t, self.t)
+
+
+def test_a_measured_torque_off_the_commands_latches_a_named_fault_after_n_readings():
+    lim = limits()
+    layer, measured = SafetyLayer(lim), Readings()
+    n = lim.torque_mismatch_periods
+    sent = [layer.filter(np.full(N_JOINTS, 0.1 + 0.4 * k), state(at=0.1 * k),
+                         now=0.1 * k).torques for k in range(3)]
+    for _ in range(2 * n):
+        assert layer.check_torque(measured(sent[-1]))  # what we commanded
+        assert layer.check_torque(measured(sent[-3]))  # late: measured before the last two
+    off = sent[-1].copy()
+    off[5] += 3 * lim.torque_tolerance_nm[5]  # the wrist-flex drive applies something else
+    for _ in range(n - 1):
+        assert layer.check_torque(measured(off)) and not layer.faulted
+    assert layer.check_torque(measured(sent[-1]))  # agreeing again restarts the count
+    for _ in range(n - 1):
+        assert layer.check_torque(measured(off))
+    for _ in range(3):  # the same measurement again (robot_time unchanged) is not counted
+        assert layer.check_torque(measured(off, new=False)) and not layer.faulted
+    assert not layer.check_torque(measured(off))
+    assert layer.hardware_faulted and layer.fault_kind == "torque_mismatch"
+    assert "l_wrist_flex_joint: measured" in layer.reason
+    assert (layer.filter(np.full(N_JOINTS, 0.5), state(at=9.0), now=9.0).torques == 0).all()
+    assert layer.clear_policy_fault() == "" and layer.faulted  # an episode boundary clears nothing
+    layer.reset()
+    assert layer.fault_kind == "" and layer.check_torque(measured(np.full(N_JOINTS, np.nan)))
+
+
+def test_the_torque_tolerance_allows_the_can_protocols_quantization_with_a_calibration():
+    from robot_app.hal.can import frames
+    from robot_app.safety import limits as limits_module
+
+    assert limits_module.CAN_TORQUE_STEP_MOTOR_NM == frames.COMMAND_TORQUE_STEP
+    assert limits_module.CAN_TORQUE_STEP_MOTOR_NM == frames.STATE_TORQUE_STEP
+    example = load_calibration("pr2_left_arm.example")
+    task = load_task("reach")
+    plain, with_cal = SafetyLimits.from_task(task), SafetyLimits.from_task(task, example)
+    assert np.allclose(with_cal.torque_tolerance_nm - 0.1 * with_cal.torque_limit_nm,
+                       plain.torque_tolerance_nm - 0.1 * plain.torque_limit_nm
+                       + 2 * 0.001 * example.gear_ratios)
+    with pytest.raises(SafetyError, match="torque_mismatch_periods"):
+        plain.replace(torque_mismatch_periods=0)
+    with pytest.raises(SafetyError, match="state_timeout_s"):
+        plain.replace(state_timeout_s=np.inf)
 
 
 # --- limits are validated data --------------------------------------------------------------

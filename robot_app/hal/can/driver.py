@@ -11,19 +11,27 @@ command for our drives that this host did not send (a second commander on the bu
 robot_app process) is named in `JointState.faults` (the old value is still returned, flagged).
 The last three are latched: they stay in every reading until deactivate() (the operator's reset).
 
+Flight log: `start_log(path)` (or the `log_path` argument) records every frame this driver
+sends and receives, error frames included, with python-can's own writers, chosen by the file's
+suffix (can.Logger: .blf BLFWriter, .asc ASCWriter, ...), until disconnect(). Received frames
+carry the bus's time stamps, sent ones the wall time of sending (time.time()); the direction is
+in each message's is_rx. Read it back with can.LogReader and decode with cantools and
+models/pr2/pr2_arm.dbc (README, "CAN flight log").
+
 Counters (`counters`): frames_received, states_received, dropped (per-joint seq gaps),
 duplicate, out_of_order, late (gap between two states of a joint > state_timeout_s), malformed
 (wrong length, undecodable, out-of-range value, unknown node id in our id range), ignored
 (valid frames not for the host), rx_errors, frames_sent, commands_sent (JointCommand frames),
 heartbeats_sent, heartbeats_withheld (the control loop was silent), saturated (values clamped to
 their DBC range before sending), send_errors, error_frames, foreign_commands (JointCommand or
-ArmControl frames this host did not send).
+ArmControl frames this host did not send), frames_logged and log_errors (the flight log).
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -39,7 +47,7 @@ RECV_POLL_S = 0.02  # s; longest the receive thread blocks before checking for s
 COUNTER_NAMES = ("frames_received", "states_received", "dropped", "duplicate", "out_of_order",
                  "late", "malformed", "ignored", "rx_errors", "frames_sent", "commands_sent",
                  "heartbeats_sent", "heartbeats_withheld", "saturated", "send_errors",
-                 "error_frames", "foreign_commands")
+                 "error_frames", "foreign_commands", "frames_logged", "log_errors")
 
 
 class CanBackend(Backend):
@@ -55,12 +63,14 @@ class CanBackend(Backend):
             Use with a lockstep simulation (SimMotorNode(mode="lockstep")).
         ready_timeout_s: how long activate() waits for all drives to report enabled and
             fault-free before raising BackendFault.
+        log_path: record the bus to this file from connect() (see the module docstring).
     """
 
     name = "can"
 
     def __init__(self, calibration: Calibration, bus: can.BusABC | None = None, *,
-                 sync_states: bool = False, ready_timeout_s: float = 0.5) -> None:
+                 sync_states: bool = False, ready_timeout_s: float = 0.5,
+                 log_path: str | Path | None = None) -> None:
         super().__init__()
         self.calibration = calibration
         self.sync_states = sync_states
@@ -77,6 +87,9 @@ class CanBackend(Backend):
         self._seq = 0  # command-set counter
         self._expect_enabled = False  # between activate() and deactivate(): DISABLED is a fault
         self._sync_after: np.ndarray | None = None  # rx counts at the last write
+        self._log_lock = threading.Lock()  # the writer is called from two threads
+        self._log_path = None if log_path is None else Path(log_path)
+        self._log = None  # a python-can writer (can.Logger) while recording
         self._reset_tables()
 
     def _reset_tables(self) -> None:
@@ -116,6 +129,60 @@ class CanBackend(Backend):
         """The newest fault bits each drive reported (DISABLED included)."""
         with self._cond:
             return {n: DriveFault(int(f)) for n, f in zip(ARM_JOINT_NAMES, self._faults)}
+
+    @property
+    def log_path(self) -> Path | None:
+        """The flight log being recorded (None when not recording)."""
+        return self._log_path if self._log is not None else None
+
+    def start_log(self, path: str | Path) -> Path:
+        """Record every frame sent and received to `path` (.blf or .asc; its folder is made)
+        from now until disconnect(); when not connected yet, from connect(). Returns the path.
+        Raises BackendError when python-can has no writer for the suffix or the file cannot be
+        opened, and BackendStateError when a log is being recorded already."""
+        path = Path(path)
+        if self._log is not None:
+            raise BackendStateError(f"can: already recording the bus to {self._log_path}; "
+                                    "disconnect() first")
+        self._log_path = path
+        if self._bus is not None:
+            self._open_log()
+        return path
+
+    def _open_log(self) -> None:
+        path = self._log_path
+        if path is None or self._log is not None:
+            return
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            writer = can.Logger(str(path))
+        except Exception as exc:  # noqa: BLE001 - python-can raises ValueError, OSError, ...
+            raise BackendError(f"can: cannot record the bus to {path} ({type(exc).__name__}: "
+                               f"{exc}); use a .blf or .asc file in a writable folder") from exc
+        with self._log_lock:
+            self._log = writer
+
+    def _close_log(self) -> None:
+        with self._log_lock:
+            writer, self._log = self._log, None
+        if writer is not None:
+            try:
+                writer.stop()  # flushes (BLF: the last compressed block) and closes the file
+            except Exception:  # noqa: BLE001 - closing must not stop a disconnect
+                self._counters["log_errors"] += 1
+
+    def _record(self, msg: can.Message) -> None:
+        """Append one frame to the flight log (if recording); never raises."""
+        if self._log is None:
+            return
+        with self._log_lock:
+            if self._log is None:
+                return
+            try:
+                self._log.on_message_received(msg)
+                self._counters["frames_logged"] += 1
+            except Exception:  # noqa: BLE001 - a full disk must not stop the arm
+                self._counters["log_errors"] += 1
 
     def deactivate(self) -> None:
         """Zero torque, disable, and forget the latched bus faults: an explicit deactivate is
@@ -160,6 +227,13 @@ class CanBackend(Backend):
                     f"up type can bitrate {bus_cfg.bitrate})") from exc
         with self._cond:
             self._reset_tables()
+        try:
+            self._open_log()
+        except BackendError:
+            if self._given_bus is None:
+                self._bus.shutdown()
+            self._bus = None
+            raise
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="can-backend-rx", daemon=True)
         self._thread.start()
@@ -205,6 +279,8 @@ class CanBackend(Backend):
         if self._bus is not None and self._given_bus is None:
             self._bus.shutdown()
         self._bus = None
+        self._close_log()
+        self._log_path = None  # one log per connection: a later connect() records nothing
 
     # -- data hooks --------------------------------------------------------------------------
     def _read(self) -> JointState:
@@ -245,9 +321,10 @@ class CanBackend(Backend):
         bus = self._bus
         if bus is None:
             raise BackendStateError("can: no bus; call connect() first")
+        msg = frame.to_can()
         with self._send_lock:
             try:
-                bus.send(frame.to_can(), timeout=self._timeout)
+                bus.send(msg, timeout=self._timeout)
             except Exception as exc:  # noqa: BLE001
                 self._counters["send_errors"] += 1
                 self._tx_error = f"send failed ({type(exc).__name__}: {exc})"
@@ -255,6 +332,10 @@ class CanBackend(Backend):
                                    f"{self.calibration.bus.channel} failed ({exc}); check the "
                                    "adapter, bus termination and wiring") from exc
             self._tx_error = ""
+            if self._log is not None:
+                msg.timestamp, msg.is_rx = time.time(), False
+                msg.channel = self.calibration.bus.channel
+                self._record(msg)
             self._counters["frames_sent"] += 1
             self._counters["saturated"] += len(frame.saturated)
             base = frame.arbitration_id & ~(frames.NODE_ID_SPAN - 1)
@@ -348,6 +429,7 @@ class CanBackend(Backend):
     def _on_frame(self, msg: can.Message, now: float) -> None:
         counters = self._counters
         counters["frames_received"] += 1
+        self._record(msg)
         if msg.is_error_frame:
             counters["error_frames"] += 1
             self._latch_bus_fault("error_frame", f"error frame received (id 0x{msg.arbitration_id:X}"

@@ -11,6 +11,8 @@ decodes JointCommand frames (motor -> joint torque with the calibration), holds 
     commands);
   - on ArmControl estop: zero torque, disabled, bit2 latched; clear_fault clears latched bits;
     bit3 is set whenever the drive is not enabled.
+  - `torque_error_nm` (a test hook, joint N·m, zero by default): a faulty drive that applies its
+    command plus this while its output is on, and reports what it applied (JointState.torque).
 
 Modes:
   - "realtime": a thread keeps physics (2 ms steps) on the wall clock and publishes the states
@@ -84,6 +86,7 @@ class SimMotorNode:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._torque = np.zeros(N_JOINTS)  # joint N·m, the held (clamped) command
+        self.torque_error_nm = np.zeros(N_JOINTS)  # joint N·m a faulty drive adds (see above)
         self._output_on = np.zeros(N_JOINTS, dtype=bool)  # the newest frame's enable bit
         self._enabled = np.zeros(N_JOINTS, dtype=bool)
         self._latched = np.zeros(N_JOINTS, dtype=int)  # WATCHDOG | ESTOP
@@ -156,7 +159,7 @@ class SimMotorNode:
     # -- drive behaviour -----------------------------------------------------------------------
     def _output(self) -> np.ndarray:
         on = self._enabled & self._output_on & (self._latched == 0)
-        return np.where(on, self._torque, 0.0)
+        return np.where(on, self._torque + self.torque_error_nm, 0.0)
 
     def _fault_bits(self) -> np.ndarray:
         bits = self._latched.copy()

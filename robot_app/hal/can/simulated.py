@@ -161,7 +161,8 @@ def sim_calibration(calibration: str | Calibration, channel: str,
 def simulated_can_arm(task: Task | str, calibration: str | Calibration = "sim", *,
                       mode: str = "realtime", inject: FaultSpec | str | None = None,
                       channel: str | None = None, faults_active: bool = True,
-                      state_timeout_s: float | None = None, **node_options) -> Iterator[SimulatedArm]:
+                      state_timeout_s: float | None = None, log_path=None,
+                      **node_options) -> Iterator[SimulatedArm]:
     """A connected CanBackend talking to started SimMotorNode drives over a virtual bus.
 
     Args:
@@ -175,6 +176,7 @@ def simulated_can_arm(task: Task | str, calibration: str | Calibration = "sim", 
         channel: the virtual channel; None picks a unique one.
         faults_active: False keeps the injector dormant until `SimulatedArm.start_faults()`.
         state_timeout_s: the driver's state timeout (s); None: see `sim_calibration`.
+        log_path: the driver records the bus to this .blf or .asc file (CanBackend.start_log).
         node_options: passed to SimMotorNode (watchdog_s, state_rate_hz).
 
     Yields a SimulatedArm, which unpacks as (backend, node); the backend is connected (not
@@ -205,7 +207,7 @@ def simulated_can_arm(task: Task | str, calibration: str | Calibration = "sim", 
         node = SimMotorNode(task, cal, node_bus, mode=mode, **node_options)
         stack.callback(node.stop)
         node.start()
-        backend = CanBackend(cal, tap, sync_states=(mode == "lockstep"))
+        backend = CanBackend(cal, tap, sync_states=(mode == "lockstep"), log_path=log_path)
         arm = SimulatedArm(backend, node, channel, fault_bus, tap)
         if fault_bus is not None and not faults_active:
             arm._hold_faults()  # before the first frame reaches the driver
