@@ -11,11 +11,15 @@
         tb/                 the same scalars for TensorBoard (`tensorboard --logdir runs`)
         checkpoints/        model.pt (ensemble, normalisers, Adam, early stopping), policy.pt
         data/               the journal: every collected trajectory, one .npz each (the buffer)
+        data/quarantine/    trajectories set aside (NaN, wrong shape), and quarantine.jsonl: why
         params/             the live parameter blocks of the servers (scratch; safe to delete)
         eval/               what `robot-app eval` writes: episode video, learning-curve plot
 
 Checkpoints hold tensors and plain values only and are read with torch.load(weights_only=True),
-so loading a run folder never runs pickled code.
+so loading a run folder never runs pickled code. Every file is written to NAME.tmp, fsynced,
+renamed, and its folder fsynced (the rename is durable too); a run removes the .tmp leftovers
+of a killed process when it takes the folder's lock. A resume checks every file it will read
+before a worker starts (robot_app.learning.run_checks).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import fcntl
 import json
 import math
 import os
+import shlex
 import time
 from pathlib import Path
 
@@ -36,6 +41,16 @@ from robot_app.errors import BadInput
 LOCK_NAME = ".lock"
 LOCK_WAIT_S = 1.0  # a reader holds the lock shared for microseconds: retry this long first
 LIVE_STATES = ("starting", "running")  # what status.json says while its process is alive
+# what a resume does without a checkpoint that was moved away
+CHECKPOINT_CONSEQUENCE = {
+    "model.pt": "a resume then trains a new ensemble on every trajectory of the journal",
+    "policy.pt": "a resume then starts from a new initial policy (the journal is kept); "
+                 "`robot-app eval` needs a policy checkpoint",
+    "success.pt": "the run then delivers (and eval and resume use) whichever of best.pt and "
+                  "policy.pt remains",
+    "best.pt": "the run then delivers (and eval and resume use) whichever of success.pt and "
+               "policy.pt remains",
+}
 
 
 class RunError(BadInput):
@@ -169,6 +184,41 @@ def save_checkpoint(path: str | Path, state: dict) -> None:
         handle.flush()
         os.fsync(handle.fileno())
     os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+def fsync_dir(folder: str | Path) -> None:
+    """fsync a folder, so that a rename (or a new file) in it survives a power loss: fsyncing
+    the file makes its bytes durable, but the entry that names it lives in the folder."""
+    fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+TMP_FOLDERS = (".", "checkpoints", "data", "eval")  # where a run folder's atomic writes land
+
+
+def remove_tmp_files(run_dir: str | Path) -> list[Path]:
+    """Delete the `*.tmp` leftovers of atomic writes cut short (a SIGKILL or power loss between
+    the write and its rename) in a run folder; the files they were to replace are intact.
+    Call only while holding the folder's lock: a live run's .tmp files are writes in progress.
+    Returns what was removed."""
+    removed = []
+    for sub in TMP_FOLDERS:
+        for path in sorted((Path(run_dir) / sub).glob("*.tmp")):
+            if path.is_file():
+                path.unlink()
+                removed.append(path)
+    return removed
+
+
+def damaged_message(path: Path, problem: str, consequence: str, move: str | None = None) -> str:
+    """The one message for a damaged file in a run folder: which file, what is wrong, the
+    command that moves it away (default: to PATH.damaged), and what happens without it."""
+    move = move or f"mv {shlex.quote(str(path))} {shlex.quote(str(path) + '.damaged')}"
+    return f"{path} is damaged: {problem}. Move it away (`{move}`) and try again: {consequence}"
 
 
 def load_checkpoint(path: str | Path) -> dict:
@@ -179,17 +229,24 @@ def load_checkpoint(path: str | Path) -> dict:
     try:
         return torch.load(path, weights_only=True, map_location="cpu")
     except Exception as exc:
-        raise RunError(f"checkpoint {path} is unreadable ({type(exc).__name__}: {exc}); it is "
-                       f"not a robot_app checkpoint or it is damaged") from exc
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise RunError(damaged_message(
+            path, f"the checkpoint is unreadable ({type(exc).__name__}: {first}; cut short, "
+                  f"or not a robot_app checkpoint)",
+            CHECKPOINT_CONSEQUENCE.get(path.name, "the run goes on without it"))) from exc
 
 
 def write_json(path: Path, value: dict) -> None:
     """Atomically, as strict JSON: NaN and infinities (e.g. a success time not reached yet)
     are written as null, which every JSON parser (jq, a browser's JSON.parse) accepts."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(finite_or_null(value), indent=2, default=_jsonable,
-                              allow_nan=False))
+    text = json.dumps(finite_or_null(value), indent=2, default=_jsonable, allow_nan=False)
+    with open(tmp, "w") as handle:
+        handle.write(text)
+        handle.flush()
+        os.fsync(handle.fileno())  # the bytes first, then the name (fsync_dir)
     os.replace(tmp, path)
+    fsync_dir(path.parent)
 
 
 def finite_or_null(value):

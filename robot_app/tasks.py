@@ -8,6 +8,8 @@ per-joint torque limits, the reward weights and the success threshold. Load with
 from __future__ import annotations
 
 import math
+import os
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -269,7 +271,7 @@ class Task(FrozenModel):
     """A validated task file. Arrays in ARM_JOINT_NAMES order come from the helpers below."""
 
     schema_version: Literal[1]
-    name: str = Field(min_length=1)
+    name: str  # TASK_NAME: it names files (scenes, run folders), so never a path
     description: str = ""
     scene: Scene
     object: HeldObject
@@ -287,6 +289,15 @@ class Task(FrozenModel):
         if type(value) is not int or value != 1:
             raise PydanticCustomError("schema_version", "unsupported schema_version: this version "
                                       "of robot_app reads only schema_version = 1")
+        return value
+
+    @field_validator("name", mode="before")
+    @classmethod
+    def _name(cls, value):
+        if not isinstance(value, str) or not TASK_NAME.fullmatch(value):
+            raise PydanticCustomError("task_name", "must be a name, not a path: a letter, then "
+                                      "at most 63 letters, digits, '_' or '-' (it names the "
+                                      "scene file and the run folders)")
         return value
 
     @field_validator("scene", mode="wrap")
@@ -331,17 +342,35 @@ class Task(FrozenModel):
         return None if jp is None else np.array([jp[n] for n in ARM_JOINT_NAMES])
 
 
+# A task's name (its file's `name`, a name given for tasks/): it names the scene file and the
+# run folders, so it is a plain word, never a path ("../x", "a/b") or a line break.
+TASK_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,63}")
+
+
 def available_tasks() -> list[str]:
     return sorted(p.stem for p in tasks_dir().glob("*.toml"))
 
 
+def is_task_path(name_or_path: str | Path) -> bool:
+    """The rule for what a task argument means: a path when it contains a slash or ends in
+    .toml (tasks/reach.toml, ./my_task.toml, /abs/task); otherwise a name of a file in tasks/.
+    A bare word never means a file or folder of the working directory."""
+    text = str(name_or_path)
+    return "/" in text or os.sep in text or text.endswith(".toml")
+
+
 def load_task(name_or_path: str | Path) -> Task:
-    """Load a task by name (a file in tasks/) or by path. Raises ConfigError on any problem."""
-    path = Path(name_or_path)
-    if path.suffix != ".toml" and not path.exists():
-        path = tasks_dir() / f"{name_or_path}.toml"
-        if not path.is_file():
-            raise ConfigError(f"unknown task {str(name_or_path)!r}: available tasks are "
-                              f"{available_tasks()} (files in {tasks_dir()}), or give a path")
+    """Load a task by name (reach: tasks/reach.toml) or by path (see is_task_path). Raises
+    ConfigError on any problem: an unknown or malformed name, a bad file."""
+    if is_task_path(name_or_path):
+        path = Path(name_or_path)
+    else:
+        name = str(name_or_path)
+        path = tasks_dir() / f"{name}.toml"
+        if not TASK_NAME.fullmatch(name) or not path.is_file():
+            raise ConfigError(f"unknown task {name!r}: available tasks are "
+                              f"{available_tasks()} (files in {tasks_dir()}), or give a path "
+                              f"to a task file (with a slash or ending in .toml, e.g. "
+                              f"./{name}.toml)")
     task = load_toml_model(Task, path)
     return task.model_copy(update={"source": path.resolve()})

@@ -45,3 +45,16 @@ def _positive_seconds(text: str) -> float:
     return value
 
 
+
+SEED_MAX = 2**32 - 1  # numpy's and torch's seeds; the workers derive theirs as seed*1000 + k
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"must be a whole number from 0 to {SEED_MAX}, "
+                                         f"got {text!r}")
+    return value

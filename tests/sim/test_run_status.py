@@ -1,6 +1,7 @@
 """Resume and status that say what they do: the limit that ended a run, by name; a run killed
 without a clean stop listed as interrupted (through its lock); a live run refusing a second
-resume; crashes exiting 1 and bad input 2. Run as a user runs them (the CLI in a subprocess)."""
+resume; crashes exiting 1 and bad input (a damaged checkpoint among it) 2. Run as a user runs
+them (the CLI in a subprocess)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import pytest
 from support.waiting import wait_until
 
 from robot_app.learning.workers import AsyncConfig
+from robot_app.paths import calibration_dir
 from robot_app.runs import (RunInUse, RunLock, list_runs, read_json, read_metrics, read_run,
                             write_json, write_run_config)
 
@@ -138,18 +140,36 @@ def test_bad_input_exits_2_and_a_crashed_worker_exits_1(tmp_path):
     run_dir.mkdir()
     write_run_config(run_dir, "async", AsyncConfig(task="reach", pacing="fast", eval_episodes=0,
                                                    total_trajectories=1), runtime="local")
+    (run_dir / "data").mkdir()
     damaged = run_dir / "checkpoints" / "model.pt"
     damaged.parent.mkdir()
     damaged.write_bytes(b"not a checkpoint")  # a disk error, a copy cut short
 
+    # bad input: the supervisor names the file before any worker starts (the rest of the
+    # damaged-file cases: tests/sim/test_run_folder_safety.py)
     resumed = robot_app("resume", str(run_dir), "--trajectories", "2")
-    assert resumed.returncode == 1, resumed.stdout + resumed.stderr
-    assert "a worker failed" in resumed.stderr and "robot-app resume" in resumed.stderr
+    assert resumed.returncode == 2, resumed.stdout + resumed.stderr
+    (line,) = resumed.stderr.strip().splitlines()
+    assert line.startswith(f"error: {damaged} is damaged") and "Move it away" in line
+    assert not (run_dir / "status.json").exists()  # no session began
+
+    # a failure: a data worker whose CAN bus is not there crashes the run (exit 1)
+    text = (calibration_dir() / "sim.toml").read_text()
+    text = text.replace('interface = "virtual"', 'interface = "socketcan"')
+    text = text.replace('channel = "robot_app_sim"', 'channel = "robot_app_absent0"')
+    calibration = tmp_path / "absent_bus.toml"
+    calibration.write_text(text)
+    runs = tmp_path / "runs"
+    crashed = robot_app("run", "reach", "--backend", "can", "--calibration", str(calibration),
+                        "--trajectories", "1", "--eval-episodes", "0", "--runs-dir", str(runs))
+    assert crashed.returncode == 1, crashed.stdout + crashed.stderr
+    assert "a worker failed" in crashed.stderr and "robot-app resume" in crashed.stderr
+    run_dir = only_run_dir(runs)
     status = read_json(run_dir / "status.json")
     assert status["state"] == "crashed" and status["reason"].startswith("crashed: ")
-    assert "model raised RunError" in status["error"] and "model.pt" in status["error"]
+    assert "data0 raised" in status["error"]
     assert [s["state"] for s in status["sessions"]] == ["crashed"]
-    assert listed(tmp_path)[run_dir.name]["state"] == "crashed"
+    assert listed(runs)[run_dir.name]["state"] == "crashed"
 
 
 def test_an_unexpected_exception_exits_1_with_one_line_and_the_traceback_file(monkeypatch,

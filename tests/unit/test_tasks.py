@@ -696,3 +696,42 @@ def test_an_unknown_parent_frame_of_the_held_object_is_refused_when_the_file_loa
         bad_dir: Path, frame: str) -> None:
     path = write(bad_dir, mutated("reach", "object.parent_frame", frame))
     config_error(path, "object.parent_frame", "not a link of pr2.urdf")
+
+
+# --- names and paths ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["folder", "file"])
+def test_a_folder_or_file_named_like_a_task_in_the_working_directory_does_not_shadow_it(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, kind: str) -> None:
+    monkeypatch.chdir(tmp_path)
+    if kind == "folder":
+        (tmp_path / "reach").mkdir()
+    else:
+        (tmp_path / "reach").write_text("not a task")
+    assert load_task("reach").source == shipped_path("reach").resolve()
+
+
+def test_a_task_argument_with_a_slash_or_ending_in_toml_is_a_path(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine.toml").write_text(shipped_path("reach").read_text(encoding="utf-8"))
+    assert load_task("mine.toml").source == load_task("./mine.toml").source \
+        == (tmp_path / "mine.toml").resolve()
+    with pytest.raises(ConfigError, match="unknown task 'mine'"):
+        load_task("mine")  # a bare word is a name in tasks/ only
+    with pytest.raises(ConfigError, match="file not found"):
+        load_task("./reach")  # with a slash: a path, even where tasks/ has that name
+
+
+@pytest.mark.parametrize("name", ["../outside", "a/b", "line\nbreak", "", "-reach", "re ach",
+                                  "x" * 65])
+def test_a_task_name_that_is_not_a_plain_word_is_refused_naming_the_field(
+        bad_dir: Path, name: str) -> None:
+    message = config_error(write(bad_dir, mutated("reach", "name", name)), "name: must be a name")
+    assert len(problem_lines(message)) == 1
+
+
+@pytest.mark.parametrize("name", ["reach_2", "Reach-B", "x" * 64])
+def test_a_plain_word_is_a_valid_task_name(bad_dir: Path, name: str) -> None:
+    assert load_task(write(bad_dir, mutated("reach", "name", name))).name == name
