@@ -60,7 +60,7 @@ def _add_grid(sub) -> None:
     grid.add_argument("--seeds", type=int, nargs="+", help="default: 0 1 2 3")
     grid.add_argument("--budget-s", type=float, help="model-based robot-time budget (300)")
     grid.add_argument("--time-scale", type=float, help="robot s per wall s, realtime cells (1)")
-    grid.add_argument("--eval-episodes", type=int, default=5,
+    grid.add_argument("--eval-episodes", type=int, default=20,
                       help="deterministic episodes per evaluation during training")
     grid.add_argument("--out", type=Path, default=Path("results/grid"))
     grid.add_argument("--full-budget", action="store_true",

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 # the options of `robot-app run` that are RunRequest fields of the same name (None: not given)
 _RUN_FIELDS = ("task", "mode", "algo", "runtime", "address", "backend", "calibration", "pacing",
                "time_scale", "budget_s", "trajectories", "data_workers", "eval_episodes",
                "learning_order", "collection_batch", "epochs", "policy_steps", "seed", "device",
-               "runs_dir")
+               "runs_dir", "reset")
 
 
 def run_request(args: argparse.Namespace):
@@ -58,6 +59,12 @@ def _drive(run) -> int:
           flush=True)
 
     def show(stream: str, record: dict, progress) -> None:
+        if stream == "quarantine":  # the run goes on without it; the file names it
+            print(f"warning: trajectory {record['seq']} of data worker {record['worker']} "
+                  f"quarantined ({record['problem']}): moved to "
+                  f"{record['file'] or run.run_dir / 'data' / 'quarantine'}", file=sys.stderr,
+                  flush=True)
+            return
         if stream != "data":
             return
         p = progress.snapshot()
@@ -100,7 +107,11 @@ def _summary(run, p: dict) -> None:
     config, run_dir = run.config, run.run_dir
     span = p["collection_ended"] - p["collection_started"]
     print(f"{p['state']} ({p['reason']}): {p['trajectories']} trajectories, "
-          f"{p['robot_time_s']:.1f} s of robot time, {p['env_steps']} env steps")
+          f"{p['robot_time_s']:.1f} s of robot time ({p.get('reset_robot_time_s', 0.0):.1f} s "
+          f"of it resets), {p['env_steps']} env steps")
+    if p.get("quarantined"):
+        print(f"{p['quarantined']} bad trajectories (NaN or a wrong shape) were set aside in "
+              f"{run_dir / 'data' / 'quarantine'} (why: quarantine.jsonl there)")
     if p["success_robot_time_s"] == p["success_robot_time_s"]:
         print(f"evaluation success ({config.success_rate:.0%} of {config.eval_episodes} episodes "
               f"below {run.task.success_threshold_m:g} m) after {p['success_robot_time_s']:.1f} s "
@@ -110,6 +121,13 @@ def _summary(run, p: dict) -> None:
     elif config.eval_episodes:
         print(f"no evaluation reached {config.success_rate:.0%} success (last: "
               f"{p['eval_success_rate']:.0%}, median final distance {p['eval_final_distance_m']:.4f} m)")
+    if p.get("delivered_policy"):  # the exact parameters of that evaluation (learning.delivery)
+        kind = ("the policy that passed" if p["delivered_policy"].endswith("success.pt")
+                else "the best evaluated policy, which did not pass")
+        print(f"delivered: {run_dir / p['delivered_policy']}, {kind}: "
+              f"{p['delivered_success_rate']:.0%} success, median final distance "
+              f"{p['delivered_final_distance_m']:.4f} m, after {p['delivered_robot_time_s']:.1f} s "
+              f"of training robot time")
     if span == span:
         print(f"wall time from the first episode to the end of learning: "
               f"{p['learning_ended'] - p['collection_started']:.1f} s; episodes took "
@@ -142,8 +160,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=2))
         return 0
     if args.episodes:
-        print(f"{report['task']}: policy version {report['policy_version']}, {args.episodes} "
-              f"deterministic episodes on the simulated arm")
+        print(f"{report['task']}: {report.get('checkpoint') or 'policy'} (version "
+              f"{report['policy_version']}), {args.episodes} deterministic episodes on the "
+              f"simulated arm")
         print(f"  median final distance {report['median_final_distance_m']:.4f} m (threshold "
               f"{report['success_threshold_m']:g} m), success {report['success_rate']:.0%}")
     else:

@@ -45,6 +45,7 @@ class EvalReport:
     success_rate: float = float("nan")
     mean_return: float = float("nan")
     wall_s: float = 0.0
+    checkpoint: str = ""  # the file evaluated (a run delivers success.pt, else best.pt, ...)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -70,7 +71,7 @@ def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10,
                         episodes=episodes, seed=seed,
                         success_threshold_m=float(task.success_threshold_m),
                         horizon_steps=int(task.control.horizon_steps),
-                        seeds=episode_seeds(seed, episodes))
+                        seeds=episode_seeds(seed, episodes), checkpoint=info["checkpoint"])
     started = time.monotonic()
     env = PR2Env(task, pacing="fast")
     try:

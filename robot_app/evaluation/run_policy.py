@@ -24,20 +24,27 @@ def read_run_config(run_dir: str | Path) -> tuple[str, dict, dict]:
     return str(mode), inner, status
 
 
-def load_policy(run_dir: str | Path):
-    """(policy, info) from run_dir/checkpoints/policy.pt (robot_app.learning.checkpoints), the
-    policy acting with the checkpoint's deployed parameters.
+def load_policy(run_dir: str | Path, checkpoint: str | None = None):
+    """(policy, info) from the run's delivered policy (robot_app.learning.delivery: success.pt,
+    else best.pt, else policy.pt) or the named checkpoint in run_dir/checkpoints/, the policy
+    acting with the checkpoint's deployed parameters.
 
-    info: {"task", "version", "steps", "hparams", "mode", "checkpoint"}. Raises RunError when
+    info: {"task", "version", "steps", "hparams", "mode", "checkpoint", "evaluation" (the
+    in-run evaluation it was saved for, or None)}. Raises RunError when
     the folder is not a run folder, has no policy checkpoint, or the checkpoint is unreadable
     (damaged, not a robot_app checkpoint, or holding pickled objects, which are refused).
     """
-    from robot_app.learning.checkpoints import POLICY_CHECKPOINT
     from robot_app.learning.checkpoints import load_policy as load_policy_checkpoint
+    from robot_app.learning.delivery import delivered_policy_path
 
     run_dir = Path(run_dir)
     mode, config, status = read_run_config(run_dir)
-    path = run_dir / "checkpoints" / POLICY_CHECKPOINT
+    path = (delivered_policy_path(run_dir) if checkpoint is None
+            else run_dir / "checkpoints" / checkpoint)
+    if checkpoint is not None and not path.exists():
+        present = sorted(p.name for p in (run_dir / "checkpoints").glob("*.pt"))
+        raise RunError(f"{run_dir} has no checkpoint {checkpoint!r} (it has: "
+                       f"{', '.join(present) or 'none'})")
     if not path.exists():
         state = status.get("state", "unknown")
         raise RunError(
@@ -51,7 +58,8 @@ def load_policy(run_dir: str | Path):
     if not task:
         raise RunError(f"neither {path} nor {run_dir / 'config.json'} names the task")
     info = {"task": str(task), "version": loaded["version"], "steps": loaded["steps"],
-            "hparams": loaded["hparams"], "mode": mode, "checkpoint": str(path)}
+            "hparams": loaded["hparams"], "mode": mode, "checkpoint": str(path),
+            "evaluation": loaded.get("evaluation")}
     return policy, info
 
 

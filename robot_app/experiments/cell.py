@@ -12,8 +12,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-SUCCESS_RATE = 0.8  # of one evaluation's deterministic episodes: the cell has succeeded
-FINAL_EPISODES = 10  # the final evaluation of every cell, reset seeds episode_seeds(1000 + seed)
+SUCCESS_RATE = 0.9  # of one evaluation's deterministic episodes: the cell has succeeded (the
+# criterion of AsyncConfig.success_rate)
+FINAL_EPISODES = 50  # the final evaluation of every cell (its delivered policy), reset seeds episode_seeds(1000 + seed)
 EVAL_INTERVAL_ROBOT_S = 5.0  # async: robot seconds between evaluations, at any time scale
 
 

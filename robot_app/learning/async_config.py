@@ -41,8 +41,16 @@ class AsyncConfig(FrozenModel):
     robot_time_budget_s: float = Field(600.0, gt=0)  # or this much training robot time
     data_workers: int = Field(1, gt=0)  # arms (or simulators) collecting at once
     stop_on_success: bool = True  # stop once an evaluation reaches success_rate
-    success_rate: float = Field(0.8, gt=0, le=1)
-    eval_episodes: int = Field(5, ge=0)  # per evaluation, on a simulated arm; 0: none
+    # The criterion: an evaluation of eval_episodes deterministic episodes (fresh reset seeds
+    # training never uses) passes when at least success_rate of them end below the task's
+    # threshold. 20 x 90 %: a skill that works half the time cannot pass by luck.
+    success_rate: float = Field(0.9, gt=0, le=1)
+    eval_episodes: int = Field(20, ge=0)  # per evaluation, on a simulated arm; 0: none
+    # How the arm gets to each episode's start (MuJoCo; the CAN arm always moves): "physical", a
+    # PD move through the control loop and the safety layer whose robot time is counted,
+    # as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick
+    # experiments only, never for reported robot time.
+    reset: Literal["physical", "teleport"] = "physical"
     eval_interval_s: float = Field(5.0, gt=0)  # wall seconds between evaluations, at least
     seed: int = 0
     device: Literal["cpu", "cuda", "auto"] = "cpu"

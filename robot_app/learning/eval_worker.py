@@ -4,15 +4,23 @@ simulated arm (fast pacing) whenever a new version appears, at most every eval_i
 Its robot time is not the run's; its "eval" records (robot_app.learning.telemetry.EvalRecord)
 carry the training robot time, trajectories and env steps the evaluated policy had, so the
 learning curves and the success stop are measured against what training cost.
+
+The parameters it evaluated are saved, before the record goes out, as the run's delivered policy
+where they earn it (checkpoints/success.pt, best.pt: robot_app.learning.delivery): the policy a
+run delivers is the one that passed, not whatever the policy worker held when the run stopped.
+Its reset seeds are drawn from [2**31, 2**32), training's from [0, 2**31): an evaluation never
+starts where a training episode did.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 
 from robot_app.learning.async_config import AsyncConfig, Servers, WorkerContext
+from robot_app.learning.delivery import DeliveredPolicy
 from robot_app.learning.payloads import PolicyPayload
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import evaluate_deterministic
@@ -20,6 +28,12 @@ from robot_app.learning.telemetry import EvalRecord
 from robot_app.types import N_JOINTS, OBS_DIM
 
 POLL_S = 0.05  # how often it looks for a new policy version
+EVAL_SEED_OFFSET = 2**31  # evaluation reset seeds are >= this; training's are below it
+
+
+def evaluation_seeds(rng: np.random.Generator, episodes: int) -> list[int]:
+    """Fresh reset seeds for one evaluation, disjoint from every training episode's."""
+    return [EVAL_SEED_OFFSET + int(s) for s in rng.integers(2**31, size=episodes)]
 
 
 class EvalWorker:
@@ -37,6 +51,8 @@ class EvalWorker:
         rng = np.random.default_rng([config.seed, 2000])
         version, last = 0, -np.inf
         env = PR2Env(task, pacing="fast")
+        keeper = DeliveredPolicy(self.ctx.run_dir / "checkpoints",
+                                 success_rate=config.success_rate, task=config.task)
         try:
             while not self.ctx.should_stop():
                 if time.monotonic() - last < config.eval_interval_s:
@@ -49,13 +65,17 @@ class EvalWorker:
                     continue
                 last = time.monotonic()
                 version, payload = got[0], PolicyPayload.from_params(got[1])
-                seeds = [int(rng.integers(2**31)) for _ in range(config.eval_episodes)]
+                seeds = evaluation_seeds(rng, config.eval_episodes)
                 episodes = evaluate_deterministic(env, policy, payload.deployed, seeds,
                                                   should_stop=self.ctx.should_stop)
                 if episodes is None:
                     return  # stopped mid-episode
-                self.ctx.emit(*EvalRecord.of(
+                record = EvalRecord.of(
                     episodes, policy_version=version, robot_time_s=counts.robot_time_s,
-                    trajectories=counts.pushed, env_steps=counts.transitions_pushed).item())
+                    trajectories=counts.pushed, env_steps=counts.transitions_pushed)
+                policy.set_flat_params(payload.theta)  # saved beside what acted (deployed)
+                saved = keeper.offer(policy, payload.deployed, version=version, steps=version,
+                                     evaluation=record.to_record())
+                self.ctx.emit(*dataclasses.replace(record, saved="+".join(saved)).item())
         finally:
             env.close()

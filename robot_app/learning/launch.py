@@ -43,6 +43,7 @@ OnRecord = Callable[[str, dict, object], None]  # (stream, record, progress)
 # nothing a caller asks for is silently ignored.
 _COMMON = {"mode", "task", "algo", "seed"}
 _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "stop_on_success",
+                       "reset",
                        "epochs", "policy_steps", "device", "runs_dir", "tensorboard", "backend"}
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
@@ -76,6 +77,7 @@ class RunRequest(FrozenModel):
     data_workers: int | None = Field(None, gt=0)
     eval_episodes: int | None = Field(None, ge=0)  # per evaluation; 0: none
     stop_on_success: bool = True
+    reset: Literal["physical", "teleport"] = "physical"  # MuJoCo: how episodes start
     learning_order: Literal["interleaved", "in_order"] | None = None
     collection_batch: int | None = Field(None, gt=0)
     iterations: int | None = Field(None, gt=0)  # sequential: at most this many rounds
@@ -142,6 +144,8 @@ def _backend_problems(request: RunRequest) -> Iterator[str]:
         if request.time_scale != 1.0:
             yield (f"the CAN arm runs in real time: time_scale {request.time_scale:g} is "
                    f"MuJoCo's; leave it at 1")
+        if request.reset == "teleport":
+            yield "the CAN arm cannot teleport: its resets are physical moves; leave reset out"
     elif request.calibration is not None:
         yield (f"calibration {request.calibration!r} is for the CAN backend; add backend can "
                f"or leave it out")
@@ -258,7 +262,7 @@ def _async_config(request: RunRequest, task_ref: str):
     values = {"task": task_ref, "algo": request.algo, "backend": request.backend,
               "calibration": request.calibration, "time_scale": request.time_scale,
               "seed": request.seed, "device": request.device,
-              "stop_on_success": request.stop_on_success}
+              "stop_on_success": request.stop_on_success, "reset": request.reset}
     optional = {"pacing": request.pacing, "total_trajectories": request.trajectories,
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
                 "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
@@ -273,7 +277,7 @@ def _sequential_config(request: RunRequest, task_ref: str):
 
     values = {"task": task_ref, "algo": request.algo, "pacing": request.pacing or "fast",
               "time_scale": request.time_scale, "seed": request.seed, "device": request.device,
-              "stop_on_success": request.stop_on_success}
+              "stop_on_success": request.stop_on_success, "reset": request.reset}
     optional = {"iterations": request.iterations, "rollouts_per_iteration": request.rollouts,
                 "max_epochs": request.epochs, "policy_steps": request.policy_steps,
                 "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes}

@@ -17,6 +17,7 @@ run.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -39,6 +40,8 @@ from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import (Episode, collect_episode, collection_params, deploy,
                                       evaluate_deterministic, fit_until_stopped, improve,
                                       sample_starts)
+from robot_app.learning.delivery import DeliveredPolicy
+from robot_app.learning.eval_worker import evaluation_seeds
 from robot_app.learning.telemetry import DataRecord, EvalRecord, ModelRecord, PolicyRecord
 from robot_app.tasks import Task, load_task
 from robot_app.types import N_JOINTS, OBS_DIM
@@ -57,13 +60,18 @@ class SequentialConfig(FrozenModel):
     policy_steps: int = Field(5, gt=0)  # G, per iteration
     robot_time_budget_s: float = Field(600.0, gt=0)  # stop when collection used this much
     stop_on_success: bool = True  # stop once the evaluation meets the success rate
-    success_rate: float = Field(0.8, gt=0, le=1)
-    eval_episodes: int = Field(5, ge=0)  # deterministic episodes after each iteration
+    success_rate: float = Field(0.9, gt=0, le=1)  # as AsyncConfig's criterion
+    eval_episodes: int = Field(20, ge=0)  # deterministic episodes after each iteration
     seed: int = 0  # the policy, the ensemble, the buffer's split, the improver, the resets
     device: str = "cpu"
     buffer_capacity: int = Field(100_000, gt=0)
     pacing: str = Field("fast", pattern="^(fast|realtime)$")  # of the training arm (MuJoCo)
     time_scale: float = Field(1.0, gt=0)  # robot seconds per wall second when realtime
+    # How the arm gets to each episode's start (MuJoCo; the CAN arm always moves): "physical", a
+    # PD move through the control loop and the safety layer whose robot time is counted,
+    # as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick
+    # experiments only, never for reported robot time.
+    reset: str = Field("physical", pattern="^(physical|teleport)$")
 
 
 @dataclass
@@ -103,8 +111,12 @@ class SequentialLearner:
     config.seed; `iterate` runs one collect -> fit -> improve -> evaluate round."""
 
     def __init__(self, config: SequentialConfig, task: Task, arm: ArmSignals | None = None,
-                 emit: Emit | None = None, run_dir: Path | None = None) -> None:
+                 emit: Emit | None = None, run_dir: Path | None = None,
+                 checkpoint_dir: Path | None = None) -> None:
         self.config, self.task, self.emit = config, task, emit or (lambda stream, record: None)
+        # the evaluated parameters worth keeping: success.pt, best.pt (learning.delivery)
+        self.keeper = (DeliveredPolicy(checkpoint_dir, success_rate=config.success_rate,
+                                       task=config.task) if checkpoint_dir is not None else None)
         torch.manual_seed(config.seed)  # the policy's initial weights and its action noise
         self.rng = np.random.default_rng(config.seed)  # members, start batches, reset seeds
         self.buffer = TransitionBuffer(config.buffer_capacity, seed=config.seed)
@@ -115,7 +127,8 @@ class SequentialLearner:
         self.robot_time = self.eval_time = self.collection_wall = 0.0
         self.env_steps = self.policy_version = 0  # policy versions count policy steps
         self.deployed: np.ndarray | None = None  # steps.deploy's flat parameters, once improved
-        self.env = PR2Env(task, pacing=config.pacing, time_scale=config.time_scale)
+        self.env = PR2Env(task, pacing=config.pacing, time_scale=config.time_scale,
+                          reset_mode=config.reset)
         # Evaluation runs on its own simulated arm, as fast as it can: it measures the policy
         # and costs neither the training arm's robot time nor its wall time.
         self.eval_env = PR2Env(task, pacing="fast") if config.eval_episodes else None
@@ -191,6 +204,8 @@ class SequentialLearner:
                 member=member, staleness=0).item())
             self.starts.append(episode.obs[0])
             episodes.append(episode)
+            if self.robot_time >= config.robot_time_budget_s:
+                break  # the budget ends collection at an episode, not at a round's end
         self.collection_wall += time.monotonic() - began
         return episodes
 
@@ -226,12 +241,17 @@ class SequentialLearner:
         trained to act with), deterministically on the evaluation arm (None: no episodes)."""
         if self.eval_env is None:
             return None
-        seeds = [int(self.rng.integers(2**31)) for _ in range(self.config.eval_episodes)]
+        seeds = evaluation_seeds(self.rng, self.config.eval_episodes)  # none of training's
         episodes = evaluate_deterministic(self.eval_env, self.policy, self.deployed, seeds)
         self.eval_time += sum(e.steps for e in episodes) * self.task.control_period_s
         record = EvalRecord.of(episodes, policy_version=self.policy_version,
                                robot_time_s=self.robot_time, trajectories=len(self.starts),
                                env_steps=self.env_steps)
+        if self.keeper is not None:
+            deployed = self.policy.get_flat_params() if self.deployed is None else self.deployed
+            saved = self.keeper.offer(self.policy, deployed, version=self.policy_version,
+                                      steps=self.policy_version, evaluation=record.to_record())
+            record = dataclasses.replace(record, saved="+".join(saved))
         self.emit(*record.item())
         return record
 
@@ -258,7 +278,8 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
     the run folder, where the arm publishes its live state and reads the E-STOP flag (None: an
     arm outside any run folder, which no panel can attach to).
     """
-    learner = SequentialLearner(config, task or load_task(config.task), arm, emit, run_dir)
+    learner = SequentialLearner(config, task or load_task(config.task), arm, emit, run_dir,
+                                checkpoint_dir=checkpoint_dir)
     history: list[IterationStats] = []
     try:
         for iteration in range(config.iterations):

@@ -16,7 +16,7 @@ the arm's base frame.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from typing import ClassVar
 
 import numpy as np
@@ -42,7 +42,10 @@ class _Record:
         field's type). Raises KeyError naming a missing key."""
         values = {}
         for f in fields(cls):
-            value = record[_KEYS.get(f.name, f.name)]
+            key = _KEYS.get(f.name, f.name)
+            if key not in record and f.default is not MISSING:
+                continue  # a column added later (an older run's CSV lacks it): its default
+            value = record[key]
             cast = _CASTS.get(str(f.type))
             values[f.name] = cast(value) if cast is not None else value
         return cls(**values)
@@ -51,7 +54,8 @@ class _Record:
 @dataclass(frozen=True)
 class DataRecord(_Record):
     """One collected episode ("data"). robot_time_s: this arm's cumulative training robot time;
-    episode_robot_time_s: this episode's, reset included. policy_version: the policy that
+    episode_robot_time_s: this episode's, reset included (reset_robot_time_s of it was the
+    reset move; 0 for a teleport). policy_version: the policy that
     collected it; member: whose adaptation (-1: the policy itself). staleness: policy versions
     published meanwhile. safety_events / safety_zeroed / overruns: steps changed by a safety
     stage / sent as zero torque / control-loop overruns."""
@@ -73,6 +77,7 @@ class DataRecord(_Record):
     overruns: int
     safety_events: int
     safety_zeroed: int
+    reset_robot_time_s: float = 0.0
 
     @classmethod
     def of(cls, episode, *, worker: int, seq: int, robot_time_s: float,
@@ -87,7 +92,8 @@ class DataRecord(_Record):
                    wall_s=episode.wall_end - episode.wall_start, wall_end=episode.wall_end,
                    staleness=int(staleness), overruns=int(episode.overruns),
                    safety_events=int(episode.safety_events),
-                   safety_zeroed=int(episode.safety_zeroed))
+                   safety_zeroed=int(episode.safety_zeroed),
+                   reset_robot_time_s=float(episode.reset_robot_time_s))
 
 
 @dataclass(frozen=True)
@@ -138,7 +144,9 @@ class PolicyRecord(_Record):
 class EvalRecord(_Record):
     """Deterministic episodes of one policy version on a simulated arm ("eval"), against the
     training robot time, trajectories and env steps that policy had. success_rate in [0, 1];
-    final_distance_m: the median; episode_return: the mean."""
+    final_distance_m: the median; episode_return: the mean; episodes: how many. saved: the
+    checkpoints these exact parameters were saved as ("success.pt", "best.pt", both joined by
+    "+", or ""; robot_app.learning.delivery)."""
 
     stream: ClassVar[str] = "eval"
     policy_version: int
@@ -148,6 +156,8 @@ class EvalRecord(_Record):
     success_rate: float
     final_distance_m: float
     episode_return: float
+    episodes: int = 0
+    saved: str = ""
 
     @classmethod
     def of(cls, episodes, *, policy_version: int, robot_time_s: float, trajectories: int,
@@ -157,7 +167,8 @@ class EvalRecord(_Record):
                    trajectories=int(trajectories), env_steps=int(env_steps),
                    success_rate=float(np.mean([e.success for e in episodes])),
                    final_distance_m=float(np.median([e.final_distance_m for e in episodes])),
-                   episode_return=float(np.mean([e.episode_return for e in episodes])))
+                   episode_return=float(np.mean([e.episode_return for e in episodes])),
+                   episodes=len(episodes))
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ from robot_app.learning.async_config import (AsyncConfig, Servers, WorkerContext
                                              checkpoint_due)
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.checkpoints import POLICY_CHECKPOINT, load_policy, save_policy
+from robot_app.learning.delivery import SUCCESS_CHECKPOINT
 from robot_app.learning.dynamics import EnsembleTrainer
 from robot_app.learning.eval_worker import EvalWorker  # noqa: F401 (re-export)
 from robot_app.learning.improvers import make_improver
@@ -44,6 +45,7 @@ from robot_app.learning.payloads import (ModelPayload, PolicyPayload,  # noqa: F
                                          deployed_theta, ensemble_of, model_payload_template,
                                          policy_payload_template)
 from robot_app.learning.policy import GaussianMLPPolicy
+from robot_app.learning.run_checks import quarantined
 from robot_app.learning.servers import Params, Trajectory, TrajectoryJournal
 from robot_app.learning.steps import (collect_episode, fit_until_stopped, improve, member_params,
                                       sample_starts)
@@ -51,6 +53,21 @@ from robot_app.learning.telemetry import DataRecord, ModelRecord, PolicyRecord
 from robot_app.runs import load_checkpoint, save_checkpoint
 from robot_app.tasks import Task
 from robot_app.types import N_JOINTS, OBS_DIM
+
+def restart_point(run_dir) -> dict | None:
+    """Where a resumed run's policy goes on from: the parameters of checkpoints/success.pt when
+    an evaluation passed (the delivered policy: what came after the pass may be worse), else
+    policy.pt's; the version and step counters always from policy.pt (versions only increase).
+    None when there is no policy checkpoint yet."""
+    folder = run_dir / "checkpoints"
+    if not (folder / POLICY_CHECKPOINT).exists():
+        return None
+    _, last = load_policy(folder / POLICY_CHECKPOINT)
+    if (folder / SUCCESS_CHECKPOINT).exists():
+        _, passed = load_policy(folder / SUCCESS_CHECKPOINT)
+        return {**last, "theta": passed["theta"], "deployed_theta": passed["deployed_theta"]}
+    return last
+
 
 # --- data -------------------------------------------------------------------------------------
 
@@ -126,15 +143,16 @@ class DataWorker:
                                     "time_quota_s": self.time_quota_s})
 
     def _restored(self, policy: GaussianMLPPolicy) -> int:
-        """On a resume, the saved policy (its training parameters, as the policy worker goes on
-        from them), so that the first trajectory is collected with it rather than with the
-        initial policy; its version (0: nothing restored)."""
-        path = self.ctx.run_dir / "checkpoints" / POLICY_CHECKPOINT
-        if not (self.ctx.resume and path.exists()):
+        """On a resume, the policy the policy worker goes on from (restart_point), so that the
+        first trajectory is collected with it rather than with the initial policy; its version
+        (0: nothing restored)."""
+        if not self.ctx.resume:
             return 0
-        _, info = load_policy(path)
-        policy.set_flat_params(info["theta"])
-        return info["version"]
+        restart = restart_point(self.ctx.run_dir)
+        if restart is None:
+            return 0
+        policy.set_flat_params(restart["theta"])
+        return restart["version"]
 
     @contextlib.contextmanager
     def _env(self, task: Task):
@@ -142,10 +160,15 @@ class DataWorker:
 
         config = self.config
         if config.backend == "mujoco":
-            options = {"pacing": config.pacing, "time_scale": config.time_scale}
+            options = {"pacing": config.pacing, "time_scale": config.time_scale,
+                       "reset_mode": config.reset}
         else:  # the CAN arm runs in real time; a virtual bus ("sim") runs the simulated drives
             options = {"calibration": config.calibration or "sim"}
         with make_arm(config.backend, task, **options) as env:  # the HAL registry's arm
+            start_log = getattr(env.backend, "start_log", None)  # the CAN backend's flight log
+            if start_log is not None:  # one file per session: a resume never overwrites one
+                stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+                start_log(self.ctx.run_dir / "can" / f"arm-{self.index}-{stamp}.blf")
             yield env
 
 
@@ -275,6 +298,8 @@ class ModelWorker:
         if (trajectory.worker, trajectory.seq) in self.seen:
             return False
         self.seen.add((trajectory.worker, trajectory.seq))
+        if quarantined(self.ctx, trajectory):  # a NaN, a wrong shape: set aside, not a crash
+            return False
         self.buffer.add(trajectory.obs, trajectory.actions, trajectory.next_obs)
         self.starts.append(trajectory.obs[0])
         return True
@@ -385,12 +410,12 @@ class PolicyWorker:
     def _restore(self) -> bool:
         """On a resume, the saved policy and its counters (the data workers restore it too, so
         nothing is pushed until the next step); whether the policy holds a normaliser."""
-        if not (self.ctx.resume and self.checkpoint.exists()):
+        restart = restart_point(self.ctx.run_dir) if self.ctx.resume else None
+        if restart is None:
             return False
-        _, info = load_policy(self.checkpoint)
-        self.policy.set_flat_params(info["theta"])
-        self.version, self.steps = info["version"], info["steps"]
-        self.deployed = info["deployed_theta"]
+        self.policy.set_flat_params(restart["theta"])
+        self.version, self.steps = restart["version"], restart["steps"]
+        self.deployed = restart["deployed_theta"]
         return True
 
     def _take(self, payload: ModelPayload, ensemble) -> torch.Tensor:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -124,8 +125,13 @@ def test_run_sequential_with_a_tiny_budget_writes_the_async_runs_metrics_streams
     data = read_metrics(run_dir, "data")
     assert len(data) == 4 and read_metrics(run_dir, "model")[-1]["version"] == 2
     assert [row["version"] for row in read_metrics(run_dir, "policy")] == [1, 2]
-    # iterations x rollouts x horizon x period
-    assert data[-1]["total_robot_time_s"] == pytest.approx(2 * 2 * 30 * 0.1)
+    # robot time: iterations x rollouts x horizon x period, plus the physical resets (the
+    # default), each one counted apart
+    resets = [float(row["reset_robot_time_s"]) for row in data]
+    assert all(r > 0 for r in resets)
+    assert all(float(row["episode_robot_time_s"]) == pytest.approx(30 * 0.1 + r)
+               for row, r in zip(data, resets))
+    assert data[-1]["total_robot_time_s"] == pytest.approx(2 * 2 * 30 * 0.1 + sum(resets))
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["mode"] == "sequential" and saved["config"]["algo"] == "metrpo"
     assert json.loads((run_dir / "status.json").read_text())["state"] == "completed"
@@ -141,7 +147,12 @@ def test_run_async_by_default_shows_progress_and_writes_its_run_folder(tmp_path)
     assert "async mbmpo on reach (mujoco, realtime x10, local runtime" in result.stdout
     progress_rows = [line for line in result.stdout.splitlines() if line.strip()[:1].isdigit()]
     assert len(progress_rows) == 4  # one per trajectory
-    assert "completed (trajectory cap 4 reached): 4 trajectories, 12.0 s of robot time" in result.stdout
+    # 4 x 3.0 s of episodes plus the physical resets, which the summary names apart
+    summary = re.search(r"completed \(trajectory cap 4 reached\): 4 trajectories, ([\d.]+) s of "
+                        r"robot time \(([\d.]+) s of it resets\)", result.stdout)
+    assert summary, result.stdout
+    total, resets = float(summary[1]), float(summary[2])
+    assert resets > 0 and total == pytest.approx(12.0 + resets, abs=0.06)
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["mode"] == "async" and saved["config"]["pacing"] == "realtime"
 
@@ -161,7 +172,17 @@ def test_run_async_in_order_with_batch_collection_saves_both_in_its_config(tmp_p
 @pytest.mark.parametrize("args, message", [
     (("resume", "no/such/run"), "not a folder"),
     (("run", "reach", "--trajectories", "0"), "trajectories: Input should be greater than 0"),
-    (("run", "reach", "--seed", "-1"), "seed: Input should be greater than or equal to 0"),
+    (("run", "reach", "--seed", "-1"), "--seed: must be a whole number from 0 to 4294967295"),
+    (("run", "reach", "--seed", "99999999999999999999"), "from 0 to 4294967295"),
+    (("gym", "Reacher-v5", "--seed", "-1"), "--seed: must be a whole number from 0 to"),
+    (("run", "reach", "--budget-s", "-5"), "--budget-s: must be a finite number > 0"),
+    (("run", "reach", "--budget-s", "1e999"), "--budget-s: must be a finite number > 0"),
+    (("run", "reach", "--budget-s", "ten"), "'ten' is not a number"),
+    (("resume", "no/such/run", "--budget-s", "0"), "--budget-s: must be a finite number > 0"),
+    (("run", "reach", "--trajectories", "-2"), "trajectories: Input should be greater than 0"),
+    (("run", "reach", "--data-workers", "0"), "data_workers: Input should be greater than 0"),
+    (("run", "reach", "--eval-episodes", "-1"), "eval_episodes: Input should be greater than"),
+    (("run", "reach", "--time-scale", "0"), "--time-scale: must be a finite number > 0"),
     (("run", "reach", "--calibration", "sim"), "is for the CAN backend; add backend can"),
     (("run", "reach", "--backend", "can"), "backend can needs a calibration"),
     (("run", "reach", "--mode", "sequential", "--runtime", "ray"), "runtime does not apply"),
@@ -176,14 +197,30 @@ def test_bad_run_options_exit_with_code_2_and_say_what_is_wrong(args, message, t
     code, _, err = in_process(capsys, *args, *(("--runs-dir", str(runs)) if args[0] == "run"
                                                else ()))
     assert code == 2 and message in err
+    assert sum("error:" in line for line in err.splitlines()) == 1 and "Traceback" not in err
     assert not runs.exists()  # refused before any run folder was made
 
 
-def test_a_runs_dir_that_is_a_file_is_refused_with_exit_2(tmp_path, capsys):
+@pytest.mark.parametrize("under", ["", "sub"])
+def test_a_runs_dir_that_is_a_file_or_under_a_file_is_refused_with_exit_2(tmp_path, capsys,
+                                                                           under):
     file = tmp_path / "runs"
     file.write_text("")
-    code, _, err = in_process(capsys, "run", "reach", "--runs-dir", str(file))
-    assert code == 2 and "is a file, not a folder" in err
+    code, _, err = in_process(capsys, "run", "reach", "--runs-dir", str(file / under))
+    (line,) = err.strip().splitlines()
+    assert code == 2 and line.startswith("error: runs_dir") and f"{file} is a file" in line
+    assert file.read_text() == "" and sorted(tmp_path.iterdir()) == [file]
+
+
+def test_a_folder_named_like_a_task_in_the_working_directory_does_not_shadow_it(
+        tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "reach").mkdir()  # e.g. a checkout, or the output of an earlier experiment
+    code, out, err = in_process(capsys, "tasks", "check", "reach", "--json")
+    assert code == 0, err
+    assert json.loads(out)["target_reachable"] is True
+    _, help_text, _ = in_process(capsys, "run", "--help")
+    assert "a path contains a slash or ends in .toml" in " ".join(help_text.split())
 
 
 def test_panel_off_loopback_prints_a_warning_and_a_generated_token_then_stops_on_ctrl_c():

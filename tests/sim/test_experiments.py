@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from robot_app.experiments.cell import Cell
+from robot_app.experiments.cell import FINAL_EPISODES, Cell
 from robot_app.experiments.contact import contact_sim, touching_fixture
 from robot_app.experiments.methods import OLD_LIMITS
 from robot_app.experiments.model_based import edit_toml_value, task_for
@@ -77,7 +77,7 @@ def test_a_model_free_cell_writes_its_result_and_the_aggregate_and_a_rerun_skips
     assert result["config"]["pacing"] == "fast" and result["config"]["total_env_steps"] == 200
     steps = [point[1] for point in result["curve"]]  # env steps at each evaluation
     assert steps and steps[0] == 100 and steps == sorted(steps) and steps[-1] <= 200
-    assert len(result["final_evaluation"]["final_distances_m"]) == 10
+    assert len(result["final_evaluation"]["final_distances_m"]) == FINAL_EPISODES
     assert (path.parent / "metrics" / "eval.csv").exists()
     table = (out / "aggregate.md").read_text().splitlines()
     assert any(row.startswith("| sac | ") for row in table), table
@@ -101,16 +101,17 @@ def test_every_cell_writes_a_result_with_its_curve_config_and_machine(grid):
         assert (result["task"], result["method"], result["seed"]) == ("reach", method, 0)
         assert result["trajectories"] >= 1 and result["wall_s"] > 0
         assert 0 < result["final_median_distance_m"] < 5 and 0 <= result["final_success_rate"] <= 1
-        assert len(result["final_evaluation"]["final_distances_m"]) == 10
+        assert len(result["final_evaluation"]["final_distances_m"]) == FINAL_EPISODES
         curve = result["curve"]
         assert curve, f"{method}: no evaluation during training"
         times = [point[0] for point in curve]
         assert all(len(point) == 4 for point in curve) and times == sorted(times)
-        assert 0 < times[-1] <= result["budget_robot_time_s"] + 3.0  # one episode over at most
+        # one episode (3 s) and its physical reset (a move times out at 10 s) over at most
+        assert 0 < times[-1] <= result["budget_robot_time_s"] + 3.0 + 10.0
         assert all(d > 0 and 0 <= rate <= 1 for _, _, d, rate in curve)
         if result["robot_time_to_success_s"] is None:
             assert result["env_steps_to_success"] is None
-            assert all(rate < 0.8 for *_, rate in curve)
+            assert all(rate < 0.9 for *_, rate in curve)
         assert result["machine"]["cpu_count"] >= 1 and result["machine"]["torch"]
         assert (path.parent / "metrics" / "eval.csv").exists()
     configs = {m: json.loads(p.read_text())["config"] for m, p in results(out).items()}

@@ -6,6 +6,7 @@ ConfigError that tells the user to `pip install -e .[ray]`.
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -46,6 +47,29 @@ def test_ray_runtime_runs_two_arms_and_every_transition_reaches_the_model(tmp_pa
     model = read_metrics(tmp_path, "model")
     assert model, "the model worker reported nothing"
     assert int(model[-1]["transitions"]) == collected  # it drained the data server
+
+
+def test_workers_of_a_started_instance_run_at_the_run_s_niceness_not_ray_s_15(tmp_path):
+    """Ray starts workers at niceness 15 and os.nice(5) made the model worker 19: beside one busy
+    process it got ~1.5 % of a core and missed the shutdown deadline. Data workers must run at
+    0 (the control loop), model and policy at their WORKER_NICENESS (absolute)."""
+    import ray
+
+    from robot_app.learning.runtime.base import WORKER_NICENESS, _renice_to
+
+    runtime = RayRuntime(AsyncConfig(task="reach"), tmp_path, tensorboard=False)  # starts Ray
+    try:
+        @ray.remote(num_cpus=0)
+        def niceness_as(kind: str) -> int:
+            _renice_to(WORKER_NICENESS.get(kind, 0))
+            _renice_to(WORKER_NICENESS.get(kind, 0))  # idempotent: absolute, not an increment
+            return os.nice(0)
+
+        assert ray.get([niceness_as.remote(k) for k in ("data", "model", "eval")]) == [
+            0, WORKER_NICENESS["model"], WORKER_NICENESS["eval"]]
+    finally:
+        runtime._close()
+    assert not ray.is_initialized()
 
 
 @pytest.mark.timeout(60)  # the failure is a hang (Ray's own connect retries for minutes)

@@ -16,7 +16,7 @@ from robot_app.learning.checkpoints import save_policy
 from robot_app.learning.payloads import PolicyPayload
 from robot_app.learning.policy import LOG_STD_MIN, GaussianMLPPolicy
 from robot_app.learning.runtime.sequential_run import SequentialRun
-from robot_app.learning.sequential import SequentialConfig, SequentialLearner
+from robot_app.learning.sequential import SequentialConfig, SequentialLearner, train_sequential
 from robot_app.learning.servers import (LocalDataServer, ParamLayout, SharedParamServer,
                                         TrajectoryJournal)
 from robot_app.learning.steps import collect_episode, evaluate_deterministic
@@ -154,3 +154,17 @@ def test_a_resumed_data_worker_collects_its_first_trajectory_with_the_restored_p
                                atol=0.05)
     data = [DataRecord.from_record(r) for s, r in records if s == "data"]
     assert [d.policy_version for d in data] == [7] and data[0].staleness == 0
+
+
+def test_the_budget_ends_collection_at_an_episode_not_at_the_round_s_end():
+    """With physical resets a round of 5 episodes is ~26 s of robot time: a 10 s budget must
+    stop at the episode that crosses it (overshoot under one episode), not after the round."""
+    config = SequentialConfig(task="reach", iterations=3, rollouts_per_iteration=5,
+                              max_epochs=1, policy_steps=1, robot_time_budget_s=10.0,
+                              eval_episodes=0, seed=0)
+    history = train_sequential(config)
+    assert len(history) == 1
+    (stats,) = history
+    episode_s = 30 * 0.1  # plus its reset, which the check below allows for
+    assert 10.0 <= stats.robot_time_s < 10.0 + 2 * episode_s + 3.0
+    assert stats.env_steps < 5 * 30  # the round was cut short

@@ -5,7 +5,10 @@
     # or, from another thread (the panel): run.request_stop("operator"); run.progress.snapshot()
 
 A runtime only decides where the workers live (processes, Ray actors) and how records reach the
-supervisor. The supervisor holds the run folder's lock (runs.RunLock) while it runs, writes every
+supervisor. On a resume it first checks every file the workers will read (run_checks: a damaged
+checkpoint or journal entry is a RunError naming it, before any worker starts; again under the
+lock, which also removes .tmp leftovers), and it counts the trajectories the model worker
+quarantines. The supervisor holds the run folder's lock (runs.RunLock) while it runs, writes every
 telemetry record to the run folder, keeps the progress snapshot, stops the run at a limit, at the
 success criterion, on request or on Ctrl-C, and turns a crashed worker into WorkerCrashed after
 every other worker has saved and exited.
@@ -28,6 +31,7 @@ import signal
 import threading
 import time
 import traceback
+import zlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
@@ -37,11 +41,12 @@ import numpy as np
 import torch
 
 from robot_app.errors import RobotAppError
-from robot_app.learning.servers import DataCounts, TrajectoryJournal
+from robot_app.learning.servers import DataCounts
 from robot_app.learning.workers import (AsyncConfig, DataWorker, EvalWorker, ModelWorker,
                                         PolicyWorker, Servers, WorkerContext)
+from robot_app.learning.run_checks import check_resumable, quarantine_count
 from robot_app.runs import (LIVE_STATES, MetricsWriter, RunLock, read_json, refuse_if_in_use,
-                            write_json)
+                            remove_tmp_files, write_json)
 from robot_app.tasks import load_task
 
 SHUTDOWN_TIMEOUT_S = 60.0  # after a stop, workers finish their step and save within this
@@ -50,6 +55,12 @@ SHUTDOWN_TIMEOUT_S = 60.0  # after a stop, workers finish their step and save wi
 # to see the stop and exit; one that never starts is killed after this.
 STARTUP_GRACE_S = 300.0
 WORKER_NICENESS = {"model": 5, "policy": 5, "eval": 10}  # data workers keep the default 0
+
+
+# status.json fields a resumed run takes over from its earlier sessions
+CARRIED_OVER = ("success_robot_time_s", "reset_robot_time_s", "delivered_policy",
+                "delivered_success_rate", "delivered_final_distance_m", "delivered_robot_time_s",
+                "delivered_policy_version")
 
 
 class WorkerCrashed(RobotAppError):
@@ -71,9 +82,11 @@ def run_worker(kind: str, index: int, config: AsyncConfig, servers: Servers,
     torch.set_num_threads(config.torch_threads)
     # The arm comes first: learning yields the CPU to the control loop (a starved data worker
     # overruns its ticks, and robot time is what the run is measured in).
-    if kind in WORKER_NICENESS and hasattr(os, "nice"):
-        os.nice(WORKER_NICENESS[kind])
-    torch.manual_seed(config.seed * 1000 + hash(kind) % 1000 + index)
+    if hasattr(os, "nice"):
+        _renice_to(WORKER_NICENESS.get(kind, 0))
+    # crc32, not hash(): str hashes differ per process (PYTHONHASHSEED), so a seed would not
+    # give the same run twice
+    torch.manual_seed(config.seed * 1000 + zlib.crc32(kind.encode()) % 1000 + index)
     if kind == "data":
         DataWorker(config, index, servers, ctx).run()
     elif kind == "model":
@@ -84,6 +97,15 @@ def run_worker(kind: str, index: int, config: AsyncConfig, servers: Servers,
         EvalWorker(config, servers, ctx).run()
     else:
         raise ValueError(f"unknown worker kind {kind!r}")
+
+
+def _renice_to(niceness: int) -> None:
+    """Raise this process's niceness to `niceness` (absolute, not an increment: a process that a
+    launcher, or a joined Ray cluster, already started nicer keeps its niceness rather than
+    going to 19, where it gets almost no CPU beside any busy process)."""
+    current = os.nice(0)
+    if current < niceness:
+        os.nice(niceness - current)
 
 
 def guarded(kind: str, index: int, body: Callable[[], None],
@@ -121,9 +143,13 @@ def _sigterm_as_ctrl_c():
         signal.signal(signal.SIGTERM, previous)
 
 
-def journal_counts(run_dir: Path) -> DataCounts:
-    """Counts of the trajectories already in a run folder's journal (for resume)."""
-    found = TrajectoryJournal(run_dir / "data").load_all()
+def journal_counts(run_dir: Path, config: AsyncConfig) -> DataCounts:
+    """Counts of the trajectories already in a run folder's journal, for a resume, after
+    checking everything the resume's workers will read (run_checks.check_resumable: RunError
+    naming a damaged or missing file, before any worker starts)."""
+    status_path = run_dir / "status.json"
+    found = check_resumable(run_dir, config, read_json(status_path) if status_path.exists()
+                            else {})
     steps = sum(t.steps for t in found)
     return DataCounts(len(found), len(found), steps, steps, sum(t.robot_time_s for t in found))
 
@@ -147,6 +173,16 @@ class Progress:
     eval_success_rate: float = float("nan")
     eval_final_distance_m: float = float("nan")
     success_robot_time_s: float = float("nan")  # training robot time of the first success
+    reset_robot_time_s: float = 0.0  # the physical reset moves' share of robot_time_s (s)
+    # The policy the run delivers (robot_app.learning.delivery): "checkpoints/success.pt" once
+    # an evaluation passed, else "checkpoints/best.pt" (the best evaluated), "" before any; and
+    # that evaluation's success rate, median final distance (m), the training robot time (s)
+    # and the policy version it had.
+    delivered_policy: str = ""
+    delivered_success_rate: float = float("nan")
+    delivered_final_distance_m: float = float("nan")
+    delivered_robot_time_s: float = float("nan")
+    delivered_policy_version: int = 0
     collection_started: float = float("nan")  # time.time() of the first episode's start
     collection_ended: float = float("nan")  # of the last pushed episode's end
     collection_s: float = 0.0  # sum of the episodes' wall durations (per arm, summed)
@@ -156,6 +192,7 @@ class Progress:
     error: str = ""
     limit: str = ""  # what ended collection: "trajectory cap", "robot-time budget", ... or ""
     estop_requested: str = ""  # the operator's reason while an e-stop is requested
+    quarantined: int = 0  # bad trajectories moved to data/quarantine/ (every session's)
     arms: dict = field(default_factory=dict)  # worker -> its latest "arm" record
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -171,6 +208,7 @@ class Progress:
                 self.collection_started = float(np.nanmin([self.collection_started, start]))
                 self.collection_ended = float(np.nanmax([self.collection_ended, record["wall_end"]]))
                 self.collection_s += record["wall_s"]
+                self.reset_robot_time_s += float(record.get("reset_robot_time_s", 0.0))
             elif stream == "model":
                 self.model_version, self.model_val_loss = record["version"], record["val_loss"]
             elif stream == "policy":
@@ -178,6 +216,22 @@ class Progress:
             elif stream == "eval":
                 self.eval_success_rate = record["success_rate"]
                 self.eval_final_distance_m = record["final_distance_m"]
+                self._deliver(record)
+
+    def _deliver(self, record: dict) -> None:
+        """An evaluation whose parameters were saved as success.pt (always the delivered one)
+        or best.pt (delivered while none passed) becomes the delivered policy."""
+        saved = str(record.get("saved") or "").split("+")
+        passed_before = self.delivered_policy.endswith("success.pt")
+        name = ("success.pt" if "success.pt" in saved else
+                "best.pt" if "best.pt" in saved and not passed_before else None)
+        if name is None:
+            return
+        self.delivered_policy = f"checkpoints/{name}"
+        self.delivered_success_rate = float(record["success_rate"])
+        self.delivered_final_distance_m = float(record["final_distance_m"])
+        self.delivered_robot_time_s = float(record["robot_time_s"])
+        self.delivered_policy_version = int(record["policy_version"])
 
     def snapshot(self) -> dict:
         with self._lock:
@@ -203,10 +257,22 @@ class Runtime(ABC):
         self._lock: RunLock | None = None  # the run folder's, held by run()
         self._done: dict[str, dict] = {}  # data worker -> its `_done` record (counts, shares)
         refuse_if_in_use(self.run_dir)  # early, before the journal is read; run() locks it
-        self.initial_counts = journal_counts(self.run_dir) if resume else DataCounts()
-        self.progress.trajectories = self.initial_counts.pushed
-        self.progress.env_steps = self.initial_counts.transitions_pushed
-        self.progress.robot_time_s = self.initial_counts.robot_time_s
+        # Checked now, so that a damaged folder is refused before the caller changes anything
+        # (launch writes the new budgets after this), and again under the lock in run().
+        self._set_initial(journal_counts(self.run_dir, config) if resume else DataCounts())
+
+    def _set_initial(self, counts: DataCounts) -> None:
+        self.initial_counts = counts
+        self.progress.trajectories = counts.pushed
+        self.progress.env_steps = counts.transitions_pushed
+        self.progress.robot_time_s = counts.robot_time_s
+        self.progress.quarantined = quarantine_count(self.run_dir)
+        status = self.run_dir / "status.json"
+        if self.resume and status.exists():  # what earlier sessions measured, carried on
+            previous = read_json(status)
+            for name in CARRIED_OVER:
+                if previous.get(name) is not None:
+                    setattr(self.progress, name, previous[name])
 
     # -- what a runtime provides -----------------------------------------------------------------
     @abstractmethod
@@ -268,6 +334,9 @@ class Runtime(ABC):
         """
         self._lock = RunLock.acquire(self.run_dir)  # held until the final status is written
         try:
+            remove_tmp_files(self.run_dir)  # writes a killed process left half done
+            if self.resume:  # again, under the lock: another resume may have run meanwhile
+                self._set_initial(journal_counts(self.run_dir, self.config))
             writer = MetricsWriter(self.run_dir, tensorboard=self._tensorboard)
             self._write_status("running")
         except BaseException:
@@ -396,6 +465,12 @@ class Runtime(ABC):
         if stream == "_done":  # a data worker's last word: which of its shares it used up
             self._done[f"data{record['worker']}"] = record
             return []
+        if stream == "_quarantine":  # the model worker set a bad trajectory aside
+            with self.progress._lock:
+                self.progress.quarantined += 1
+            if on_record is not None:
+                on_record("quarantine", record, self.progress)
+            return []
         if stream == "_error":
             self._finished.add(record["worker"])
             return [f"{record['worker']} raised {record['error']}\n{record['traceback']}"]
@@ -441,8 +516,14 @@ class Runtime(ABC):
                 earlier["state"] = "interrupted"
         write_json(path, {"state": state, "mode": self.mode, "runtime": type(self).__name__,
                           **{k: snap[k] for k in ("reason", "limit", "trajectories", "env_steps",
-                                                  "robot_time_s", "success_robot_time_s",
+                                                  "robot_time_s", "reset_robot_time_s",
+                                                  "success_robot_time_s",
                                                   "eval_success_rate", "eval_final_distance_m",
+                                                  "delivered_policy", "delivered_success_rate",
+                                                  "delivered_final_distance_m",
+                                                  "delivered_robot_time_s",
+                                                  "delivered_policy_version",
                                                   "collection_started", "collection_ended",
-                                                  "collection_s", "learning_ended", "error")},
+                                                  "collection_s", "learning_ended",
+                                                  "quarantined", "error")},
                           "sessions": sessions})

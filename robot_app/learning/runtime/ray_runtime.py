@@ -246,6 +246,12 @@ def _connect(address: str | None) -> bool:
     if address is None:  # Ray's own switches: no usage reports; a node on 127.0.0.1 only
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # (as Ray does on macOS)
         loopback = os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0") == "0"
+        # Ray starts its worker processes at niceness 15 (to spare its own GCS and raylet on a
+        # big cluster). Here they are the run itself: at 15 the data workers' control loops, and
+        # at 19 the model worker, lost the CPU to any other process on a busy 2-core machine
+        # (a model worker got ~1.5 % of a core beside one busy loop). Workers start at 0; each
+        # takes its own WORKER_NICENESS in run_worker.
+        os.environ.setdefault("RAY_worker_niceness", "0")
     try:
         import ray
     except ImportError as exc:
