@@ -84,7 +84,7 @@ class RunRequest(FrozenModel):
     rollouts: int | None = Field(None, gt=0)  # sequential, gym: N rollouts per round
     epochs: int | None = Field(None, gt=0)  # E: model epochs per fit (async: in_order only)
     policy_steps: int | None = Field(None, gt=0)  # G: policy steps per fit
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=2**32 - 1)  # numpy's and torch's seeds are 32-bit
     device: Literal["cpu", "cuda", "auto"] = "cpu"
     runs_dir: str | None = None  # where the run folder goes (None: the project's runs/)
     tensorboard: bool = True  # TensorBoard scalars beside the metrics CSVs

@@ -111,6 +111,14 @@ class TrajectoryJournal:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
+        # The folder too: the new name lives in it, and a journal entry must survive a power
+        # loss once pushed (robot_app.runs.fsync_dir; not imported: it would pull torch into
+        # the Ray data-server actor)
+        folder = os.open(self.folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+        try:
+            os.fsync(folder)
+        finally:
+            os.close(folder)
         return path
 
     def load_all(self) -> list[Trajectory]:

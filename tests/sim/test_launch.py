@@ -177,3 +177,15 @@ def test_a_video_run_plays_frames_until_stopped(tmp_path, make_policy_run):
     assert shown == [0, 1, 2]
     assert (progress.state, progress.reason) == ("stopped", "enough")
     assert run.path.exists()  # recorded once, for the next time
+
+
+def test_a_seed_beyond_32_bits_is_refused_by_the_request_itself():
+    """The panel builds requests without the CLI's argparse check: a seed numpy and torch
+    cannot take must be refused here, naming the field, before a run folder exists."""
+    from robot_app.errors import ConfigError
+    from robot_app.learning.launch import RunRequest
+
+    assert RunRequest.checked(seed=2**32 - 1).seed == 2**32 - 1
+    for bad in (2**32, -1):
+        with pytest.raises(ConfigError, match="seed"):
+            RunRequest.checked(seed=bad)
