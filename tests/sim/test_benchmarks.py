@@ -41,6 +41,21 @@ def test_bench_kinematics_quick_reports_fk_and_real_time_factor_for_every_task(t
         assert simulation["steps_per_period"] == 50
 
 
+def test_bench_reset_quick_reports_the_physical_reset_time_of_every_task(tmp_path):
+    out = tmp_path / "bench.json"
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_reset.py"), "--quick", "--json", str(out)],
+        capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(out.read_text())
+    assert_cpu_header_first(result.stdout, report)
+    rows = report["rows"]
+    assert {row["task"] for row in rows} == {"reach", "shape_matching", "lego_stacking"}
+    for row in rows:  # robot time of real moves: positive, within the move's 10 s timeout
+        assert len(row["samples_s"]) == 4 and all(0 < t <= 10.2 for t in row["samples_s"])
+        assert (("PASS" if row["median_s"] <= 1.5 else "MISS") in result.stdout)
+
+
 def test_bench_control_quick_reports_tick_overhead_can_round_trip_and_jitter(tmp_path):
     out = tmp_path / "control.json"
     result = subprocess.run(
