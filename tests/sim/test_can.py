@@ -26,24 +26,13 @@ from robot_app.paths import calibration_dir
 from robot_app.robot.sim import ArmSim
 from robot_app.tasks import load_task
 from robot_app.types import ARM_JOINT_NAMES, N_JOINTS, seal_command
+from support.waiting import wait_until
 
 TASK = load_task("reach")
 _channels = itertools.count()
 
 
 # -- helpers ---------------------------------------------------------------------------------
-def wait_until(predicate, timeout=10.0, what="condition"):
-    """Poll `predicate` until it returns something truthy; fail after `timeout` s."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.002)
-
-
 def calibration(name: str, channel: str, **bus):
     """Calibration `name` on the test's virtual channel. The state timeout defaults to 1 s: the
     shipped 10-50 ms suit a real bus, but a loaded test machine can stall a thread longer, and
@@ -384,7 +373,7 @@ def test_the_heartbeat_beats_every_period_while_the_control_loop_reads_and_stops
     assert time.monotonic() - start >= 3 * period * 0.9  # periodic, not a burst
     # The loop hangs (no read, no write): the heartbeat stops, so real drives would trip.
     wait_until(lambda: backend.counters["heartbeats_withheld"] >= 2,
-               timeout=10 + cal.bus.drive_watchdog_s, what="heartbeats withheld")
+               timeout_s=10 + cal.bus.drive_watchdog_s, what="heartbeats withheld")
     count = node.counters["heartbeats_received"]
     withheld = backend.counters["heartbeats_withheld"]
     wait_until(lambda: backend.counters["heartbeats_withheld"] >= withheld + 2,

@@ -14,7 +14,6 @@ import json
 import logging
 import math
 import re
-import time
 
 import can
 import numpy as np
@@ -33,24 +32,13 @@ from robot_app.kinematics import ArmKinematics
 from robot_app.safety import SafetyLayer, SafetyLimits
 from robot_app.tasks import load_task
 from robot_app.types import ARM_JOINT_NAMES, N_JOINTS
+from support.waiting import wait_until
 
 pytestmark = pytest.mark.timeout(30)
 
 TASK = load_task("reach")
 CALIBRATIONS = ("sim", "pr2_left_arm.example")
 GENEROUS_STATE_TIMEOUT_S = 1.0  # s; where staleness is not the subject, a stall is not a fault
-
-
-def wait_until(predicate, timeout=10.0, what="condition"):
-    """Poll `predicate` until it returns something truthy; fail after `timeout` s."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.002)
 
 
 def control_loop(backend, paced=True):
