@@ -57,8 +57,8 @@ def _add_grid(sub) -> None:
     grid.add_argument("--tasks", nargs="+", help="default: all three")
     grid.add_argument("--methods", nargs="+", default=list(ISSUE_METHODS),
                       help=f"of: {', '.join(METHODS)} (default: {' '.join(ISSUE_METHODS)})")
-    grid.add_argument("--seeds", type=int, nargs="+", help="default: 0 1 2 3")
-    grid.add_argument("--budget-s", type=float, help="model-based robot-time budget (300)")
+    grid.add_argument("--seeds", type=int, nargs="+", help="default: 0 to 9")
+    grid.add_argument("--budget-s", type=float, help="model-based robot-time budget (600)")
     grid.add_argument("--time-scale", type=float, help="robot s per wall s, realtime cells (1)")
     grid.add_argument("--eval-episodes", type=int, default=20,
                       help="deterministic episodes per evaluation during training")

@@ -43,8 +43,10 @@ TORCH_THREADS = 1
 # MB-MPO policy step takes on 2 busy cores, and the async cell would end with no evaluation.
 QUICK = {"tasks": ["reach"], "seeds": [0], "time_scale": 2.0, "budget_s": 30.0,
          "model_free_steps": 600, "model_free_eval_every": 200}
-DEFAULTS = {"tasks": ["reach", "shape_matching", "lego_stacking"], "seeds": [0, 1, 2, 3],
-            "time_scale": 1.0, "budget_s": 300.0, "model_free_steps": 30_000,
+# Issue 16's grid: seeds 0-9 per task; 600 s of robot time covers its worst-seed targets
+# (reach 5 min, the insertions 10 min) with the physical resets counted.
+DEFAULTS = {"tasks": ["reach", "shape_matching", "lego_stacking"], "seeds": list(range(10)),
+            "time_scale": 1.0, "budget_s": 600.0, "model_free_steps": 30_000,
             "model_free_eval_every": 3000}
 
 
