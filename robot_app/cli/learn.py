@@ -65,6 +65,14 @@ def _drive(run) -> int:
                   f"{record['file'] or run.run_dir / 'data' / 'quarantine'}", file=sys.stderr,
                   flush=True)
             return
+        if stream == "safety" and record.get("event") in ("estop", "fault"):
+            # the arm holds at zero torque until the operator's reset: a headless run must
+            # say so, or it just looks stuck
+            print(f"arm {record['worker']}: {record['event']} latched ({record.get('reason')}); "
+                  f"it holds at zero torque until the operator's reset (the panel's Reset), "
+                  f"or Ctrl-C stops the run; its last ticks are in {run.run_dir / 'faults'}",
+                  file=sys.stderr, flush=True)
+            return
         if stream != "data":
             return
         p = progress.snapshot()

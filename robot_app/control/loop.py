@@ -125,7 +125,7 @@ class ControlLoop:
         faulted_before = self.safety.faulted
         if not state.ok:
             self.safety.check_state(state)  # a faulty reading latches the fault now
-        elif self.backend.state == BackendState.ACTIVE:
+        elif self.backend.state == BackendState.ACTIVE and self.backend.drives_measure_torque:
             self.safety.check_torque(state)  # does the arm apply what we commanded?
         observation = self.observe(state)
         self.last_state, self.last_observation = state, observation

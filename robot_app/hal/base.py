@@ -33,10 +33,16 @@ class Backend(ABC):
     """Base of every backend. Subclasses implement the `_underscored` hooks only."""
 
     name = "backend"
-    # True for a simulator whose physics advances only when the loop commands it (MuJoCo): its
-    # state cannot go stale while the process waits for the CPU, so the safety layer's
-    # state-age check (wall time) does not apply; False for a real arm, whose physics goes on.
+    # True for a simulator whose physics advances only when the loop commands it (MuJoCo in
+    # fast pacing): its state cannot go stale while the process waits for the CPU, so the
+    # safety layer's state-age check (wall time) does not apply; False for a real arm, and for
+    # MuJoCo in realtime pacing, whose physics goes on with the wall clock.
     physics_waits_for_commands = False
+    # True where drives measure the torque they apply, which can disagree with the command (a
+    # real arm, or simulated drives behind a CAN bus): the safety layer then checks it
+    # (torque_mismatch). MuJoCo applies exactly what it is sent, except when its own drive
+    # watchdog zeroed a late command, which is counted there (watchdog_trips), not a fault.
+    drives_measure_torque = False
 
     def __init__(self) -> None:
         self.state = BackendState.DISCONNECTED

@@ -38,7 +38,12 @@ class MujocoBackend(Backend):
     """
 
     name = "mujoco"
-    physics_waits_for_commands = True  # the simulation steps only on the loop's command
+
+    @property
+    def physics_waits_for_commands(self) -> bool:
+        """Fast pacing steps the simulation only on the loop's command; realtime pacing follows
+        the wall clock, so there a state ages as on the real arm."""
+        return self.pacing == "fast"
 
     def __init__(self, task: Task, *, pacing: str = "realtime", time_scale: float = 1.0,
                  watchdog_s: float = 0.25) -> None:

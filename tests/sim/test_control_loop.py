@@ -125,22 +125,29 @@ def test_a_policy_slower_than_the_state_age_limit_gets_zero_torque_for_that_tick
     assert not np.any(backend.sim.data.ctrl)  # zero torque reached the arm
 
 
-def test_a_mujoco_arm_applying_other_torques_than_commanded_latches_a_named_fault():
-    task, backend, loop = make_loop()
+def test_a_late_loop_on_mujoco_trips_its_drive_watchdog_without_a_torque_fault():
+    """MuJoCo applies what it is sent, except when its own drive watchdog zeroed a command the
+    loop was late to renew: on a loaded machine that is not a drive disagreeing with us, and it
+    latched torque_mismatch, which held a headless learning run at zero torque for ever. The
+    torque check is for drives that measure their torque (CAN: test_safety_latches)."""
+    import time
+
+    task = load_task("reach")
+    backend = MujocoBackend(task, pacing="realtime", time_scale=0.5)  # robot s per wall s
+    loop = ControlLoop(backend, ArmKinematics.from_task(task),
+                       SafetyLayer(SafetyLimits.from_task(task)), rate_hz=task.control.rate_hz,
+                       paced=False)
+    assert not backend.drives_measure_torque and not backend.physics_waits_for_commands
     loop.start()
-    limits = loop.safety.limits
-    for _ in range(3):  # agreeing: MuJoCo applies what it is given
-        loop.tick(lambda observation: np.full(7, 0.2))
-    assert not loop.safety.faulted
-    real_step = backend.sim.step
-    backend.sim.step = lambda torques, n_steps=None: real_step(torques + np.eye(7)[2], n_steps)
-    ticks, record = 0, None
-    while not loop.safety.faulted:
-        record = loop.tick(lambda observation: np.full(7, 0.2))
-        ticks += 1
-    # counted in readings, not in time: the first faulty torque is read at the next tick, and
-    # the tick whose reading makes it N sends zero torque already
-    assert ticks == 1 + limits.torque_mismatch_periods and not np.any(record.command.torques)
-    assert loop.safety.fault_kind == "torque_mismatch" and loop.fault_latched
-    assert "l_upper_arm_roll_joint: measured" in loop.safety.reason
-    assert not np.any(loop.tick(lambda observation: np.full(7, 0.2)).command.torques)
+    try:
+        for _ in range(2 * loop.safety.limits.torque_mismatch_periods):
+            state, _ = loop.sense()  # fresh: the command below is built at once from it
+            command = loop.act(np.full(7, 0.5))
+            assert np.any(command.torques)
+            time.sleep(0.6)  # 0.3 s of robot time: past the 0.25 s drive watchdog
+        loop.sense()
+        assert backend.watchdog_trips >= loop.safety.limits.torque_mismatch_periods
+        assert not loop.safety.faulted and loop.safety.counters["torque_mismatches"] == 0
+    finally:
+        loop.stop()
+        backend.disconnect()

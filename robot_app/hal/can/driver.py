@@ -67,6 +67,7 @@ class CanBackend(Backend):
     """
 
     name = "can"
+    drives_measure_torque = True  # the state frames carry each drive's measured torque
 
     def __init__(self, calibration: Calibration, bus: can.BusABC | None = None, *,
                  sync_states: bool = False, ready_timeout_s: float = 0.5,
