@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from robot_app.cli.args import _nonnegative_int, _positive_float, _positive_int, _positive_seconds
+from robot_app.cli.args import (_nonnegative_int, _positive_float, _positive_int,
+                                _positive_seconds, _seed)
 from robot_app.learning.algorithms import ALGORITHMS  # the improver registry's names (no torch)
 from robot_app.cli.learn import _cmd_eval, _cmd_gym, _cmd_resume, _cmd_run
 from robot_app.cli.tools import (_cmd_demo, _cmd_hil, _cmd_models_build, _cmd_panel, _cmd_runs,
@@ -48,7 +49,10 @@ def _add_model_commands(commands) -> None:
 def _add_run_command(commands) -> None:
     """run: learn a task."""
     run = commands.add_parser("run", help="learn a task (asynchronous MB-MPO on MuJoCo by default)")
-    run.add_argument("task", help="a task name in tasks/ or a path")
+    run.add_argument("task", help="a task name in tasks/ (reach) or a path to a task file; "
+                                  "a path contains a slash or ends in .toml (./my_task.toml), "
+                                  "so a folder named like a task in the working directory "
+                                  "never shadows it")
     run.add_argument("--mode", choices=("async", "sequential"), default="async")
     run.add_argument("--algo", choices=ALGORITHMS, default=ALGORITHMS[0])
     run.add_argument("--runtime", choices=("local", "ray"), default="local",
@@ -69,9 +73,15 @@ def _add_run_command(commands) -> None:
                      help="stop after this much training robot time (s, default 600)")
     run.add_argument("--data-workers", type=int, default=None, help="async: arms collecting")
     run.add_argument("--eval-episodes", type=int, default=None,
-                     help="async: episodes per evaluation on a simulated arm (0: none)")
+                     help="episodes per evaluation on a simulated arm (default 20; 0: none); "
+                          "an evaluation passes at 90%% of them below the task's threshold")
     run.add_argument("--no-stop-on-success", action="store_true",
-                     help="keep learning after an evaluation meets the success rate")
+                     help="keep learning after an evaluation passes (the run still delivers "
+                          "the policy that passed: checkpoints/success.pt)")
+    run.add_argument("--reset", choices=("physical", "teleport"), default=None,
+                     help="MuJoCo: how each episode starts. physical (default): a PD move "
+                          "through the safety layer, counted in robot time as on the real arm; "
+                          "teleport: 0 s, for plumbing and quick experiments only")
     run.add_argument("--learning-order", choices=("interleaved", "in_order"), default=None,
                      help="async: in_order fits the model to early stopping, then takes "
                           "--policy-steps policy steps on it, in turns, while the arm collects "
@@ -85,7 +95,7 @@ def _add_run_command(commands) -> None:
                      help="sequential and async in_order: E max model epochs per fit")
     run.add_argument("--policy-steps", type=_positive_int, default=5,
                      help="sequential and async in_order: G policy steps per fit")
-    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--seed", type=_seed, default=0, help="0 to 2**32 - 1 (default 0)")
     run.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
     run.add_argument("--runs-dir", default=None, help="where run folders go (default: runs/)")
     run.set_defaults(handler=_cmd_run)
@@ -131,9 +141,16 @@ def _add_tool_commands(commands) -> None:
     panel = commands.add_parser("panel", help="the operator panel in a browser (viser)")
     panel.add_argument("--host", default="127.0.0.1",
                        help="interface to bind (default loopback; any other needs a token)")
-    panel.add_argument("--port", type=int, default=8080)
+    panel.add_argument("--port", type=int, default=8080, help="TCP port, 1-65535 (default 8080)")
+    panel.add_argument("--token-file", default=None, metavar="FILE",
+                       help="access token: the file's first line (kept out of argv; or set "
+                            "$ROBOT_APP_PANEL_TOKEN)")
     panel.add_argument("--token", default=None,
-                       help="access token (default: none on loopback, else a random one)")
+                       help="access token on the command line (visible in ps: prefer "
+                            "--token-file; default: none on loopback, else a random one)")
+    panel.add_argument("--handover-s", type=float, default=10.0, metavar="S",
+                       help="a request for control is granted after the holder's silence of "
+                            "S s, or when it confirms (default 10)")
     panel.add_argument("--runs-dir", default=None, help="run folders (default: runs/)")
     panel.set_defaults(handler=_cmd_panel)
 
@@ -145,7 +162,7 @@ def _add_tool_commands(commands) -> None:
     gym_cmd.add_argument("--algo", choices=ALGORITHMS, default=ALGORITHMS[0])
     gym_cmd.add_argument("--env-steps", type=_positive_int, default=5000, help="collection budget")
     gym_cmd.add_argument("--eval-episodes", type=_positive_int, default=5)
-    gym_cmd.add_argument("--seed", type=int, default=0)
+    gym_cmd.add_argument("--seed", type=_seed, default=0, help="0 to 2**32 - 1 (default 0)")
     gym_cmd.add_argument("--out", default=None, help="folder for policy.pt and history.json")
     gym_cmd.add_argument("--json", action="store_true", help="one JSON line per iteration")
     gym_cmd.set_defaults(handler=_cmd_gym)
@@ -159,6 +176,9 @@ def _add_tool_commands(commands) -> None:
     hil.add_argument("--calibration", default="sim", help="calibration name or path (default sim)")
     hil.add_argument("--seed", type=int, default=0)
     hil.add_argument("--json", action="store_true", help="print the report as JSON")
+    hil.add_argument("--log", default=None, metavar="FILE",
+                     help="record the bus to FILE (.blf or .asc, python-can's writers); flight "
+                          "logs of safety faults go to FILE's folder, <stem>-faults/")
     hil.set_defaults(handler=_cmd_hil)
 
     node = commands.add_parser("sim-node", help="simulated motor controllers on a CAN bus")

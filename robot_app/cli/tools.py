@@ -82,14 +82,23 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_panel(args: argparse.Namespace) -> int:
+    import os
     import time
 
     from robot_app.panel.app import is_loopback, resolve_token, serve
+    from robot_app.panel.security import TOKEN_ENV, PanelError, check_listen
     from robot_app.panel.session import PanelSession
     from robot_app.paths import project_root
 
-    token = resolve_token(args.host, args.token)
-    session = PanelSession(Path(args.runs_dir or project_root() / "runs"))
+    if not 1 <= args.port <= 65535:
+        raise PanelError(f"--port {args.port} is not a TCP port: pass 1-65535 (default 8080)")
+    if not args.handover_s > 0:
+        raise PanelError(f"--handover-s {args.handover_s:g} must be > 0 s")
+    check_listen(args.host, args.port)  # a bad host or a busy port: one line, exit 2
+    given = args.token is not None or args.token_file is not None or TOKEN_ENV in os.environ
+    token = resolve_token(args.host, args.token, args.token_file)
+    session = PanelSession(Path(args.runs_dir or project_root() / "runs"),
+                           handover_s=args.handover_s)
     panel = serve(session, args.host, args.port, token)
     try:  # from here on, Ctrl-C (even during the first prints) closes the panel cleanly
         print(f"robot_app panel on {panel.url}  (operator log: {session.log_path})", flush=True)
@@ -97,8 +106,11 @@ def _cmd_panel(args: argparse.Namespace) -> int:
             print(f"warning: the panel listens on {args.host}, not only this machine; anyone "
                   f"who can reach port {panel.port} sees the page, and only the token opens it",
                   flush=True)
-        if token is not None:
+        if token is not None and not given:  # a token the operator gave is never printed
             print(f"access token: {token}", flush=True)
+        elif token is not None:
+            print("access token: the one given (--token-file, $ROBOT_APP_PANEL_TOKEN or "
+                  "--token)", flush=True)
         print("Ctrl-C stops the panel (and any run it started, after it saved)", flush=True)
         while True:
             time.sleep(0.5)
@@ -110,10 +122,15 @@ def _cmd_panel(args: argparse.Namespace) -> int:
 
 
 def _cmd_hil(args: argparse.Namespace) -> int:
+    from robot_app.errors import ConfigError
     from robot_app.hil import run_hil_session
 
+    log = getattr(args, "log", None)
+    if log is not None and Path(log).suffix.lower() not in (".blf", ".asc"):
+        raise ConfigError(f"--log {log}: use a .blf or .asc file (python-can's BLF and ASC "
+                          f"writers; both read back with can.LogReader)")
     report = run_hil_session(task=args.task, seconds=args.seconds, inject=args.inject,
-                             calibration=args.calibration, seed=args.seed)
+                             calibration=args.calibration, seed=args.seed, log=log)
     if args.json:
         print(json.dumps(report, indent=2, default=str))
         return 0
@@ -126,6 +143,8 @@ def _cmd_hil(args: argparse.Namespace) -> int:
             print(f"  {section}: {shown}")
         else:
             print(f"  {section}: {values}")
+    if log is not None:
+        print(f"bus recorded to {log} (decode: README, \"CAN flight log\")")
     return 0
 
 

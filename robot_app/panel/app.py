@@ -1,33 +1,39 @@
 """The operator panel: a viser web app over a PanelSession.
 
     robot-app panel                         # http://127.0.0.1:8080, no token needed on loopback
-    robot-app panel --host 0.0.0.0          # needs a token: given with --token, or generated
+    robot-app panel --host 0.0.0.0          # needs a token: --token-file, $ROBOT_APP_PANEL_TOKEN,
+                                            # --token, or a generated one
 
 Secure by default. viser binds every interface and has no authentication, so the panel passes
-the host itself (loopback by default) and never uses viser's share links. Everything a client
-sees lives in that client's own scene and GUI (`client.scene`, `client.gui`), built only once
-the client has given the token: a client without it gets the bare page and a token field, no
-robot, no run, no control. (The viewer's static files are served to anyone who can reach the
-port; they hold nothing of the robot's.)
+the host itself (loopback by default) and never uses viser's share links. Every request is
+checked before viser sees it (robot_app.panel.security): a websocket from another site's page
+(a foreign Origin) or under a foreign Host name (DNS rebinding) is refused with 403. Everything
+a client sees lives in that client's own scene and GUI, built only once the client has given
+the token: a client without it gets the bare page and a token field (a wait after each wrong
+try, locked out after a few), no robot, no run, no control. Off loopback the panel speaks plain
+HTTP and WS: reach it through an SSH tunnel or a TLS proxy.
 
-Shape. viser runs callbacks in a thread pool; every callback here only posts a request to the
-session (start, stop, E-STOP, reset, take control) and returns. One render thread draws the
-session's snapshot for every client ten times a second (the arm, its state, the run's numbers)
-and the learning curves once a second from the run folder's metrics.
+Shape. viser runs `def` callbacks in a thread pool and `async def` ones on its event loop.
+The E-STOP (its button and the Escape key) is an async callback that only queues the press for
+the panel's E-STOP thread, which latches it: no other callback can delay it. Every other
+callback only posts a request to the session and returns; videos are recorded and played on a
+worker thread per client. One render thread draws the session's snapshot for every client ten
+times a second, throttled (robot_app.panel.render): the arm at most five times a second and
+only when it moved, the curves only when the metrics grew.
 
-Live runs. Every run, of any mode and wherever it was started (`robot-app run`, this panel,
-another panel), publishes its arm into its run folder (robot_app.live). "Live runs" lists the
-folders whose arm has a live writer; attaching shows that arm in 3D (at most ten updates a
-second, only when it ticked) and that run's curves. The E-STOP button also latches the attached
-run's E-STOP flag, which its control loop reads every tick (so it acts within one control
-period); Reset (controlling client only) resets that flag too.
+Control. One client controls (Start, Stop, Reset, Replay); another one asking for it gets it
+when the holder confirms, or after the holder's silence (handover_s, 10 s by default). Reset
+needs the controller to name who pressed the E-STOP. Every step goes to the operator log.
+
+Live runs. Every run, of any mode and wherever it was started, publishes its arm into its run
+folder (robot_app.live). "Live runs" lists the folders whose arm has a live writer; attaching
+shows that arm in 3D and that run's curves. The E-STOP also latches the attached run's E-STOP
+flag, which its control loop reads every tick; Reset (controller only) resets that flag too.
 """
 
 from __future__ import annotations
 
-import hmac
-import ipaddress
-import secrets
+import queue
 import threading
 import time
 from dataclasses import dataclass, field
@@ -37,42 +43,31 @@ import numpy as np
 
 from robot_app.errors import RobotAppError
 from robot_app.learning.algorithms import ALGORITHMS
+from robot_app.panel.control import names_presser
 from robot_app.panel.live_view import Attachment, live_runs
-from robot_app.panel.plots import add_plots, numbers, update_plots
+from robot_app.panel.plots import add_plots
+from robot_app.panel.render import load_pr2_urdf, render
+from robot_app.panel.security import (Refusals, RequestGuard, TokenGate, check_listen,
+                                      is_loopback, resolve_token, run_folder,
+                                      start_guarded_viser)
 from robot_app.panel.session import PanelError, PanelSession, StartRequest
 from robot_app.paths import calibration_dir
-from robot_app.tasks import available_tasks, load_task
+from robot_app.tasks import available_tasks
 
-RENDER_PERIOD_S = 0.1  # arm and status: ten updates a second
-PLOT_PERIOD_S = 1.0  # learning curves
+__all__ = ["Panel", "is_loopback", "resolve_token", "serve"]
+
+RENDER_PERIOD_S = 0.1  # status and buttons: ten updates a second
 LIVE_LIST_PERIOD_S = 2.0  # the list of live runs (a glob and a few small reads)
+ESTOP_HOTKEY = "escape"  # the E-STOP key (viser's command hotkeys; ignored while typing)
 NO_LIVE_RUN = "(none)"
 RUN_LABEL_SEP = " · "  # between a run folder's name and its state in the Runs list
 POINT_COLORS = ((40, 180, 60), (40, 180, 60), (40, 180, 60))  # object points: green
 TARGET_COLOR = (220, 40, 40)  # targets: red
 
 
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-def resolve_token(host: str, token: str | None) -> str | None:
-    """None on loopback without a token; otherwise the given token or a new random one."""
-    if token is not None and not token.strip():
-        raise RobotAppError("--token must not be empty")
-    if token is None and is_loopback(host):
-        return None
-    return token or secrets.token_urlsafe(16)
-
-
 @dataclass
 class ClientView:
-    """One authenticated client's handles."""
+    """One authenticated client's handles, and what its page shows (for the throttling)."""
 
     client: object
     urdf: object = None
@@ -84,21 +79,68 @@ class ClientView:
     message: str = ""
     fixture_task: str | None = None  # the task whose fixture is drawn
     attached: Attachment | None = None  # the live run it watches instead of the panel's own
+    arm_shown: np.ndarray | None = None  # q, points, targets as last drawn
+    arm_drawn_at: float = -1e9  # monotonic s
+    arm_draws: int = 0
+    plotted: tuple | None = None  # (folder, metrics signature) last drawn
+    plotted_at: float = -1e9
+    plot_draws: int = 0
+
+
+@dataclass
+class TokenPrompt:
+    """A connection that has not given the token yet: its tries and its token field."""
+
+    gate: TokenGate
+    prompt: object
+    enter: object
+    note: object
+
+
+class EstopLine:
+    """The E-STOP's own thread. press() only queues (it never blocks: it is called on viser's
+    event loop); the thread latches every press in order. Nothing else runs on it."""
+
+    def __init__(self, latch) -> None:
+        self._latch, self._queue = latch, queue.SimpleQueue()
+        self.latched = 0  # presses latched so far
+        self._thread = threading.Thread(target=self._loop, name="robot_app-panel-estop",
+                                        daemon=True)
+        self._thread.start()
+
+    def press(self, view: ClientView) -> None:
+        self._queue.put(view)
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(5.0)
+
+    def _loop(self) -> None:
+        while (view := self._queue.get()) is not None:
+            try:
+                self._latch(view)
+            finally:
+                self.latched += 1
 
 
 class Panel:
-    """The viser server, its clients and the render thread. `close()` stops everything."""
+    """The viser server, its clients, the E-STOP thread and the render thread. `close()`
+    stops everything."""
 
     def __init__(self, session: PanelSession, host: str = "127.0.0.1", port: int = 8080,
                  token: str | None = None) -> None:
-        import viser
-
+        check_listen(host, port)  # PanelError, instead of viser moving port or waiting forever
         self.session, self.host, self.token = session, host, token
-        self._urdf_model = _load_pr2_urdf()
-        self._fixtures: dict[str, list[dict]] = {}
+        self._urdf_model = load_pr2_urdf()
         self._views: dict[int, ClientView] = {}
+        self._gates: dict[int, TokenPrompt] = {}
         self._lock = threading.Lock()
-        self.server = viser.ViserServer(host=host, port=port, label="robot_app", verbose=False)
+        self.refusals = Refusals(lambda action, detail: session._record(None, action, detail))
+        self.guard = RequestGuard(host)
+        self.guard.on_refused = lambda kind, why: self.refusals.note(f"{kind} request", why)
+        self.estop_line = EstopLine(self._estop)
+        self.server = start_guarded_viser(self.guard, host=host, port=port, label="robot_app",
+                                          verbose=False)
         if self.server.get_port() != port and port != 0:
             actual = self.server.get_port()
             self.server.stop()
@@ -108,6 +150,7 @@ class Panel:
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
         self._running = True
+        self.render_ticks = 0
         self._render_thread = threading.Thread(target=self._render_loop, daemon=True,
                                                name="robot_app-panel-render")
         self._render_thread.start()
@@ -120,7 +163,9 @@ class Panel:
     def close(self) -> None:
         self._running = False
         self._render_thread.join(5.0)
+        self.estop_line.close()
         self.session.close()  # every run, replay and video of the session, stopped and joined
+        self.refusals.flush(force=True)
         self.server.stop()
 
     # -- connection and token --------------------------------------------------------------------
@@ -128,40 +173,82 @@ class Panel:
         if self.token is None:
             self._build(client)
             return
+        gate = TokenGate(self.token)
         prompt = client.gui.add_text("Access token", "", hint="printed by `robot-app panel`")
         enter = client.gui.add_button("Enter")
         note = client.gui.add_markdown("This panel needs its access token.")
+        self._gates[client.client_id] = TokenPrompt(gate, prompt, enter, note)
 
         def check(_event) -> None:
-            if hmac.compare_digest(prompt.value.encode(), self.token.encode()):
+            accepted, why = gate.check(prompt.value)
+            if accepted:
                 for handle in (prompt, enter, note):
                     handle.remove()
+                self._gates.pop(client.client_id, None)
                 self.session._record(client.client_id, "connect", "token accepted")
                 self._build(client)
-            else:
-                note.content = "Wrong token."
-                self.session._record(client.client_id, "connect refused", "wrong token")
+                return
+            note.content = why
+            self.refusals.note("token", f"client {client.client_id}: {why}")
+            if gate.locked:
+                enter.disabled = prompt.disabled = True
 
         enter.on_click(check)
 
     def _on_disconnect(self, client) -> None:
         with self._lock:
             self._views.pop(client.client_id, None)
-        self.session.stop_video(client.client_id)
-        self.session.release_control(client.client_id)
+            self._gates.pop(client.client_id, None)
+        self.session.forget_client(client.client_id)
 
     # -- one client's page ---------------------------------------------------------------------------
     def _build(self, client) -> None:
         from viser.extras import ViserUrdf
 
         view = ClientView(client)
-        gui, cid = client.gui, client.client_id
+        gui = client.gui
+
+        async def estop_now(_event) -> None:  # on viser's event loop: queue, never block
+            self.estop_line.press(view)
+
         view.gui["status"] = gui.add_markdown("**Arm:** -")
         view.gui["estop"] = gui.add_button("E-STOP", color="red", icon=None,
-                                           hint="latch zero torque on every arm, until Reset")
-        view.gui["estop"].on_click(lambda _e: self._estop(view))
+                                           hint="latch zero torque on every arm, until Reset "
+                                                "(key: Esc)")
+        view.gui["estop"].on_click(estop_now)
+        view.gui["estop_key"] = gui.add_command("E-STOP", description="zero torque, latched",
+                                                hotkey=ESTOP_HOTKEY)
+        view.gui["estop_key"].on_trigger(estop_now)
         view.gui["control"] = gui.add_button("Take control")
-        view.gui["control"].on_click(lambda _e: self._act(view, self.session.take_control))
+        view.gui["control"].on_click(lambda _e: self._act(view, self._take_control))
+        view.gui["asked"] = gui.add_markdown("", visible=False)
+        view.gui["handover"] = gui.add_button("Hand over control", visible=False)
+        view.gui["handover"].on_click(lambda _e: self.session.answer_handover(
+            client.client_id, True))
+        view.gui["keep"] = gui.add_button("Keep control", visible=False)
+        view.gui["keep"].on_click(lambda _e: self.session.answer_handover(
+            client.client_id, False))
+        self._build_live_runs(view)
+        self._build_run(view)
+        with gui.add_folder("Learning curves"):
+            view.gui["rates"] = gui.add_markdown("")
+            view.plots = add_plots(gui)
+        self._build_runs(view)
+        view.gui["log"] = gui.add_markdown("")
+        view.urdf = ViserUrdf(client, self._urdf_model, root_node_name="/pr2")
+        # Look at the left arm's workspace (base frame, m) from the front left, above.
+        client.camera.position = (1.6, 1.2, 1.5)
+        client.camera.look_at = (0.55, 0.2, 0.75)
+        for i in range(3):
+            view.points.append(client.scene.add_icosphere(f"/object/p{i}", radius=0.012,
+                                                          color=POINT_COLORS[i]))
+            view.targets.append(client.scene.add_icosphere(f"/target/t{i}", radius=0.012,
+                                                           color=TARGET_COLOR, opacity=0.6))
+        with self._lock:
+            self._views[client.client_id] = view
+
+    def _build_live_runs(self, view: ClientView) -> None:
+        gui = view.client.gui
         with gui.add_folder("Live runs"):
             view.gui["live_runs"] = gui.add_dropdown("Live run", self._live_names())
             view.gui["attach"] = gui.add_button("Attach")
@@ -169,9 +256,12 @@ class Panel:
             view.gui["detach"] = gui.add_button("Detach", disabled=True)
             view.gui["detach"].on_click(lambda _e: self._detach(view))
             view.gui["live"] = gui.add_markdown("Not attached: the panel's own run is shown.")
+
+    def _build_run(self, view: ClientView) -> None:
+        gui = view.client.gui
         with gui.add_folder("Run"):
-            tasks = tuple(available_tasks())
-            view.gui["task"] = gui.add_dropdown("Task", tasks, initial_value="reach")
+            view.gui["task"] = gui.add_dropdown("Task", tuple(available_tasks()),
+                                                initial_value="reach")
             view.gui["backend"] = gui.add_dropdown("Backend", ("mujoco", "can"))
             calibrations = tuple(p.stem for p in sorted(calibration_dir().glob("*.toml")))
             view.gui["calibration"] = gui.add_dropdown("Calibration", calibrations,
@@ -185,12 +275,18 @@ class Panel:
             view.gui["start"].on_click(lambda _e: self._act(view, self._start))
             view.gui["stop"] = gui.add_button("Stop")
             view.gui["stop"].on_click(lambda _e: self._act(view, self.session.stop))
+            view.gui["pressed_by"] = gui.add_text(
+                "E-STOP pressed by", "", hint="to reset, name who pressed it, e.g. client 3")
             view.gui["reset"] = gui.add_button("Reset e-stop")
             view.gui["reset"].on_click(lambda _e: self._act(view, lambda c: self._reset(view, c)))
             view.gui["numbers"] = gui.add_markdown("")
-        with gui.add_folder("Learning curves"):
-            view.gui["rates"] = gui.add_markdown("")
-            view.plots = add_plots(gui)
+
+    def _build_runs(self, view: ClientView) -> None:
+        gui = view.client.gui
+
+        async def play(_event) -> None:  # posts to the client's video worker: never blocks
+            self._play_video(view)
+
         with gui.add_folder("Runs", expand_by_default=False):
             view.gui["runs"] = gui.add_dropdown("Run folder", self._run_labels())
             view.gui["open"] = gui.add_button("Show its curves")
@@ -201,20 +297,8 @@ class Panel:
             view.gui["replay"].on_click(lambda _e: self._act(
                 view, lambda c: self.session.replay(c, self._chosen_run(view))))
             view.gui["play"] = gui.add_button("Play its evaluation video")
-            view.gui["play"].on_click(lambda _e: self._play_video(view))
+            view.gui["play"].on_click(play)
             view.gui["video"] = gui.add_image(np.zeros((240, 320, 3), np.uint8), visible=False)
-        view.gui["log"] = gui.add_markdown("")
-        view.urdf = ViserUrdf(client, self._urdf_model, root_node_name="/pr2")
-        # Look at the left arm's workspace (base frame, m) from the front left, above.
-        client.camera.position = (1.6, 1.2, 1.5)
-        client.camera.look_at = (0.55, 0.2, 0.75)
-        for i in range(3):
-            view.points.append(client.scene.add_icosphere(f"/object/p{i}", radius=0.012,
-                                                          color=POINT_COLORS[i]))
-            view.targets.append(client.scene.add_icosphere(f"/target/t{i}", radius=0.012,
-                                                           color=TARGET_COLOR, opacity=0.6))
-        with self._lock:
-            self._views[cid] = view
 
     def _act(self, view: ClientView, action) -> None:
         """Run an operator request; a refusal is shown to that client (never raised)."""
@@ -223,6 +307,13 @@ class Panel:
             view.message = ""
         except RobotAppError as exc:
             view.message = str(exc).splitlines()[0]
+
+    def _take_control(self, client_id: int) -> None:
+        if self.session.take_control(client_id) == "asked":
+            holder = self.session.controller
+            self._views[client_id].message = (
+                f"asked client {holder}: control is yours when it confirms, or after "
+                f"{self.session.control.handover_s:g} s of its silence")
 
     def _start(self, client_id: int) -> None:
         view = self._views[client_id]
@@ -239,15 +330,15 @@ class Panel:
         return tuple(run.name for run in live_runs(self.session.runs_dir)) or (NO_LIVE_RUN,)
 
     def _attach(self, view: ClientView) -> None:
-        name = view.gui["live_runs"].value
-        folder = self.session.runs_dir / name
-        if name == NO_LIVE_RUN or Path(name).name != name or not folder.is_dir():
+        try:
+            folder = run_folder(self.session.runs_dir, view.gui["live_runs"].value, "attach")
+        except PanelError:
             view.message = "attach: no live run picked (start one, or wait for the list)"
             return
         view.attached, view.watched_run = Attachment(folder), folder
         view.gui["detach"].disabled = False
         view.message = ""
-        self.session._record(view.client.client_id, "attach", name)
+        self.session._record(view.client.client_id, "attach", folder.name)
 
     def _detach(self, view: ClientView) -> None:
         if view.attached is not None:
@@ -257,8 +348,8 @@ class Panel:
         view.gui["live"].content = "Not attached: the panel's own run is shown."
 
     def _estop(self, view: ClientView) -> None:
-        """Any client, any time: the attached run's flag first (another process's arm), then
-        the panel's own runs as before."""
+        """On the E-STOP thread, for any client, any time: the attached run's flag first
+        (another process's arm), then the panel's own runs."""
         cid = view.client.client_id
         if view.attached is not None:
             view.attached.estop(who=f"panel client {cid}")
@@ -266,10 +357,16 @@ class Panel:
         self.session.estop(cid)
 
     def _reset(self, view: ClientView, client_id: int) -> None:
-        self.session.reset(client_id)  # refused without control: the flag stays latched
-        if view.attached is not None and view.attached.flag().latched:
+        pressed_by = view.gui["pressed_by"].value
+        self.session.reset(client_id, pressed_by)  # refused without control or confirmation
+        flag = view.attached.flag() if view.attached is not None else None
+        if flag is not None and flag.latched:
+            if not names_presser(pressed_by, flag.who):
+                raise PanelError(f"reset: the attached run's E-STOP was pressed by "
+                                 f"{flag.who or '?'}: name it to reset")
             view.attached.reset(who=f"panel client {client_id}")
             self.session._record(client_id, "reset run e-stop", view.attached.name)
+        view.gui["pressed_by"].value = ""
 
     def _refresh_live(self, views: list[ClientView]) -> None:
         names = self._live_names()
@@ -288,15 +385,17 @@ class Panel:
         return view.gui["runs"].value.split(RUN_LABEL_SEP)[0]
 
     def _open_run(self, view: ClientView) -> None:
-        name = self._chosen_run(view)
-        if name != "(none)":
-            view.watched_run = self.session.runs_dir / name
-            self.session._record(view.client.client_id, "open run", name)
+        try:
+            view.watched_run = run_folder(self.session.runs_dir, self._chosen_run(view),
+                                          "show curves")
+        except PanelError as exc:
+            view.message = str(exc)
+            return
+        self.session._record(view.client.client_id, "open run", view.watched_run.name)
 
     def _play_video(self, view: ClientView) -> None:
         """Post: show the run's evaluation episode (recorded first if it has none) at 10
-        frames/s. The session plays it on this client's video thread; this callback returns at
-        once, so it never holds a callback thread (or delays an E-STOP)."""
+        frames/s, on this client's video worker; returns at once."""
         image = view.gui["video"]
 
         def show(frame: np.ndarray) -> None:
@@ -313,11 +412,10 @@ class Panel:
 
     # -- rendering -----------------------------------------------------------------------------------
     def _render_loop(self) -> None:
-        last_plot = last_list = 0.0
+        last_list = 0.0
         while self._running:
             began = time.monotonic()
             snap = self.session.snapshot()
-            plot_now = began - last_plot >= PLOT_PERIOD_S
             with self._lock:
                 views = list(self._views.values())
             if began - last_list >= LIVE_LIST_PERIOD_S:
@@ -328,121 +426,24 @@ class Panel:
                     pass
             for view in views:
                 try:
-                    self._render(view, snap, plot_now)
+                    render(self, view, snap, began)
                 except Exception:  # noqa: BLE001 - a client that left mid-update
                     continue
-            if plot_now:
-                last_plot = began
+            self.refusals.flush()
+            self.render_ticks += 1
             time.sleep(max(0.0, RENDER_PERIOD_S - (time.monotonic() - began)))
 
-    def _render(self, view: ClientView, snap: dict, plot_now: bool) -> None:
-        cid = view.client.client_id
-        holder = snap["controller"]
-        control = ("you" if holder == cid else "nobody" if holder is None
-                   else f"client {holder}")
-        progress = snap["progress"]
-        run_state = progress.get("state", "no run") if snap["run_dir"] else "no run"
-        live = view.attached.read() if view.attached is not None else None
-        if view.attached is not None:
-            arm_state = live.status.label if live is not None else "no tick yet"
-            run_line = f"attached: {view.attached.name}"
-        else:
-            arm_state = snap["arm_state"]
-            run_line = (f"run: {run_state}"
-                        f"{' (' + Path(snap['run_dir']).name + ')' if snap['run_dir'] else ''}")
-        _set(view.gui["status"], (
-            f"**Arm: {arm_state.upper()}**  \n{run_line}  \ncontrol: {control}"
-            + (f"  \n*{view.message}*" if view.message else "")
-            + (f"  \nrun error: {snap['run_error'].splitlines()[0]}" if snap["run_error"] else "")))
-        mine = holder == cid
-        view.gui["control"].disabled = mine
-        for key in ("start", "stop", "reset", "replay"):
-            view.gui[key].disabled = not mine
-        if progress:
-            view.gui["numbers"].content = numbers(progress)
-        view.gui["log"].content = "**Operator log**  \n" + "  \n".join(
-            f"{e['time'][11:]} client {e['client']}: {e['action']}"
-            f"{' — ' + e['detail'] if e['detail'] else ''}" for e in reversed(snap["log"]))
-        if view.attached is not None:
-            _set(view.gui["live"], view.attached.describe())
-            if live is not None and live.ticks != view.attached.drawn_tick:  # only new ticks
-                view.attached.drawn_tick = live.ticks
-                self._draw_arm(view, live.q, live.points, live.targets, view.attached.task)
-        else:
-            arm = next(iter(snap["arms"].values()), None)
-            if arm is not None:
-                run = self.session.run
-                task = (self.session.replay_task if arm is self.session.replay_arm  # a replay
-                        else run.config.task if run is not None else None)
-                self._draw_arm(view, arm["q"], arm["points"], arm["targets"], task)
-        if plot_now:
-            folder = view.watched_run or (Path(snap["run_dir"]) if snap["run_dir"] else None)
-            if folder is not None:
-                view.gui["rates"].content = update_plots(view.plots, folder)
-
-    def _draw_arm(self, view: ClientView, q, points, targets, task: str | None) -> None:
-        """q: (7,) rad; points, targets: (9,) m, base frame; task: whose fixture to draw."""
-        names = self._urdf_model.actuated_joint_names
-        cfg = np.array([self._nominal.get(n, 0.0) for n in names])
-        for name, value in zip(self._arm_joints, q):
-            cfg[names.index(name)] = value
-        view.urdf.update_cfg(cfg)
-        for handle, xyz in zip(view.points, np.reshape(points, (3, 3))):
-            handle.position = tuple(float(v) for v in xyz)
-        for handle, xyz in zip(view.targets, np.reshape(targets, (3, 3))):
-            handle.position = tuple(float(v) for v in xyz)
-        if task and view.fixture_task != task:
-            _draw_fixture(view.client, task)
-            view.fixture_task = task
-
     @property
-    def _arm_joints(self) -> tuple[str, ...]:
+    def arm_joints(self) -> tuple[str, ...]:
         from robot_app.types import ARM_JOINT_NAMES
 
         return tuple(ARM_JOINT_NAMES)
 
     @property
-    def _nominal(self) -> dict[str, float]:
+    def nominal(self) -> dict[str, float]:
         from robot_app.robot.assets import nominal_pose
 
         return nominal_pose()
-
-
-def _set(markdown, content: str) -> None:
-    """Send a markdown's content only when it changed (every update is a message per client)."""
-    if markdown.content != content:
-        markdown.content = content
-
-
-def _load_pr2_urdf():
-    """example-robot-data's PR2 with its meshes, for ViserUrdf (about 3 s, once)."""
-    import yourdfpy
-
-    from robot_app.robot.urdf import resolve_package_uri, urdf_path
-
-    return yourdfpy.URDF.load(str(urdf_path()),
-                              filename_handler=lambda fname: resolve_package_uri(fname))
-
-
-def _draw_fixture(client, task_name: str) -> None:
-    """The task's fixture (box with hole, lego base, table) as boxes, from the MuJoCo scene."""
-    import mujoco
-
-    from robot_app.robot.scenes import FIXTURE_BODY, load_scene_model
-
-    model = load_scene_model(load_task(task_name))
-    data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    fixture = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, FIXTURE_BODY)
-    for geom in range(model.ngeom):
-        body = model.geom_bodyid[geom]
-        if body != fixture or model.geom_type[geom] != mujoco.mjtGeom.mjGEOM_BOX:
-            continue
-        quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, data.geom_xmat[geom])
-        client.scene.add_box(f"/fixture/g{geom}", color=(150, 120, 90),
-                             dimensions=tuple(2 * model.geom_size[geom]),
-                             position=tuple(data.geom_xpos[geom]), wxyz=tuple(quat))
 
 
 def serve(session: PanelSession, host: str, port: int, token: str | None) -> Panel:

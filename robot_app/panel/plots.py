@@ -2,6 +2,11 @@
 
     plots = add_plots(client.gui)            # one uPlot per curve, in the client's GUI
     line = update_plots(plots, run_dir)      # redraw from the folder; the worker-rates line
+    key = metrics_signature(run_dir)         # changes when a metrics file grows
+
+A plot is sent to the browser as a whole, and uPlot redraws it whole: the panel redraws only
+when the metrics changed, and sends at most MAX_POINTS points per curve (evenly thinned, the
+newest kept), so a long run costs the page no more than a short one.
 """
 
 from __future__ import annotations
@@ -58,6 +63,23 @@ def add_plots(gui) -> dict:
 
 
 RATE_WINDOW_S = 30.0  # worker rates over the last half minute of records
+MAX_POINTS = 300  # per curve sent to the browser
+
+
+def metrics_signature(folder: Path) -> tuple:
+    """(name, size) of every metrics file of the run folder: equal while nothing was added."""
+    try:
+        return tuple(sorted((f.name, f.stat().st_size) for f in (folder / "metrics").glob("*.csv")))
+    except OSError:  # a folder being removed
+        return ()
+
+
+def _thinned(rows: list) -> list:
+    if len(rows) <= MAX_POINTS:
+        return rows
+    step = len(rows) / MAX_POINTS
+    keep = sorted({int(i * step) for i in range(MAX_POINTS)} | {len(rows) - 1})
+    return [rows[i] for i in keep]
 
 
 def update_plots(plots: dict, folder: Path) -> str:
@@ -65,7 +87,7 @@ def update_plots(plots: dict, folder: Path) -> str:
     cache: dict[str, list[dict]] = {}
     for name, (_, x, ys, stream) in PLOTS.items():
         rows = cache.setdefault(stream, read_metrics(folder, stream))
-        rows = [r for r in rows if isinstance(r.get(x), float)]
+        rows = _thinned([r for r in rows if isinstance(r.get(x), float)])
         if not rows:
             continue
         arrays = [np.array([r[x] for r in rows])] + [

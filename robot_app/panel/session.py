@@ -10,7 +10,7 @@ backend: the arms live in the runs, which act on a posted e-stop at their next c
     session.take_control(client_id)
     session.start(client_id, StartRequest(task="reach", budget_s=60))
     session.estop(client_id)          # any client, any time; latches until reset
-    session.reset(client_id)          # the controlling client only
+    session.reset(client_id, pressed_by="client 2")   # the controller, naming who pressed it
     session.replay(client_id, "20250101-120000-reach-async")
     session.play_video(client_id, "20250101-120000-reach-async", show)   # show(frame) at 10/s
     session.snapshot()                # what every client renders
@@ -19,6 +19,7 @@ backend: the arms live in the runs, which act on a posted e-stop at their next c
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections.abc import Callable
@@ -28,17 +29,17 @@ from typing import Literal
 
 import numpy as np
 
-from robot_app.errors import BadInput, RobotAppError
+from robot_app.errors import RobotAppError
 from robot_app.learning.algorithms import Algorithm
 from robot_app.learning.launch import Run, RunRequest, make_run
+from robot_app.panel.control import HANDOVER_S, ClientWorker, Control, names_presser
+from robot_app.panel.security import PanelError, run_folder
 from robot_app.runs import list_runs
 
+__all__ = ["PanelError", "PanelSession", "StartRequest"]
+
 CLOSE_TIMEOUT_S = 60.0  # close(): a learning run's workers finish their step and save
-
-
-class PanelError(BadInput):
-    """An operator request that cannot be done now (no control, a run already going, a busy
-    port, ...): the request is refused and changes nothing (exit code 2 from the CLI)."""
+LOG_KEPT = 200  # operator-log entries kept in memory (the file keeps all)
 
 
 @dataclass(frozen=True)
@@ -82,45 +83,53 @@ def _spawn(target: Callable[[], None], name: str) -> threading.Thread:
 class PanelSession:
     """Owns the current run, who holds control, and the operator log."""
 
-    def __init__(self, runs_dir: str | Path, log_path: str | Path | None = None) -> None:
+    def __init__(self, runs_dir: str | Path, log_path: str | Path | None = None,
+                 handover_s: float = HANDOVER_S) -> None:
         self.runs_dir = Path(runs_dir)
         self.runs_dir.mkdir(parents=True, exist_ok=True)
         self.log_path = Path(log_path) if log_path else self.runs_dir / "operator.log"
         self._lock = threading.RLock()
-        self.controller: int | None = None  # the client id holding control
+        self._log_lock = threading.Lock()  # the log alone: an E-STOP never waits for _lock
+        self.control = Control(handover_s, self._record)
         self.run: Run | None = None  # the current (or last) learning run (make_run's)
         self.run_dir: Path | None = None
         self.run_error = ""
         self._thread: threading.Thread | None = None  # the learning run's
         self.estop_latched = ""  # the reason, while the panel's e-stop is latched
+        self.estop_by: int | None = None  # the client that pressed it
         self.log: list[dict] = []
         self.replay_run: Run | None = None  # the current (or last) replay
         self._replay: threading.Thread | None = None
         self.replay_arm: dict | None = None  # the replay's latest "arm" record
         self.replay_task: str | None = None
-        self._videos: dict[int, tuple[Run, threading.Thread]] = {}  # client -> its video
+        self._workers: dict[int, ClientWorker] = {}  # client -> its video worker
 
     # -- control --------------------------------------------------------------------------------
-    def take_control(self, client: int) -> None:
-        with self._lock:
-            previous = self.controller
-            self.controller = client
-            self._record(client, "take control", f"from client {previous}" if previous else "")
+    @property
+    def controller(self) -> int | None:
+        """The client id holding control."""
+        return self.control.holder
+
+    def take_control(self, client: int) -> str:
+        """"granted", or "asked": the holder confirms, or stays silent handover_s s."""
+        return self.control.take(client)
+
+    def answer_handover(self, holder: int, give: bool) -> None:
+        self.control.answer(holder, give)
 
     def release_control(self, client: int) -> None:
-        with self._lock:
-            if self.controller == client:
-                self.controller = None
-                self._record(client, "release control")
+        self.control.release(client)
 
     def has_control(self, client: int) -> bool:
         return self.controller == client
 
     def _require_control(self, client: int, action: str) -> None:
+        self.control.poll()
         if self.controller != client:
             holder = "nobody" if self.controller is None else f"client {self.controller}"
             self._record(client, f"{action} refused", f"control is held by {holder}")
             raise PanelError(f"{action}: take control first ({holder} holds it)")
+        self.control.seen(client)
 
     # -- runs -----------------------------------------------------------------------------------
     @property
@@ -148,9 +157,12 @@ class PanelSession:
                                  f"{'a resume' if wanted.resume else wanted.mode}")
             run = self._checked("start", lambda: make_run(wanted))
             self.replay_arm = None  # the run's arms are shown from now on
-            if self.estop_latched:  # a latched e-stop holds the new run's arm too
-                run.estop(self.estop_latched)
+            # Published first, latch checked after: estop() sets the latch first and reads
+            # self.run after, so a press at any moment reaches this run (one of the two sees
+            # the other's write).
             self.run, self.run_dir, self.run_error = run, run.run_dir, ""
+            if self.estop_latched:  # a latched e-stop holds the new run's arm from its start
+                run.estop(self.estop_latched)
             self._thread = _spawn(lambda: self._run_body(run), "robot_app-panel-run")
             self._record(client, "start", f"{wanted.mode} {wanted.algo} on {wanted.task} "
                                           f"({wanted.backend}), budget "
@@ -187,21 +199,31 @@ class PanelSession:
 
     # -- e-stop ---------------------------------------------------------------------------------
     def estop(self, client: int | None) -> None:
-        """From any client, with or without control: latch at once, until an explicit reset."""
-        self.estop_latched = f"E-STOP from client {client}"
-        for run, alive in ((self.run, self.running), (self.replay_run, self.replaying)):
-            if run is not None and alive:
+        """From any client, with or without control: latch at once, until an explicit reset.
+        Takes no lock (a start building its run holds one for seconds): the latch is set
+        first, then every run the session knows, started or starting, is latched."""
+        self.estop_by, self.estop_latched = client, f"E-STOP from client {client}"
+        for run in (self.run, self.replay_run):
+            if run is not None:  # a run not started yet latches from its first tick
                 run.estop(self.estop_latched)
         self._record(client, "E-STOP")
 
-    def reset(self, client: int) -> None:
+    def reset(self, client: int, pressed_by: object = None) -> None:
+        """Clear a latched e-stop: the controlling client only, confirming who pressed it
+        (pressed_by: "3", "client 3"; PanelError otherwise, and the latch stays)."""
         with self._lock:
             self._require_control(client, "reset")
-            self.estop_latched = ""
+            if self.estop_latched and not names_presser(pressed_by, f"client {self.estop_by}"):
+                self._record(client, "reset refused", f"confirmation {pressed_by!r} does not "
+                             f"name client {self.estop_by}, who pressed E-STOP")
+                raise PanelError(f"reset: confirm who pressed E-STOP: type "
+                                 f"\"client {self.estop_by}\"")
+            self.estop_latched, self.estop_by = "", None
             for run, alive in ((self.run, self.running), (self.replay_run, self.replaying)):
                 if run is not None and alive:
                     run.reset_estop()
-            self._record(client, "reset e-stop")
+            self._record(client, "reset e-stop", f"confirmed: pressed by {pressed_by}"
+                         if pressed_by is not None else "")
 
     # -- past runs: replay a policy on the simulated arm, its evaluation video ------------------
     def replay(self, client: int, run_name: str) -> None:
@@ -212,7 +234,7 @@ class PanelSession:
             self._require_control(client, "replay")
             if self.running or self.replaying:
                 raise PanelError("replay: the arm is busy (a run or a replay is going)")
-            folder = self._run_folder(run_name, "replay")
+            folder = run_folder(self.runs_dir, run_name, "replay")
             run = self._checked("replay", lambda: make_run(
                 RunRequest(mode="replay", source=str(folder))))
             if self.estop_latched:  # a latched e-stop holds the replay's arm from the start
@@ -220,15 +242,6 @@ class PanelSession:
             self.replay_run, self.replay_task, self.replay_arm = run, run.task.name, None
             self._replay = _spawn(lambda: self._replay_body(run), "robot_app-panel-replay")
             self._record(client, "replay policy", run_name)
-
-    def _run_folder(self, run_name: str, action: str) -> Path:
-        """runs_dir/run_name, only for a folder directly in runs_dir (the names the client's
-        list offers): a client cannot point the panel at another path."""
-        folder = self.runs_dir / run_name
-        if Path(run_name).name != run_name or run_name in ("", ".", "..") or not folder.is_dir():
-            raise PanelError(f"{action}: {run_name!r} is not a run folder in {self.runs_dir} "
-                             f"(refresh the list and pick one)")
-        return folder
 
     def _replay_body(self, run: Run) -> None:
         def on_record(stream: str, record: dict, progress) -> None:
@@ -251,55 +264,68 @@ class PanelSession:
     def video_frames(self, run_name: str) -> list[np.ndarray]:
         """The frames of RUN/eval/episode.gif, recording it first if the run has none. Blocks
         while it records: callbacks use play_video."""
-        folder = self._run_folder(run_name, "video")
+        folder = run_folder(self.runs_dir, run_name, "video")
         return self._checked("video", lambda: make_run(
             RunRequest(mode="video", source=str(folder)))).frames()
 
     def play_video(self, client: int, run_name: str, show: Callable[[np.ndarray], None]) -> None:
         """Post: play the run's evaluation video (recorded first if it has none) to show(frame),
-        (height, width, 3) uint8, at 10 frames/s, on this client's video thread. One video per
-        client: a new one stops the one before. Returns at once."""
-        folder = self._run_folder(run_name, "video")
-        run = self._checked("video", lambda: make_run(RunRequest(mode="video",
-                                                                 source=str(folder))))
+        (height, width, 3) uint8, at 10 frames/s, on this client's worker thread. One video per
+        client: a new one stops the one before, and a burst of requests plays only the last.
+        Returns at once (only the name is checked here: PanelError)."""
+        folder = run_folder(self.runs_dir, run_name, "video")
         with self._lock:
-            before = self._videos.get(client)
-            if before is not None:
-                before[0].request_stop("another video")
+            worker = self._workers.get(client)
+            if worker is None:
+                worker = self._workers[client] = ClientWorker(f"robot_app-panel-video-{client}")
+        worker.post(lambda: self._video_job(worker, client, run_name, folder, show))
 
-            def body() -> None:
-                if before is not None:
-                    before[1].join()  # its last frame shown: this one's are next
-                try:
-                    run.run(on_record=lambda stream, record, _p: show(record["image"])
-                            if stream == "frame" else None)
-                except Exception as exc:  # noqa: BLE001 - shown to the operator in the log
-                    self._record(client, "video failed", str(exc).splitlines()[0])
-
-            self._videos[client] = (run, _spawn(body, f"robot_app-panel-video-{client}"))
-        self._record(client, "play video", run_name)
+    def _video_job(self, worker: ClientWorker, client: int, run_name: str, folder: Path,
+                   show: Callable[[np.ndarray], None]) -> None:
+        """On the client's worker: build the video run, then play it (stoppable)."""
+        try:
+            run = self._checked("video", lambda: make_run(RunRequest(mode="video",
+                                                                     source=str(folder))))
+            if not worker.running(lambda: run.request_stop("another video")):
+                return  # a newer request came while this one was built
+            self._record(client, "play video", run_name)
+            run.run(on_record=lambda stream, record, _p: show(record["image"])
+                    if stream == "frame" else None)
+        except Exception as exc:  # noqa: BLE001 - shown to the operator in the log
+            self._record(client, "video failed", str(exc).splitlines()[0])
 
     def stop_video(self, client: int) -> None:
         """Stop this client's video (no-op when none plays)."""
-        video = self._videos.get(client)
-        if video is not None:
-            video[0].request_stop("operator")
+        worker = self._workers.get(client)
+        if worker is not None:
+            worker.stop()
+
+    def forget_client(self, client: int) -> None:
+        """The client left: its video stops, its worker ends, its control is released."""
+        with self._lock:
+            worker = self._workers.pop(client, None)
+        if worker is not None:
+            worker.close()
+        self.release_control(client)
 
     def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> None:
         """Stop every run of the session and wait for them (the panel is closing)."""
         with self._lock:
-            runs = [(self.run, self._thread), (self.replay_run, self._replay),
-                    *self._videos.values()]
+            runs = [(self.run, self._thread), (self.replay_run, self._replay)]
+            workers, self._workers = list(self._workers.values()), {}
         for run, thread in runs:
             if run is not None and thread is not None and thread.is_alive():
                 run.request_stop("panel closed")
+        for worker in workers:
+            worker.close()
         deadline = time.monotonic() + timeout_s
-        for _, thread in runs:
+        for thread in [t for _, t in runs] + [w.thread for w in workers]:
             if thread is not None:
                 thread.join(max(0.0, deadline - time.monotonic()))
 
     # -- what clients render --------------------------------------------------------------------
     def snapshot(self) -> dict:
+        self.control.poll()  # a request the holder left unanswered is granted
         run = self.run
         progress = run.progress.snapshot() if run is not None else {}
         arms = progress.get("arms", {})
@@ -313,7 +339,8 @@ class PanelSession:
             arm_state = "e-stop" if self.estop_latched else "inactive"
         else:
             arm_state = next(iter(arms.values()))["state"]
-        return {"controller": self.controller, "running": self.running,
+        return {"controller": self.controller, "control_asked_by": self.control.pending,
+                "estop_by": self.estop_by, "running": self.running,
                 "replaying": self.replaying,
                 "run_dir": str(self.run_dir) if self.run_dir else "", "run_error": self.run_error,
                 "estop_latched": self.estop_latched, "arm_state": arm_state, "arms": arms,
@@ -323,10 +350,14 @@ class PanelSession:
         return list_runs(self.runs_dir)
 
     def _record(self, client: int | None, action: str, detail: str = "") -> None:
+        """One operator-log entry, in memory (the last ones are shown) and as one JSON line of
+        operator.log: a name with a newline in it stays inside its string."""
         now = time.time()
         entry = {"time": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(now)),
                  "t": now, "client": client, "action": action, "detail": detail}
-        self.log.append(entry)
-        with self.log_path.open("a") as handle:
-            handle.write(f"{entry['time']} client={client} {action}"
-                         f"{': ' + detail if detail else ''}\n")
+        line = json.dumps(entry, ensure_ascii=True) + "\n"
+        with self._log_lock:
+            self.log.append(entry)
+            del self.log[:-LOG_KEPT]
+            with self.log_path.open("a") as handle:
+                handle.write(line)

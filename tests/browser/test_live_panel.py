@@ -38,6 +38,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def text_field(page, label: str):
+    """viser's text input by its label (the label is not linked to its input: no for/id)."""
+    return page.get_by_text(label, exact=True).locator("xpath=ancestor::*[.//input][1]//input")
+
+
 def wait_for(predicate, timeout_s: float, what: str):
     deadline = time.monotonic() + timeout_s
     while not (value := predicate()):
@@ -129,6 +134,7 @@ def test_the_panel_attaches_to_a_cli_run_shows_its_arm_and_its_estop_stops_it(tm
             # Reset, from the controlling client: the flag clears and the arm runs again.
             page.get_by_role("button", name="Take control", exact=True).click()
             wait_for(lambda: session.controller is not None, 30, "control")
+            text_field(page, "E-STOP pressed by").fill(flag.who)  # "panel client N"
             page.get_by_role("button", name="Reset e-stop", exact=True).click()
             wait_for(lambda: reader.read().status is ArmStatus.ACTIVE, 60, "the run's reset")
             assert not EstopFlag.open(run_dir).state().latched

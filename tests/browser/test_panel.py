@@ -6,6 +6,7 @@ Screenshots go to tests/browser/artifacts/ (kept for CI as test artifacts).
 
 from __future__ import annotations
 
+import json
 import socket
 import time
 from pathlib import Path
@@ -14,6 +15,7 @@ import pytest
 from playwright.sync_api import expect, sync_playwright
 
 from robot_app.panel.app import Panel
+from robot_app.panel.security import TOKEN_WAIT_S
 from robot_app.panel.session import PanelSession
 from robot_app.runs import read_metrics
 
@@ -69,6 +71,11 @@ def new_page(browser, url: str, tmp_path: Path, name: str, size=(1280, 900)):
 
 def button(page, name: str):
     return page.get_by_role("button", name=name, exact=True)
+
+
+def text_field(page, label: str):
+    """viser's text input by its label (the label is not linked to its input: no for/id)."""
+    return page.get_by_text(label, exact=True).locator("xpath=ancestor::*[.//input][1]//input")
 
 
 def wait_for(predicate, timeout_s: float, what: str) -> None:
@@ -140,8 +147,12 @@ def test_an_operator_learns_reach_watches_it_and_stops_it_with_estop(browser, tm
         assert later["state"] == "e-stop" and later["torque_sent"] == [0.0] * 7
         page.screenshot(path=str(ARTIFACTS / "panel_estop.png"))
 
-        # Reset needs control: the watcher's button is disabled; the operator resets.
+        # Reset needs control: the watcher's button is disabled; the operator resets, naming
+        # who pressed the E-STOP (the watcher).
         expect(button(watcher, "Reset e-stop")).to_be_disabled()
+        expect(page.get_by_text(f"E-STOP pressed by client {session.estop_by}")).to_be_visible(
+            timeout=GUI_TIMEOUT_MS)
+        text_field(page, "E-STOP pressed by").fill(f"client {session.estop_by}")
         button(page, "Reset e-stop").click()
         expect(page.get_by_text("Arm: ACTIVE")).to_be_visible(timeout=30_000)
         button(page, "Stop").click()
@@ -153,6 +164,7 @@ def test_an_operator_learns_reach_watches_it_and_stops_it_with_estop(browser, tm
         assert session.controller == operator_id
         log = session.log_path.read_text()
         assert "E-STOP" in log and "reset e-stop" in log
+        assert all(json.loads(line)["action"] for line in log.splitlines())  # JSON lines
     finally:
         panel.close()
 
@@ -170,16 +182,18 @@ def test_without_the_token_a_client_sees_nothing_and_can_do_nothing(browser, tmp
         assert button(page, "Start").count() == 0
         token_box.fill("wrong")
         button(page, "Enter").click()
-        expect(page.get_by_text("Wrong token.")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        expect(page.get_by_text("Wrong token (4 tries left).")).to_be_visible(
+            timeout=GUI_TIMEOUT_MS)
         assert button(page, "E-STOP").count() == 0
         assert panel._views == {}  # nothing was built for this client
         page.screenshot(path=str(ARTIFACTS / "panel_token.png"))
 
+        time.sleep(TOKEN_WAIT_S)  # a try after a wrong one waits (by design, not a speed)
         token_box.fill("s3cret-token")
         button(page, "Enter").click()
         expect(button(page, "E-STOP")).to_be_visible(timeout=GUI_TIMEOUT_MS)
         wait_for(lambda: len(panel._views) == 1, 30, "the client's page to be built")
-        assert any(e["action"] == "connect refused" for e in session.log)
+        assert any(e["action"] == "refused token" for e in session.log)
     finally:
         panel.close()
 

@@ -3,11 +3,13 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
 import pytest
 
+from robot_app.panel.security import TOKEN_ENV, TOKEN_TRIES, TokenGate, resolve_token, run_folder
 from robot_app.panel.session import PanelError, PanelSession, StartRequest
 
 CLIENT, WATCHER = 1, 2
@@ -73,7 +75,7 @@ def test_estop_during_a_replay_zeroes_the_torques_at_once_and_latches(session):
     assert "replay done" not in actions(session)
     assert "replay ended by E-STOP" in actions(session)
     assert session.snapshot()["estop_latched"]  # still latched until an explicit reset
-    session.reset(CLIENT)
+    session.reset(CLIENT, pressed_by=f"client {WATCHER}")
     assert not session.snapshot()["estop_latched"]
 
 
@@ -161,3 +163,135 @@ def test_a_start_the_panel_cannot_do_is_refused_in_one_line_and_writes_nothing(s
     assert "\n" not in str(refused.value)
     assert sorted(p.name for p in session.runs_dir.iterdir()) == before
     assert not session.running
+
+
+# -- control, reset, the log, names, tokens, the CLI (issue 14) ---------------------------------
+def test_control_passes_only_when_the_holder_confirms_or_stays_silent(tmp_path):
+    session = PanelSession(tmp_path, handover_s=10.0)
+    control = session.control
+    assert control.take(CLIENT, now=0.0) == "granted"
+    assert control.take(WATCHER, now=1.0) == "asked"  # one click does not take it
+    assert session.controller == CLIENT
+    control.answer(CLIENT, give=False, now=2.0)  # the holder keeps it
+    control.poll(now=30.0)
+    assert session.controller == CLIENT
+    assert control.take(WATCHER, now=31.0) == "asked"
+    control.seen(CLIENT, now=35.0)  # the holder acts: not silent
+    control.poll(now=44.0)
+    assert session.controller == CLIENT
+    control.poll(now=45.0)  # 10 s of silence since its last action
+    assert session.controller == WATCHER
+    assert control.take(CLIENT, now=46.0) == "asked"
+    control.answer(WATCHER, give=True, now=47.0)  # the holder confirms
+    assert session.controller == CLIENT
+    assert actions(session) == ["take control", "ask for control", "keep control",
+                                "ask for control", "take control", "ask for control",
+                                "take control"]
+    assert "silent for 10.0 s" in session.log[4]["detail"]
+    assert "confirmed" in session.log[6]["detail"]
+
+
+def test_clearing_an_estop_needs_the_controller_and_a_confirmation_naming_who_pressed_it(
+        session):
+    session.estop(WATCHER)
+    with pytest.raises(PanelError, match="take control"):
+        session.reset(WATCHER, pressed_by=f"client {WATCHER}")
+    for wrong in (None, "", f"client {CLIENT}", "someone"):
+        with pytest.raises(PanelError, match=f'confirm who pressed E-STOP: type "client {WATCHER}"'):
+            session.reset(CLIENT, pressed_by=wrong)
+        assert session.estop_latched
+    session.reset(CLIENT, pressed_by=f"Client {WATCHER}")
+    assert not session.estop_latched
+    assert actions(session)[-1] == "reset e-stop"
+
+
+def test_an_estop_pressed_as_a_run_starts_latches_that_run(session, monkeypatch):
+    """The press lands between the run's build and its thread's start (the moment the
+    session's run is not yet "running"): the run still starts e-stopped."""
+    import robot_app.panel.session as module
+
+    spawn = module._spawn
+
+    def press_then_spawn(target, name):
+        session.estop(WATCHER)
+        return spawn(target, name)
+
+    monkeypatch.setattr(module, "_spawn", press_then_spawn)
+    session.start(CLIENT, StartRequest(task="reach", mode="sequential", budget_s=30,
+                                       eval_episodes=0))
+    assert session.run.progress.estop_requested
+    wait_for(lambda: session.snapshot()["arms"], 120, "the run's arm")
+    wait_for(lambda: session.snapshot()["arm_state"] == "e-stop", 60, "the arm held")
+    arm = session.snapshot()["arms"][0]
+    assert np.all(np.asarray(arm["torque_sent"]) == 0.0)
+    session.stop(CLIENT)
+    wait_for(lambda: not session.running, 90, "the run to stop")
+
+
+def test_the_operator_log_is_json_lines_so_a_name_cannot_forge_a_line(session):
+    forged = '20250101-000000-reach-async\n2026-01-01 00:00:00 client=1 reset e-stop'
+    with pytest.raises(PanelError):
+        session.replay(CLIENT, forged)
+    session._record(WATCHER, "open run", forged)
+    lines = session.log_path.read_text().splitlines()
+    entries = [json.loads(line) for line in lines]  # every line is one whole entry
+    assert len(entries) == len(session.log)
+    assert entries[-1]["detail"] == forged and entries[-1]["client"] == WATCHER
+    assert [e["action"] for e in entries].count("reset e-stop") == 0
+
+
+def test_a_run_name_is_resolved_and_must_stay_a_run_folder_in_runs_dir(session, tmp_path_factory):
+    outside = tmp_path_factory.mktemp("outside")
+    (session.runs_dir / "link-out").symlink_to(outside, target_is_directory=True)
+    (session.runs_dir / "a-file").write_text("")
+    for name in ("link-out", "a-file", "../" + outside.name, str(outside)):
+        with pytest.raises(PanelError, match="is not a run folder"):
+            session.replay(CLIENT, name)
+        with pytest.raises(PanelError, match="is not a run folder"):
+            session.play_video(CLIENT, name, lambda frame: None)
+    inside = session.runs_dir / "link-in"
+    inside.symlink_to(session.runs_dir / "20250101-000000-reach-async")
+    assert run_folder(session.runs_dir, "link-in", "replay") == (
+        session.runs_dir / "20250101-000000-reach-async").resolve()
+
+
+def test_the_token_comes_from_a_file_or_the_environment_not_only_argv(tmp_path):
+    file = tmp_path / "token"
+    file.write_text("from-a-file\n")
+    assert resolve_token("0.0.0.0", token_file=file, environ={}) == "from-a-file"
+    assert resolve_token("127.0.0.1", environ={TOKEN_ENV: "from-env"}) == "from-env"
+    assert resolve_token("127.0.0.1", environ={}) is None  # loopback: none needed
+    assert len(resolve_token("0.0.0.0", environ={})) >= 16  # generated off loopback
+    with pytest.raises(PanelError, match="must not be empty"):
+        resolve_token("0.0.0.0", environ={TOKEN_ENV: " "})
+    with pytest.raises(PanelError, match="--token-file"):
+        resolve_token("0.0.0.0", token_file=tmp_path / "missing", environ={})
+
+
+def test_wrong_tokens_make_the_next_try_wait_and_lock_the_connection_out():
+    gate = TokenGate("right")
+    assert gate.check("wrong", now=0.0)[0] is False
+    accepted, why = gate.check("right", now=0.5)  # during the wait: not even checked
+    assert not accepted and why.startswith("Wait")
+    assert gate.check("right", now=1.0) == (True, "")
+    for i in range(TOKEN_TRIES):
+        gate.check("wrong", now=10.0 + 2 * i)
+    assert gate.locked
+    assert gate.check("right", now=100.0)[0] is False  # locked out: reload for a new connection
+
+
+@pytest.mark.parametrize("argv", [["--port", "99999"], ["--port", "0"], ["--port", "-1"],
+                                  ["--host", "no-such-host.invalid"], ["--host", "192.0.2.1"]])
+def test_a_bad_panel_port_or_host_is_one_error_line_and_exit_2(argv, tmp_path, capsys):
+    import threading
+
+    from robot_app.cli import main
+
+    result = {}
+    thread = threading.Thread(target=lambda: result.update(
+        code=main(["panel", *argv, "--runs-dir", str(tmp_path)])), daemon=True)
+    thread.start()
+    thread.join(120)  # it used to hang here
+    assert not thread.is_alive(), f"robot-app panel {' '.join(argv)} hangs"
+    err = capsys.readouterr().err.strip().splitlines()
+    assert result["code"] == 2 and len(err) == 1 and err[0].startswith("error: ")

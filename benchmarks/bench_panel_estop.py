@@ -1,0 +1,151 @@
+"""The E-STOP as the operator meets it: a mouse click in a real browser, to the panel's latch,
+while a run streams to two pages.
+
+    .venv/bin/python benchmarks/bench_panel_estop.py            # 30 clicks, an async reach run
+    .venv/bin/python benchmarks/bench_panel_estop.py --quick    # 5 clicks, a sequential run
+    .venv/bin/python benchmarks/bench_panel_estop.py --dpr 0.5  # the pages at half resolution
+
+Headless Chromium (Debian's /usr/bin/chromium, driven by Playwright; never `playwright
+install`) opens the panel twice: the operator's page and a watcher's, both rendering the 3D
+arm in software WebGL while a reach run streams to them. Then, --clicks times: the page's
+event-loop lag (how late a setTimeout(0) fires: what any input waits behind), and a CDP mouse
+click (Playwright's page.mouse.click at the E-STOP button's centre: Input.dispatchMouseEvent,
+no actionability waits) timed from just before the click to the operator-log entry the
+panel's E-STOP thread writes when it latches. The latch is reset between clicks through the
+session (not the page), after a pause of 0.5-1 s.
+
+Click-to-latch is the browser's whole path: the page's event loop, its websocket, viser's
+event loop, the E-STOP thread. From the latch to zero torque is one control period, counted
+in ticks by tests/sim (not here). Exit status 0 whatever the figures: a benchmark reports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from _timing import write_json
+
+from robot_app import cpu
+from robot_app.panel.app import Panel
+from robot_app.panel.session import PanelSession, StartRequest
+
+CHROMIUM = "/usr/bin/chromium"
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+OPERATOR = -1  # the session's client id for the run this script starts (not a page)
+LAG_JS = ("() => new Promise(done => { const t = performance.now(); "
+          "setTimeout(() => done(performance.now() - t), 0); })")
+
+
+def wait(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while not (value := predicate()):
+        if time.monotonic() > deadline:
+            raise SystemExit(f"error: timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(0.002)
+    return value
+
+
+def pct(samples: list[float], q: float) -> float:
+    ordered = sorted(samples)
+    return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
+
+
+def measure(session: PanelSession, pages: list, clicks: int) -> dict:
+    latch, lag, lag_watcher = [], [], []
+    operator, watcher = pages
+    estop = operator.get_by_role("button", name="E-STOP", exact=True)
+    for i in range(clicks):
+        time.sleep(random.uniform(0.5, 1.0))
+        lag.append(operator.evaluate(LAG_JS) / 1000.0)
+        lag_watcher.append(watcher.evaluate(LAG_JS) / 1000.0)
+        box = estop.bounding_box()
+        x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        presses = sum(e["action"] == "E-STOP" for e in session.log)
+        clicked = time.time()
+        operator.mouse.click(x, y)
+        entry = wait(lambda: [e for e in session.log if e["action"] == "E-STOP"][presses:],
+                     60, "the latch")[0]
+        latch.append(entry["t"] - clicked)
+        session.reset(OPERATOR, pressed_by=f"client {session.estop_by}")
+    return {"click_to_latch_s": latch, "page_lag_s": lag, "watcher_lag_s": lag_watcher}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="5 clicks, a sequential run")
+    parser.add_argument("--clicks", type=int, default=None)
+    parser.add_argument("--arm-hz", type=float, default=None,
+                        help="the panel's arm redraws per second per page (default: the "
+                             "panel's, robot_app.panel.render.ARM_HZ)")
+    parser.add_argument("--dpr", type=float, default=None,
+                        help="the pages' fixed device-pixel ratio (viser's ?fixedDpr=; "
+                             "default: viser's adaptive one)")
+    parser.add_argument("--json", default=None, help="write the figures to this file")
+    args = parser.parse_args()
+    if args.arm_hz is not None:
+        from robot_app.panel import render
+
+        render.ARM_HZ = args.arm_hz
+    clicks = args.clicks or (5 if args.quick else 30)
+    mode = "sequential" if args.quick else "async"
+    print(cpu.header(), flush=True)
+    if not Path(CHROMIUM).exists():
+        print(f"error: {CHROMIUM} is missing: run scripts/browser.sh", file=sys.stderr)
+        return 2
+    from playwright.sync_api import sync_playwright
+
+    began = time.monotonic()
+
+    def phase(what: str) -> None:
+        print(f"  {time.monotonic() - began:5.1f} s: {what}", flush=True)
+
+    with tempfile.TemporaryDirectory() as runs:
+        session = PanelSession(runs)
+        panel = Panel(session, host="127.0.0.1", port=0)
+        phase("panel up")
+        try:
+            with sync_playwright() as p:
+                browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+                pages = []
+                for size in ((1280, 900), (960, 640)):
+                    page = browser.new_context(viewport={"width": size[0], "height": size[1]}
+                                               ).new_page()
+                    page.goto(panel.url + (f"/?fixedDpr={args.dpr:g}" if args.dpr else ""))
+                    pages.append(page)
+                for page in pages:
+                    page.get_by_role("button", name="E-STOP", exact=True).wait_for(
+                        timeout=120_000)
+                phase("two pages built")
+                session.take_control(OPERATOR)
+                session.start(OPERATOR, StartRequest(task="reach", mode=mode, budget_s=3000,
+                                                     eval_episodes=0))
+                wait(lambda: session.snapshot()["arm_state"] == "active", 180,
+                     "the run's arm")
+                pages[0].get_by_text("Arm: ACTIVE").wait_for(timeout=120_000)
+                phase("the run streams")
+                figures = measure(session, pages, clicks)
+                browser.close()
+                session.run.request_stop("benchmark done")
+        finally:
+            panel.close()
+    latch, lag = figures["click_to_latch_s"], figures["page_lag_s"] + figures["watcher_lag_s"]
+    print(f"streaming: a {mode} reach run in real time to two pages (1280x900, 960x640)")
+    print(f"click-to-latch over {clicks} CDP clicks: p50 {statistics.median(latch):.3f} s, "
+          f"p95 {pct(latch, 0.95):.3f} s, max {max(latch):.3f} s (target p95 <= 0.3 s)")
+    print(f"page event-loop lag (setTimeout(0)): p50 {statistics.median(lag) * 1e3:.0f} ms, "
+          f"p95 {pct(lag, 0.95) * 1e3:.0f} ms, max {max(lag) * 1e3:.0f} ms")
+    if args.json:
+        write_json(Path(args.json), {"cpu": cpu.header(), "mode": mode, "clicks": clicks,
+                                     **figures})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
