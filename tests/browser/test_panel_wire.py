@@ -71,6 +71,9 @@ def test_estop_latches_before_a_burst_of_video_clicks_is_worked_off(panel):
         assert before.count("play video") <= 3, before
         assert session.estop_latched and session.estop_by == view.client.client_id
         wait_until(lambda: "play video" in actions(session), 120, "the last click's video")
+        # the E-STOP thread counts a press once its latch returned, which may be after the
+        # session logged it: wait for the count, then it must be exactly the one press
+        wait_until(lambda: panel.estop_line.latched, 30, "the E-STOP thread's count")
         assert panel.estop_line.latched == 1
 
 
