@@ -103,6 +103,35 @@ def _percentiles_ms(values_s: list[float]) -> dict[str, float | None]:
             "max": float(ms.max())}
 
 
+@dataclasses.dataclass
+class _TickCounts:
+    """What a HIL session counts per tick (kept by _drive even when the loop ends on an error)."""
+
+    ticks: int = 0
+    zero_ticks: int = 0  # commands of all-zero torque
+    first_fault_tick: int | None = None  # the first tick the safety layer was latched
+    nonzero_after_fault: int = 0  # non-zero commands after it (0 expected)
+
+
+def _drive(loop: ControlLoop, policy, arm, seconds: float, fault_onset_s: float,
+           counts: _TickCounts) -> None:
+    """Tick `loop` with `policy` for `seconds` of wall time, starting the arm's injected faults
+    `fault_onset_s` s in; counts into `counts` as it goes."""
+    loop.start()
+    started = time.monotonic()
+    while (now := time.monotonic()) - started < seconds:
+        if not arm.faults_active and now - started >= fault_onset_s:
+            arm.start_faults()
+        command = loop.tick(policy).command
+        counts.ticks += 1
+        zero = not np.any(command.torques)
+        counts.zero_ticks += zero
+        if counts.first_fault_tick is None and loop.safety.faulted:
+            counts.first_fault_tick = counts.ticks - 1
+        elif counts.first_fault_tick is not None:
+            counts.nonzero_after_fault += not zero
+
+
 def run_hil_session(task: str | Task = "reach", seconds: float = 5.0,
                     inject: str | FaultSpec | None = None, calibration: str | Calibration = "sim",
                     seed: int = 0, *, fault_onset_s: float = DEFAULT_FAULT_ONSET_S,
@@ -139,8 +168,6 @@ def run_hil_session(task: str | Task = "reach", seconds: float = 5.0,
     report: dict = {"task": task.name, "seconds": float(seconds),
                     "inject": None if spec is None else dataclasses.asdict(spec),
                     "fault_onset_s": float(fault_onset_s), "error": None}
-    zero_ticks = nonzero_after_fault = ticks = 0
-    first_fault_tick = None
     log = None if log is None else Path(log)
     report["flight_log"] = None if log is None else str(log)
     with simulated_can_arm(task, calibration, mode="realtime", inject=spec, faults_active=False,
@@ -154,20 +181,9 @@ def run_hil_session(task: str | Task = "reach", seconds: float = 5.0,
         policy = SwayPolicy(task, _sway_offset(task, seed),
                             round(SWAY_HALF_PERIOD_S / task.control_period_s))
         sim_start = node.sim.time_s
+        counts = _TickCounts()
         try:
-            loop.start()
-            started = time.monotonic()
-            while (now := time.monotonic()) - started < seconds:
-                if not arm.faults_active and now - started >= fault_onset_s:
-                    arm.start_faults()
-                command = loop.tick(policy).command
-                ticks += 1
-                zero = not np.any(command.torques)
-                zero_ticks += zero
-                if first_fault_tick is None and safety.faulted:
-                    first_fault_tick = ticks - 1
-                elif first_fault_tick is not None:
-                    nonzero_after_fault += not zero
+            _drive(loop, policy, arm, seconds, fault_onset_s, counts)
         except BackendError as exc:  # activate(): the drives never became ready
             report["error"] = f"{type(exc).__name__}: {exc}"
         except ControlLoopError as exc:
@@ -184,8 +200,9 @@ def run_hil_session(task: str | Task = "reach", seconds: float = 5.0,
         timing = loop.timing()
     # After exit: the receive threads have stopped, so counters and injections are final.
     report.update({
-        "ticks": ticks, "zero_torque_ticks": zero_ticks, "skipped_writes": loop.skipped_writes,
-        "first_fault_tick": first_fault_tick, "nonzero_after_fault": nonzero_after_fault,
+        "ticks": counts.ticks, "zero_torque_ticks": counts.zero_ticks,
+        "skipped_writes": loop.skipped_writes, "first_fault_tick": counts.first_fault_tick,
+        "nonzero_after_fault": counts.nonzero_after_fault,
         "timing": timing,
         "round_trip_ms": {**_percentiles_ms(trips), "answered": len(trips), "writes": writes,
                           "unanswered": unanswered},

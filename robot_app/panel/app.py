@@ -151,6 +151,7 @@ class Panel:
         self.server.on_client_disconnect(self._on_disconnect)
         self._running = True
         self.render_ticks = 0
+        self.render_errors: set[str] = set()  # kinds of render failures logged once each
         self._render_thread = threading.Thread(target=self._render_loop, daemon=True,
                                                name="robot_app-panel-render")
         self._render_thread.start()
@@ -427,11 +428,20 @@ class Panel:
             for view in views:
                 try:
                     render(self, view, snap, began)
-                except Exception:  # noqa: BLE001 - a client that left mid-update
+                except Exception as exc:  # noqa: BLE001 - a client that left mid-update
+                    # logged once per kind, never silently: a render that fails every tick
+                    # would freeze that client's page
+                    self._render_failed(view, exc)
                     continue
             self.refusals.flush()
             self.render_ticks += 1
             time.sleep(max(0.0, RENDER_PERIOD_S - (time.monotonic() - began)))
+
+    def _render_failed(self, view: ClientView, exc: Exception) -> None:
+        kind = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        if kind not in self.render_errors:
+            self.render_errors.add(kind)
+            self.session._record(view.client.client_id, "render failed", kind)
 
     @property
     def arm_joints(self) -> tuple[str, ...]:

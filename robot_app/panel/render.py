@@ -33,6 +33,12 @@ def render(panel, view, snap: dict, now: float) -> None:
     """One render tick of one client (now: monotonic s)."""
     cid = view.client.client_id
     holder, asker = snap["controller"], snap["control_asked_by"]
+    # The buttons first: nothing below (a live block being read, a metrics file being written)
+    # may keep a client's controls in a stale state
+    mine = holder == cid
+    view.gui["control"].disabled = mine
+    for key in ("start", "stop", "reset", "replay"):
+        view.gui[key].disabled = not mine
     control = "you" if holder == cid else "nobody" if holder is None else f"client {holder}"
     if asker == cid:
         control += " (you asked for it: it is yours when they confirm or stay silent)"
@@ -52,10 +58,6 @@ def render(panel, view, snap: dict, now: float) -> None:
         f"**Arm: {arm_state.upper()}**  \n{run_line}  \ncontrol: {control}{pressed}"
         + (f"  \n*{view.message}*" if view.message else "")
         + (f"  \nrun error: {snap['run_error'].splitlines()[0]}" if snap["run_error"] else "")))
-    mine = holder == cid
-    view.gui["control"].disabled = mine
-    for key in ("start", "stop", "reset", "replay"):
-        view.gui[key].disabled = not mine
     asked = mine and asker is not None
     view.gui["handover"].visible = view.gui["keep"].visible = asked
     if asked:

@@ -134,8 +134,15 @@ def test_the_panel_attaches_to_a_cli_run_shows_its_arm_and_its_estop_stops_it(tm
             # Reset, from the controlling client: the flag clears and the arm runs again.
             page.get_by_role("button", name="Take control", exact=True).click()
             wait_for(lambda: session.controller is not None, 30, "control")
+            failed = [e for e in session.log if e["action"] == "render failed"]
+            assert not failed, failed  # a failing render would leave the buttons disabled
             text_field(page, "E-STOP pressed by").fill(flag.who)  # "panel client N"
-            page.get_by_role("button", name="Reset e-stop", exact=True).click()
+            # The page applies the server's "enabled" between frames of its software-rendered
+            # 3D view (about 1 s each on this machine while the arm streams), behind every
+            # queued update: on a loaded fresh clone that took over 30 s once. Wait for it.
+            reset = page.get_by_role("button", name="Reset e-stop", exact=True)
+            expect(reset).to_be_enabled(timeout=4 * GUI_TIMEOUT_MS)
+            reset.click()
             wait_for(lambda: reader.read().status is ArmStatus.ACTIVE, 60, "the run's reset")
             assert not EstopFlag.open(run_dir).state().latched
             expect(page.get_by_text("Arm: ACTIVE")).to_be_visible(timeout=GUI_TIMEOUT_MS)
