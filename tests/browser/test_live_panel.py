@@ -107,9 +107,14 @@ def test_the_panel_attaches_to_a_cli_run_shows_its_arm_and_its_estop_stops_it(tm
             shown = page.get_by_text(re.compile(r"robot time [0-9.]+ s, tick \d+"))
             expect(shown).to_be_visible(timeout=GUI_TIMEOUT_MS)
             first = shown.inner_text()
-            wait_for(lambda: shown.inner_text() != first, 30, "the shown robot time to advance")
-            ticks = [int(re.search(r"tick (\d+)", t).group(1)) for t in (first, shown.inner_text())]
-            assert ticks[1] > ticks[0]
+
+            def tick(text: str) -> int:
+                return int(re.search(r"tick (\d+)", text).group(1))
+
+            # the robot time also moves during a physical reset, between policy ticks: what
+            # must advance is the tick
+            wait_for(lambda: tick(shown.inner_text()) > tick(first), 60,
+                     "the shown tick to advance")
             page.screenshot(path=str(ARTIFACTS / "panel_live_attached.png"), full_page=True)
 
             # E-STOP: the run's flag latches; its arm sends zero torque from its next tick.
