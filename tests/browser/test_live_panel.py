@@ -11,7 +11,6 @@ import re
 import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -22,8 +21,8 @@ from playwright.sync_api import expect, sync_playwright
 from robot_app.live import ArmStatus, EstopFlag, LiveReader
 from robot_app.panel.app import Panel
 from robot_app.panel.session import PanelSession
+from support.cli_run import start_cli_run
 
-ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = "/usr/bin/chromium"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
@@ -55,11 +54,7 @@ def wait_for(predicate, timeout_s: float, what: str):
 def cli_run(tmp_path):
     """`robot-app run reach` in its own processes, runs folder tmp_path/runs; Ctrl-C after."""
     runs = tmp_path / "runs"
-    run = subprocess.Popen(
-        [sys.executable, "-m", "robot_app.cli", "run", "reach", "--budget-s", "60", "--pacing",
-         "realtime", "--runs-dir", str(runs)], cwd=ROOT, stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT, text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    run = start_cli_run(runs, budget_s=60)
     yield runs, run
     run.send_signal(signal.SIGINT)
     try:

@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -23,8 +21,8 @@ from robot_app.kinematics import target_points
 from robot_app.learning.sequential import collect_rollout
 from robot_app.live import ArmStatus, EstopFlag, LiveReader, LiveSnapshot, arm_block_path
 from robot_app.runs import read_metrics
+from support.cli_run import start_cli_run
 
-ROOT = Path(__file__).resolve().parents[2]
 START_TIMEOUT_S = 180.0  # a fresh process imports torch, Pinocchio and MuJoCo: generous
 
 
@@ -100,11 +98,7 @@ def test_the_flag_latches_the_loops_estop_at_the_next_tick_and_holds_it_until_re
 
 def test_a_cli_run_publishes_its_arm_and_the_flag_stops_it_at_the_next_tick(tmp_path):
     runs = tmp_path / "runs"
-    run = subprocess.Popen(
-        [sys.executable, "-m", "robot_app.cli", "run", "reach", "--budget-s", "30", "--pacing",
-         "realtime", "--runs-dir", str(runs)], cwd=ROOT, stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT, text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    run = start_cli_run(runs, budget_s=30)
 
     def running(predicate):
         def check():
