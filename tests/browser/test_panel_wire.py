@@ -123,10 +123,15 @@ def test_wrong_tokens_wait_lock_the_connection_out_and_are_logged_in_aggregate(t
             page.click(gate.enter)
             wait_until(lambda: "reload" in gate.note.content, 30, "the lockout notice")
             assert panel._views == {} and gate.gate.wrong == 5
+            # Clicks are asynchronous: wait until the server has handled every try sent (the
+            # guesses and the right token after lockout), else one still in flight when the
+            # page closes is never seen, and the log rightly does not count it.
+            wait_until(lambda: panel.refusals.total.get("token", 0) >= tries + 1, 30,
+                       "every try refused")
         panel.refusals.flush(force=True)
         lines = [json.loads(line) for line in session.log_path.read_text().splitlines()]
         refused = [e for e in lines if e["action"] == "refused token"]
-        assert sum(int(e["detail"].split()[0]) for e in refused) >= tries
+        assert sum(int(e["detail"].split()[0]) for e in refused) == tries + 1
         assert len(refused) < tries  # in aggregate, not a line per try
     finally:
         panel.close()
