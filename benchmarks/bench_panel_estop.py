@@ -4,6 +4,7 @@ while a run streams to two pages.
     .venv/bin/python benchmarks/bench_panel_estop.py            # 30 clicks, an async reach run
     .venv/bin/python benchmarks/bench_panel_estop.py --quick    # 5 clicks, a sequential run
     .venv/bin/python benchmarks/bench_panel_estop.py --dpr 0.5  # the pages at half resolution
+    .venv/bin/python benchmarks/bench_panel_estop.py --compare  # viser's lighting, then ours
 
 Headless Chromium (Debian's /usr/bin/chromium, driven by Playwright; never `playwright
 install`) opens the panel twice: the operator's page and a watcher's, both rendering the 3D
@@ -38,6 +39,7 @@ from robot_app.panel.session import PanelSession, StartRequest
 CHROMIUM = "/usr/bin/chromium"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+PAGE_SIZES = ((1280, 900), (960, 640))  # the operator's page, a watcher's (CSS pixels)
 OPERATOR = -1  # the session's client id for the run this script starts (not a page)
 LAG_JS = ("() => new Promise(done => { const t = performance.now(); "
           "setTimeout(() => done(performance.now() - t), 0); })")
@@ -77,47 +79,37 @@ def measure(session: PanelSession, pages: list, clicks: int) -> dict:
     return {"click_to_latch_s": latch, "page_lag_s": lag, "watcher_lag_s": lag_watcher}
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="5 clicks, a sequential run")
-    parser.add_argument("--clicks", type=int, default=None)
-    parser.add_argument("--arm-hz", type=float, default=None,
-                        help="the panel's arm redraws per second per page (default: the "
-                             "panel's, robot_app.panel.render.ARM_HZ)")
-    parser.add_argument("--dpr", type=float, default=None,
-                        help="the pages' fixed device-pixel ratio (viser's ?fixedDpr=; "
-                             "default: viser's adaptive one)")
-    parser.add_argument("--json", default=None, help="write the figures to this file")
-    args = parser.parse_args()
-    if args.arm_hz is not None:
-        from robot_app.panel import render
+def viser_lighting(panel: Panel) -> None:
+    """viser's own default lighting (shadow-casting cascaded light, the "city" HDRI), which the
+    panel replaces (robot_app.panel.render.light_scene): the baseline of --compare."""
+    panel.server.scene.configure_default_lights(enabled=True, cast_shadow=True)
+    panel.server.scene.configure_environment_map(hdri="city")
+    panel.fill_light.remove()
 
-        render.ARM_HZ = args.arm_hz
-    clicks = args.clicks or (5 if args.quick else 30)
-    mode = "sequential" if args.quick else "async"
-    print(cpu.header(), flush=True)
-    if not Path(CHROMIUM).exists():
-        print(f"error: {CHROMIUM} is missing: run scripts/browser.sh", file=sys.stderr)
-        return 2
+
+def bench(mode: str, clicks: int, dpr: float | None, lighting: str) -> dict:
+    """One panel, two pages, one streaming run, `clicks` clicks: the figures."""
     from playwright.sync_api import sync_playwright
 
     began = time.monotonic()
 
     def phase(what: str) -> None:
-        print(f"  {time.monotonic() - began:5.1f} s: {what}", flush=True)
+        print(f"  [{lighting}] {time.monotonic() - began:5.1f} s: {what}", flush=True)
 
     with tempfile.TemporaryDirectory() as runs:
         session = PanelSession(runs)
         panel = Panel(session, host="127.0.0.1", port=0)
+        if lighting == "viser":
+            viser_lighting(panel)
         phase("panel up")
         try:
             with sync_playwright() as p:
                 browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
                 pages = []
-                for size in ((1280, 900), (960, 640)):
+                for size in PAGE_SIZES:
                     page = browser.new_context(viewport={"width": size[0], "height": size[1]}
                                                ).new_page()
-                    page.goto(panel.url + (f"/?fixedDpr={args.dpr:g}" if args.dpr else ""))
+                    page.goto(panel.url + (f"/?fixedDpr={dpr:g}" if dpr else ""))
                     pages.append(page)
                 for page in pages:
                     page.get_by_role("button", name="E-STOP", exact=True).wait_for(
@@ -135,15 +127,57 @@ def main() -> int:
                 session.run.request_stop("benchmark done")
         finally:
             panel.close()
+    return figures
+
+
+def report(lighting: str, clicks: int, figures: dict) -> None:
     latch, lag = figures["click_to_latch_s"], figures["page_lag_s"] + figures["watcher_lag_s"]
-    print(f"streaming: a {mode} reach run in real time to two pages (1280x900, 960x640)")
-    print(f"click-to-latch over {clicks} CDP clicks: p50 {statistics.median(latch):.3f} s, "
-          f"p95 {pct(latch, 0.95):.3f} s, max {max(latch):.3f} s (target p95 <= 0.3 s)")
-    print(f"page event-loop lag (setTimeout(0)): p50 {statistics.median(lag) * 1e3:.0f} ms, "
-          f"p95 {pct(lag, 0.95) * 1e3:.0f} ms, max {max(lag) * 1e3:.0f} ms")
+    print(f"{lighting + ' lighting:':17s} click-to-latch over {clicks} CDP clicks: p50 "
+          f"{statistics.median(latch):.3f} s, p95 {pct(latch, 0.95):.3f} s, max "
+          f"{max(latch):.3f} s (target p95 <= 0.3 s); page event-loop lag (setTimeout(0)): "
+          f"p50 {statistics.median(lag) * 1e3:.0f} ms, p95 {pct(lag, 0.95) * 1e3:.0f} ms, "
+          f"max {max(lag) * 1e3:.0f} ms")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="5 clicks, a sequential run")
+    parser.add_argument("--clicks", type=int, default=None)
+    parser.add_argument("--arm-hz", type=float, default=None,
+                        help="the panel's arm redraws per second per page (default: the "
+                             "panel's, robot_app.panel.render.ARM_HZ)")
+    parser.add_argument("--dpr", type=float, default=None,
+                        help="the pages' fixed device-pixel ratio (viser's ?fixedDpr=; "
+                             "default: viser's adaptive one)")
+    parser.add_argument("--compare", action="store_true",
+                        help="first with viser's default lighting (shadows, HDRI), then the "
+                             "panel's: the baseline in the same run")
+    parser.add_argument("--json", default=None, help="write the figures to this file")
+    args = parser.parse_args()
+    if args.arm_hz is not None:
+        from robot_app.panel import render
+
+        render.ARM_HZ = args.arm_hz
+    clicks = args.clicks or (5 if args.quick else 30)
+    mode = "sequential" if args.quick else "async"
+    print(cpu.header(), flush=True)
+    if not Path(CHROMIUM).exists():
+        print(f"error: {CHROMIUM} is missing: run scripts/browser.sh", file=sys.stderr)
+        return 2
+    lightings = ("viser", "panel") if args.compare else ("panel",)
+    results = {lighting: bench(mode, clicks, args.dpr, lighting) for lighting in lightings}
+    sizes = ", ".join(f"{w}x{h}" for w, h in PAGE_SIZES)
+    print(f"streaming: a {mode} reach run in real time to two pages ({sizes})"
+          + (f", device-pixel ratio {args.dpr:g}" if args.dpr else ""))
+    for lighting, figures in results.items():
+        report(lighting, clicks, figures)
+    if args.compare:
+        ratio = (pct(results["panel"]["click_to_latch_s"], 0.95)
+                 / pct(results["viser"]["click_to_latch_s"], 0.95))
+        print(f"click-to-latch p95, panel / viser lighting: {ratio:.2f}")
     if args.json:
         write_json(Path(args.json), {"cpu": cpu.header(), "mode": mode, "clicks": clicks,
-                                     **figures})
+                                     "dpr": args.dpr, **results})
     return 0
 
 

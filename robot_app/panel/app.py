@@ -46,7 +46,7 @@ from robot_app.learning.algorithms import ALGORITHMS
 from robot_app.panel.control import names_presser
 from robot_app.panel.live_view import Attachment, live_runs
 from robot_app.panel.plots import add_plots
-from robot_app.panel.render import load_pr2_urdf, render
+from robot_app.panel.render import light_scene, load_pr2_urdf, render
 from robot_app.panel.security import (Refusals, RequestGuard, TokenGate, check_listen,
                                       is_loopback, resolve_token, run_folder,
                                       start_guarded_viser)
@@ -147,6 +147,7 @@ class Panel:
             raise PanelError(f"port {port} is busy (viser would have moved to {actual}); stop "
                              f"what uses it or pass --port")
         self.port = self.server.get_port()
+        self.fill_light = light_scene(self.server.scene)
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
         self._running = True

@@ -23,6 +23,20 @@ ARM_MOVED_RAD = 1e-4  # a joint change below this is not redrawn
 PLOT_PERIOD_S = 2.0  # learning curves: at most every this many s, and only when changed
 
 
+def light_scene(scene):
+    """Light the 3D view cheaply: viser's default is a shadow-casting cascaded directional light
+    (3 extra shadow passes a frame) and an HDRI environment map (image-based lighting on every
+    pixel). A browser without a GPU draws all of that in software on the page's one thread, the
+    thread that must also take the E-STOP click: measured by benchmarks/bench_panel_estop.py,
+    click-to-latch p95 0.87 s with them, 0.24-0.39 s without. Two plain directional lights and a
+    hemisphere fill look nearly the same for an arm over a table. Returns the fill light."""
+    scene.configure_default_lights(enabled=True, cast_shadow=False)
+    scene.configure_environment_map(hdri=None)
+    # Sky above, floor bounce below (z up, base frame), in place of the environment map's fill.
+    return scene.add_light_hemisphere("/lights/fill", sky_color=(255, 255, 255),
+                                      ground_color=(120, 110, 100), intensity=1.2)
+
+
 def set_content(markdown, content: str) -> None:
     """Send a markdown's content only when it changed (every update is a message per client)."""
     if markdown.content != content:

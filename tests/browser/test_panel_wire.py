@@ -159,3 +159,17 @@ def test_the_arm_is_redrawn_only_when_it_moved_at_most_every_other_render_tick(p
         settled, drawn = panel.render_ticks, view.arm_draws
         wait_until(lambda: panel.render_ticks >= settled + 10, 60, "ten more ticks")
         assert view.arm_draws == drawn  # an arm that does not move is not redrawn
+
+
+def test_every_page_is_told_to_draw_without_shadows_or_an_environment_map(panel):
+    # viser's page, left to its defaults, draws a shadow-casting cascaded light (3 shadow passes
+    # a frame) and image-based lighting from an HDRI: without a GPU that is most of a frame, and
+    # the E-STOP click waits behind frames (benchmarks/bench_panel_estop.py: p95 0.87 s with
+    # them, 0.24 s without, on this machine). What a page is told, at the wire:
+    with WireClient(panel.url) as page:
+        page.view(panel)
+        lights = wait_until(lambda: page.sent("EnableLightsMessage"), 30, "the lights")
+        environment = wait_until(lambda: page.sent("EnvironmentMapMessage"), 30, "the map")
+        assert lights[-1]["enabled"] is True and lights[-1]["cast_shadow"] is False
+        assert environment[-1]["hdri_data"] is None  # no image-based lighting
+        assert page.sent("HemisphereLightMessage")  # the fill in its place

@@ -30,7 +30,8 @@ class WireClient:
         self.ws = connect(url.replace("http://", "ws://"), origin=origin,
                           subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
                           open_timeout=60, compression=None)
-        self.received = 0
+        self.received = 0  # frames
+        self.messages: list[dict] = []  # every message the server sent, decoded (type, fields)
         self._reader = threading.Thread(target=self._drain, daemon=True)
         self._reader.start()
         # viser counts a client as connected at its first camera pose, as a page sends it
@@ -41,10 +42,15 @@ class WireClient:
 
     def _drain(self) -> None:
         try:
-            for _ in self.ws:
+            for frame in self.ws:
                 self.received += 1
+                self.messages.extend(decode_frame(frame))
         except Exception:  # noqa: BLE001 - the connection closed
             pass
+
+    def sent(self, kind: str) -> list[dict]:
+        """The messages of one type (viser's class name) the server has sent so far."""
+        return [m for m in list(self.messages) if m.get("type") == kind]
 
     def send(self, message) -> None:
         self.ws.send(msgspec.msgpack.encode(message.as_serializable_dict()))
@@ -71,6 +77,18 @@ class WireClient:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def decode_frame(frame: bytes) -> list[dict]:
+    """One websocket frame from viser, as its messages. viser's wire layout: 8 bytes (little
+    endian) the msgpack's size, 8 bytes its zstd-compressed size, the compressed msgpack
+    {"messages": [...], ...}, then raw binary buffers (left as placeholders here)."""
+    import zstandard
+
+    size = int.from_bytes(frame[0:8], "little")
+    compressed = int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + compressed], max_output_size=size)
+    return list(msgspec.msgpack.decode(inner)["messages"])
 
 
 def http_status(url: str, headers: dict[str, str], websocket: bool = False) -> int:
