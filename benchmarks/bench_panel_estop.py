@@ -13,7 +13,8 @@ event-loop lag (how late a setTimeout(0) fires: what any input waits behind), an
 click (Playwright's page.mouse.click at the E-STOP button's centre: Input.dispatchMouseEvent,
 no actionability waits) timed from just before the click to the operator-log entry the
 panel's E-STOP thread writes when it latches. The latch is reset between clicks through the
-session (not the page), after a pause of 0.5-1 s.
+session (not the page); each click comes a random 0-1 s after the lag probe, so clicks fall
+anywhere between the page's frames.
 
 Click-to-latch is the browser's whole path: the page's event loop, its websocket, viser's
 event loop, the E-STOP thread. From the latch to zero torque is one control period, counted
@@ -64,10 +65,14 @@ def measure(session: PanelSession, pages: list, clicks: int) -> dict:
     operator, watcher = pages
     estop = operator.get_by_role("button", name="E-STOP", exact=True)
     for i in range(clicks):
-        time.sleep(random.uniform(0.5, 1.0))
+        time.sleep(random.uniform(0.2, 0.5))
         lag.append(operator.evaluate(LAG_JS) / 1000.0)
         lag_watcher.append(watcher.evaluate(LAG_JS) / 1000.0)
         box = estop.bounding_box()
+        # A random pause after the lag probe: a click right after it would be timed to land
+        # just after the page finished a frame (the probe waited that frame out), and a page
+        # that draws one frame a second would then look fast to every click.
+        time.sleep(random.uniform(0.0, 1.0))
         x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
         presses = sum(e["action"] == "E-STOP" for e in session.log)
         clicked = time.time()
