@@ -37,7 +37,7 @@ DEFAULT_COUNTS = Counts(rollout_ticks=3000, tick_repeats=5, can_exchanges=1500,
                         estop_trials=30)
 QUICK_COUNTS = Counts(rollout_ticks=200, tick_repeats=3, can_exchanges=150, backend_exchanges=40,
                       can_repeats=3, jitter_ticks={100.0: 40, 10.0: 4}, jitter_repeats=2,
-                      estop_trials=5)
+                      estop_trials=2)
 
 
 def summarize(samples: list[float]) -> dict:

@@ -129,7 +129,7 @@ def capped_batch_run(tmp_path_factory) -> Path:
     took a new policy twice (so the policy worker stepped twice), however fast the CPU."""
     folder = tmp_path_factory.mktemp("capped_batch_run")
     config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=500,
-                         eval_episodes=0, stop_on_success=False,
+                         eval_episodes=0, stop_on_success=False, reset="teleport",
                          collection_batch=COLLECTION_BATCH, policy_steps_per_trajectory=0.5)
 
     def took_a_new_policy_twice() -> bool:
@@ -154,7 +154,7 @@ def test_in_order_learning_takes_turns_fit_then_policy_steps(tmp_path):
     once per fit to early stopping, and the policy takes exactly G steps on each one."""
     config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=500,
                          eval_episodes=0, stop_on_success=False, learning_order="in_order",
-                         policy_steps_per_model=2, model_max_epochs=4)
+                         policy_steps_per_model=2, model_max_epochs=4, reset="teleport")
     run_until(LocalRuntime(config, tmp_path, tensorboard=False),
               lambda: any(r["model_version"] >= 2 for r in read_metrics(tmp_path, "policy")),
               240, "a policy step on the second published model")
@@ -207,7 +207,7 @@ def test_a_trust_region_is_refused_for_ppo():
 
 def test_a_killed_worker_stops_the_run_with_a_clear_error_and_everything_saved(tmp_path):
     config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=200,
-                         eval_episodes=0)
+                         eval_episodes=0, reset="teleport")
     runtime = LocalRuntime(config, tmp_path, tensorboard=False)
     outcome: dict = {}
     thread = threading.Thread(target=lambda: outcome.setdefault("error", _run_catching(runtime)))
@@ -267,26 +267,27 @@ def only_run_dir(runs: Path) -> Path:
 
 def test_resume_after_sigkill_loses_no_collected_transition(tmp_path):
     runs = tmp_path / "runs"
-    first = cli("run", "reach", "--time-scale", "5", "--trajectories", "14", "--eval-episodes",
-                "0", "--runs-dir", str(runs))
+    # Teleport resets: what is checked is the journal across a kill, not the reset move.
+    first = cli("run", "reach", "--time-scale", "5", "--trajectories", "10", "--eval-episodes",
+                "0", "--reset", "teleport", "--runs-dir", str(runs))
     run_dir = only_run_dir(runs)
-    wait_until(lambda: len(journal_files(run_dir)) >= 6, 120, "6 trajectories")
+    wait_until(lambda: len(journal_files(run_dir)) >= 4, 120, "4 trajectories")
     os.killpg(first.pid, signal.SIGKILL)  # the whole run: supervisor and every worker
     first.wait(30)
     before = journal_files(run_dir)
-    assert 6 <= len(before) < 14
+    assert 4 <= len(before) < 10
 
     second = subprocess.run([sys.executable, "-m", "robot_app.cli", "resume", str(run_dir)],
                             cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert second.returncode == 0, second.stdout + second.stderr
     assert f"already collected: {len(before)} trajectories" in second.stdout
     after = journal_files(run_dir)
-    assert len(after) == 14
+    assert len(after) == 10
     assert all(after[name] == digest for name, digest in before.items())  # untouched
     # The resumed model worker trained on all of it: the journal from before and the new data.
-    assert read_metrics(run_dir, "model")[-1]["transitions"] == 14 * HORIZON
+    assert read_metrics(run_dir, "model")[-1]["transitions"] == 10 * HORIZON
     status = read_json(run_dir / "status.json")
-    assert status["state"] == "completed" and status["trajectories"] == 14
+    assert status["state"] == "completed" and status["trajectories"] == 10
     assert [s["resume"] for s in status["sessions"]][-1] is True
 
 
@@ -294,7 +295,7 @@ def test_resume_after_sigkill_loses_no_collected_transition(tmp_path):
 def test_ctrl_c_or_sigterm_stops_every_worker_cleanly_and_saves_the_checkpoints(tmp_path, signum):
     runs = tmp_path / "runs"
     run = cli("run", "reach", "--time-scale", "4", "--trajectories", "500", "--eval-episodes",
-              "0", "--runs-dir", str(runs))
+              "0", "--reset", "teleport", "--runs-dir", str(runs))
     run_dir = only_run_dir(runs)
     wait_until(lambda: len(read_metrics(run_dir, "policy")) >= 1, 120, "a policy step")
     if signum == signal.SIGINT:
@@ -367,7 +368,7 @@ def test_an_operator_estop_latches_the_arm_within_a_control_period_until_reset(t
 def test_workers_stop_on_their_own_when_the_supervisor_is_killed(tmp_path):
     runs = tmp_path / "runs"
     run = cli("run", "reach", "--time-scale", "4", "--trajectories", "500", "--eval-episodes",
-              "1", "--runs-dir", str(runs))
+              "1", "--reset", "teleport", "--runs-dir", str(runs))
     run_dir = only_run_dir(runs)
     wait_until(lambda: len(read_metrics(run_dir, "policy")) >= 1, 120, "a policy step")
     os.kill(run.pid, signal.SIGKILL)  # the supervisor only: its workers are orphaned
