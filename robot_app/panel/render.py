@@ -28,7 +28,7 @@ def light_scene(scene):
     (3 extra shadow passes a frame) and an HDRI environment map (image-based lighting on every
     pixel). A browser without a GPU draws all of that in software on the page's one thread, the
     thread that must also take the E-STOP click: measured by benchmarks/bench_panel_estop.py,
-    click-to-latch p95 0.87 s with them, 0.24-0.39 s without. Two plain directional lights and a
+    click-to-latch p95 0.76-0.87 s with them, 0.21-0.39 s without. Two plain directional lights and a
     hemisphere fill look nearly the same for an arm over a table. Returns the fill light."""
     scene.configure_default_lights(enabled=True, cast_shadow=False)
     scene.configure_environment_map(hdri=None)

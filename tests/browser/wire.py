@@ -15,6 +15,7 @@ from urllib.parse import urlsplit
 
 import msgspec
 import viser
+import zstandard
 from viser import _messages
 from websockets.sync.client import connect
 
@@ -83,8 +84,6 @@ def decode_frame(frame: bytes) -> list[dict]:
     """One websocket frame from viser, as its messages. viser's wire layout: 8 bytes (little
     endian) the msgpack's size, 8 bytes its zstd-compressed size, the compressed msgpack
     {"messages": [...], ...}, then raw binary buffers (left as placeholders here)."""
-    import zstandard
-
     size = int.from_bytes(frame[0:8], "little")
     compressed = int.from_bytes(frame[8:16], "little")
     inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + compressed], max_output_size=size)
