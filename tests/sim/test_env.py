@@ -137,9 +137,12 @@ def test_a_physical_reset_moves_the_arm_back_through_the_safety_layer_taking_rob
 
 def test_stable_baselines3_ppo_runs_on_pr2_reach():
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
     env = gym.make("robot_app/PR2Reach-v0")
     model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    # A logger with no outputs: sb3's default one leaves an empty /tmp/SB3-<date> folder per run.
+    model.set_logger(Logger(folder=None, output_formats=[]))
     model.learn(total_timesteps=128)
     observation, _ = env.reset(seed=0)
     action, _ = model.predict(observation, deterministic=True)
