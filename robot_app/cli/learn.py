@@ -163,7 +163,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from robot_app.evaluation import evaluate_run
 
     report = evaluate_run(Path(args.run), episodes=args.episodes, video=not args.no_video,
-                          plot=not args.no_plot)
+                          plot=not args.no_plot, checkpoint=args.checkpoint)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0

@@ -119,6 +119,10 @@ def _add_run_folder_commands(commands) -> None:
     evaluate.add_argument("--episodes", type=_nonnegative_int, default=10,
                           help="deterministic episodes on the simulated arm (default 10; 0: "
                                "only the learning curves)")
+    evaluate.add_argument("--checkpoint", default=None, metavar="NAME",
+                          help="a file in RUN/checkpoints/ (success.pt, best.pt, policy.pt: the "
+                               "last policy); default: the delivered policy (success.pt, else "
+                               "best.pt, else policy.pt)")
     evaluate.add_argument("--no-video", action="store_true", help="skip the episode video")
     evaluate.add_argument("--no-plot", action="store_true", help="skip the learning-curve plot")
     evaluate.add_argument("--json", action="store_true", help="print the report as JSON")

@@ -51,9 +51,12 @@ class EvalReport:
         return asdict(self)
 
 
-def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10,
-                               seed: int = 0) -> EvalReport:
+def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10, seed: int = 0,
+                               checkpoint: str | None = None) -> EvalReport:
     """Run `episodes` deterministic episodes of run_dir's policy checkpoint (MuJoCo, fast).
+
+    checkpoint: a file name in run_dir/checkpoints/ (success.pt, best.pt, policy.pt: the last
+    policy); None: the run's delivered policy (see load_policy).
 
     Success is the env's: final distance (norm of the 9-vector of point errors, m) below the
     task's success_threshold_m. Raises RunError (see load_policy) and ConfigError (a ValueError)
@@ -64,7 +67,7 @@ def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10,
 
     if episodes < 1:
         raise ConfigError(f"episodes must be >= 1, got {episodes}")
-    policy, info = load_policy(run_dir)
+    policy, info = load_policy(run_dir, checkpoint)
     task = load_task(info["task"])
     report = EvalReport(run_dir=str(run_dir), task=task.name, mode=info["mode"],
                         policy_version=info["version"], policy_steps=info["steps"],
@@ -93,7 +96,7 @@ def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10,
 
 
 def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, plot: bool = True,
-                 seed: int = 0) -> dict:
+                 seed: int = 0, checkpoint: str | None = None) -> dict:
     """Episodes, video and plot of a run folder, written to run_dir/eval/; a JSON-able dict.
 
     The dict holds every EvalReport field at the top level (task, policy_version,
@@ -113,7 +116,8 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
     result: dict = {"run_dir": str(run_dir), "mode": mode, "task": config.get("task"),
                     "state": status.get("state", "unknown")}
     if episodes > 0:
-        report = evaluate_policy_checkpoint(run_dir, episodes=episodes, seed=seed)
+        report = evaluate_policy_checkpoint(run_dir, episodes=episodes, seed=seed,
+                                            checkpoint=checkpoint)
         result.update(report.to_dict())
     else:
         if episodes < 0:
@@ -126,11 +130,12 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
     out.mkdir(parents=True, exist_ok=True)
     result["video"] = result["video_mp4"] = result["video_info"] = None
     if video:
-        info = record_episode_video(run_dir, None, out / VIDEO_NAME, seed=seed)
+        info = record_episode_video(run_dir, None, out / VIDEO_NAME, seed=seed,
+                                    checkpoint=checkpoint)
         result.update(video=info.path, video_mp4=info.mp4_path, video_info=info.to_dict())
         notes += info.notes
         if result.get("policy_version") is None:
-            result["policy_version"] = load_policy(run_dir)[1]["version"]
+            result["policy_version"] = load_policy(run_dir, checkpoint)[1]["version"]
     result["plot"] = result["plot_info"] = None
     if plot:
         try:

@@ -39,6 +39,11 @@ def load_policy(run_dir: str | Path, checkpoint: str | None = None):
 
     run_dir = Path(run_dir)
     mode, config, status = read_run_config(run_dir)
+    if checkpoint is not None and (checkpoint in ("", ".", "..")
+                                   or Path(checkpoint).name != checkpoint):
+        # a plain file name, so no checkpoint is ever read from outside the run's checkpoints/
+        raise RunError(f"checkpoint {checkpoint!r} is not a file name in {run_dir}/checkpoints/ "
+                       f"(give one, e.g. best.pt)")
     path = (delivered_policy_path(run_dir) if checkpoint is None
             else run_dir / "checkpoints" / checkpoint)
     if checkpoint is not None and not path.exists():

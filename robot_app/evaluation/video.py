@@ -207,11 +207,12 @@ def _write_mp4(frames: list[np.ndarray], path: Path, fps: float, plugin: str) ->
 
 def record_episode_video(source, task: str | Task | None, path: str | Path, width: int = 320,
                          height: int = 240, fps: float = 10, seed: int = 0,
-                         annotate: bool = True, mp4: bool = True) -> VideoInfo:
+                         annotate: bool = True, mp4: bool = True,
+                         checkpoint: str | None = None) -> VideoInfo:
     """Render one deterministic episode offscreen and write it as an animated GIF.
 
-    source: a run folder (its checkpoints/policy.pt; task None means the run's task) or a
-        GaussianMLPPolicy (task then required). The episode's reset seed is
+    source: a run folder (its delivered policy, or the named checkpoint in its checkpoints/;
+        task None means the run's task) or a GaussianMLPPolicy (task then required). The episode's reset seed is
         episode_seeds(seed, 1)[0], the seed of evaluate_policy_checkpoint's first episode.
     path: the GIF (e.g. RUN/eval/episode.gif). One frame per control step (10 Hz for the
         shipped tasks): the start state, then the state after every step, so a full episode
@@ -235,7 +236,7 @@ def record_episode_video(source, task: str | Task | None, path: str | Path, widt
         if task is None:
             raise ConfigError("record_episode_video needs a task when given a policy")
     else:
-        policy, info = load_policy(source)
+        policy, info = load_policy(source, checkpoint)
         task = task if task is not None else info["task"]
     task = task if isinstance(task, Task) else load_task(task)
     if width < 16 or height < 16 or not fps > 0:

@@ -129,6 +129,24 @@ def test_a_passing_run_delivers_the_evaluated_parameters_and_status_names_them(p
     assert report["policy_version"] == info["version"]
 
 
+def test_eval_checkpoint_evaluates_the_named_file_and_refuses_a_path(passing_run, capsys):
+    from robot_app.cli import main
+
+    _, run_dir, _ = passing_run
+    last = load_policy(run_dir / "checkpoints" / POLICY_CHECKPOINT)[1]["version"]
+    code = main(["eval", str(run_dir), "--checkpoint", "policy.pt", "--episodes", "1",
+                 "--no-video", "--no-plot", "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert '"checkpoint": "' in out and out.count("policy.pt") >= 1 and "success.pt" not in out
+    assert f'"policy_version": {last},' in out
+    for bad, says in (("../status.json", "is not a file name"), ("nope.pt", "has no checkpoint")):
+        code = main(["eval", str(run_dir), "--checkpoint", bad, "--episodes", "1",
+                     "--no-video", "--no-plot"])
+        err = capsys.readouterr().err
+        assert code == 2 and says in err, err
+
+
 def test_robot_time_counts_the_physical_resets_separately(passing_run):
     config, run_dir, _ = passing_run
     status = read_json(run_dir / "status.json")
