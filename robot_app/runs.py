@@ -72,7 +72,8 @@ class RunLock:
 
     flock (not fcntl/lockf) because its locks belong to the open file: a second open in the same
     process (the panel listing the run it runs) sees the lock held, and closing that second file
-    does not release the holder's lock. The file descriptor is not inherited by spawned workers.
+    does not release the holder's lock. The file descriptor is not inherited by the workers
+    (forked from a fork server that never had it: robot_app.learning.runtime.local).
     """
 
     def __init__(self, path: Path, handle) -> None:

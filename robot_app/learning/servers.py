@@ -176,8 +176,9 @@ class DataCounts:
 class LocalDataServer:
     """Trajectories through a multiprocessing queue, journaled before they are queued.
 
-    ctx: a multiprocessing context (spawn); journal: where pushes are written. Counters live in
-    shared values so every process sees the same totals. Pickles to child processes.
+    ctx: the workers' multiprocessing context (runtime.local.worker_context); journal: where
+    pushes are written. Counters live in shared values so every process sees the same totals.
+    Pickles to child processes.
     """
 
     def __init__(self, ctx, journal: TrajectoryJournal, *, initial: DataCounts = DataCounts()):

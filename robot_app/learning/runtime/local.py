@@ -1,6 +1,12 @@
 """The default runtime: one process per worker on this machine.
 
-Processes start with the `spawn` method (no forked torch or MuJoCo state). Each worker sets its
+Processes start with the `forkserver` method: a fresh server process, started once per
+supervisor process, imports torch, MuJoCo, Pinocchio and the workers' modules (WORKER_PRELOAD),
+and each worker is forked from it. A worker thus never inherits the supervisor's torch, MuJoCo
+or thread state (the server has run nothing but imports), as with `spawn`, but it does not pay
+the 2-3 s of imports again: on 2 cores four workers importing at once took several seconds per
+run. The server keeps the environment and working directory of the moment it started; workers
+get everything they need as arguments (config, run folder), not from either. Each worker sets its
 own torch threads (AsyncConfig.torch_threads, 1 by default: a data worker that mostly sleeps in
 realtime pacing, a model worker and a policy worker fit two cores). Workers ignore SIGINT: a
 Ctrl-C reaches the supervisor, which asks every worker to stop; they finish their step, save
@@ -48,11 +54,24 @@ def _process_main(kind: str, index: int, config_json: str, servers: Servers, sto
     sys.exit(0 if clean else 1)
 
 
+# What the fork server imports before it forks any worker (an ImportError is skipped by
+# multiprocessing: the worker then imports it itself, as under spawn).
+WORKER_PRELOAD = ["torch", "mujoco", "pinocchio", "robot_app.env",
+                  "robot_app.learning.runtime.local"]
+
+
+def worker_context() -> mp.context.BaseContext:
+    """The multiprocessing context workers start in (see the module doc)."""
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(WORKER_PRELOAD)  # no effect once the server runs
+    return ctx
+
+
 class LocalRuntime(Runtime):
     """Workers as processes on this machine; servers in shared memory-mapped blocks."""
 
     def _launch(self) -> None:
-        ctx = mp.get_context("spawn")
+        ctx = worker_context()
         self._stop_event = ctx.Event()
         self._arm = EventArmSignals(ctx.Event(), ctx.Event())
         if self.progress.estop_requested:  # an e-stop pressed while the run was starting
