@@ -341,7 +341,9 @@ def _figures_from_metrics(path: Path, success_rate: float) -> dict:
     evals = [r for r in read_metrics(path, "eval") if isinstance(r.get("success_rate"), float)]
     if evals:
         figures["eval_success_rate"] = evals[-1]["success_rate"]
-        first = next((r for r in evals if r["success_rate"] >= success_rate), None)
+        from robot_app.learning.telemetry import evaluation_passes
+
+        first = next((r for r in evals if evaluation_passes(r, success_rate)), None)
         figures["success_robot_time_s"] = None if first is None else first.get("robot_time_s")
     return figures
 

@@ -16,7 +16,7 @@ from pathlib import Path
 _RUN_FIELDS = ("task", "mode", "algo", "runtime", "address", "backend", "calibration", "pacing",
                "time_scale", "budget_s", "trajectories", "data_workers", "eval_episodes",
                "learning_order", "collection_batch", "epochs", "policy_steps", "seed", "device",
-               "runs_dir", "reset")
+               "runs_dir", "reset", "pass_margin")
 
 
 def run_request(args: argparse.Namespace):
@@ -112,6 +112,8 @@ def _header(run) -> None:
 
 
 def _summary(run, p: dict) -> None:
+    from robot_app.learning.telemetry import pass_distance
+
     config, run_dir = run.config, run.run_dir
     span = p["collection_ended"] - p["collection_started"]
     print(f"{p['state']} ({p['reason']}): {p['trajectories']} trajectories, "
@@ -120,15 +122,18 @@ def _summary(run, p: dict) -> None:
     if p.get("quarantined"):
         print(f"{p['quarantined']} bad trajectories (NaN or a wrong shape) were set aside in "
               f"{run_dir / 'data' / 'quarantine'} (why: quarantine.jsonl there)")
+    threshold = run.task.success_threshold_m
+    bar = (f"{config.success_rate:.0%} of {config.eval_episodes} episodes below "
+           f"{pass_distance(threshold, config.pass_margin):.4g} m: the {threshold:g} m threshold "
+           f"less a {config.pass_margin:.0%} margin")
     if p["success_robot_time_s"] == p["success_robot_time_s"]:
-        print(f"evaluation success ({config.success_rate:.0%} of {config.eval_episodes} episodes "
-              f"below {run.task.success_threshold_m:g} m) after {p['success_robot_time_s']:.1f} s "
+        print(f"evaluation success ({bar}) after {p['success_robot_time_s']:.1f} s "
               f"of training robot time")
     elif config.eval_episodes and p["eval_success_rate"] != p["eval_success_rate"]:
         print("no evaluation ran (no policy step finished before the run ended)")
     elif config.eval_episodes:
-        print(f"no evaluation reached {config.success_rate:.0%} success (last: "
-              f"{p['eval_success_rate']:.0%}, median final distance {p['eval_final_distance_m']:.4f} m)")
+        print(f"no evaluation passed ({bar}; last: {p['eval_success_rate']:.0%} below "
+              f"{threshold:g} m, median final distance {p['eval_final_distance_m']:.4f} m)")
     if p.get("delivered_policy"):  # the exact parameters of that evaluation (learning.delivery)
         kind = ("the policy that passed" if p["delivered_policy"].endswith("success.pt")
                 else "the best evaluated policy, which did not pass")

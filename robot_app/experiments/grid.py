@@ -59,7 +59,9 @@ def machine_info() -> dict:
 
 
 def first_success(rows: list[dict]) -> dict | None:
-    return next((r for r in rows if r["success_rate"] >= SUCCESS_RATE), None)
+    from robot_app.learning.telemetry import evaluation_passes
+
+    return next((r for r in rows if evaluation_passes(r, SUCCESS_RATE)), None)
 
 
 def run_cell(cell: Cell) -> dict:

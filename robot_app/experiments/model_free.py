@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robot_app.experiments.cell import FINAL_EPISODES, SUCCESS_RATE, Cell
+from robot_app.learning.telemetry import pass_distance
 
 
 @dataclass
@@ -63,7 +64,7 @@ def _config(cell: Cell, algo: str, model, hyper: dict) -> dict:
 
 
 def _evaluator(cell: Cell, act, eval_env, writer, progress: _Progress,
-               period_s: float) -> Callable[[int], bool]:
+               period_s: float, pass_below_m: float) -> Callable[[int], bool]:
     """evaluate(env_steps) -> whether the cell should stop: eval_episodes deterministic episodes
     on fresh reset seeds, one metrics/eval.csv row (robot time = env steps x period_s)."""
     s = cell.settings
@@ -73,14 +74,17 @@ def _evaluator(cell: Cell, act, eval_env, writer, progress: _Progress,
         runs = _episodes(eval_env, act, [int(rng.integers(2**31)) for _ in range(s.eval_episodes)])
         progress.versions += 1
         success = float(np.mean([r["success"] for r in runs]))
+        # the model-based runs' criterion, guard band included (telemetry.pass_distance)
+        passing = float(np.mean([r["final_distance"] < pass_below_m for r in runs]))
         writer.write("eval", {"wall_time": time.time(), "policy_version": progress.versions,
                               "robot_time_s": steps * period_s, "trajectories": progress.episodes,
                               "env_steps": steps, "success_rate": success,
                               "final_distance_m": float(np.median([r["final_distance"]
                                                                    for r in runs])),
-                              "return": float(np.mean([r["return"] for r in runs]))})
+                              "return": float(np.mean([r["return"] for r in runs])),
+                              "pass_rate": passing})
         progress.evaluated = steps
-        return success >= SUCCESS_RATE and not s.full_budget
+        return passing >= SUCCESS_RATE and not s.full_budget
 
     return evaluate
 
@@ -111,7 +115,8 @@ def run_model_free(cell: Cell, algo: str) -> dict:
     def act(obs: np.ndarray) -> np.ndarray:
         return model.predict(obs.astype(np.float32), deterministic=True)[0]
 
-    evaluate = _evaluator(cell, act, eval_env, writer, progress, period)
+    evaluate = _evaluator(cell, act, eval_env, writer, progress, period,
+                          pass_distance(task.success_threshold_m))
 
     def on_step(local_vars: dict, _globals: dict) -> bool:  # False ends model.learn
         steps = local_vars["self"].num_timesteps

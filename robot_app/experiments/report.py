@@ -93,7 +93,9 @@ def aggregate_markdown(table: dict, success_rate: float) -> str:
         return "not reached" if value is None else format(value, fmt)
 
     lines = ["# Experiment grid", "",
-             f"Success: an evaluation with a success rate >= {success_rate:.0%}. Medians over "
+             f"Success: the first evaluation with >= {success_rate:.0%} of its episodes below "
+             "the task's threshold less the pass margin (a run's pass_margin; its eval.csv's "
+             "pass_rate, or the success rate in a run from before the margin). Medians over "
              "seeds; a seed that never succeeded counts as infinite (\"not reached\" when half "
              "or more did not); per seed, - is not reached. Final distance: median over 10 "
              "deterministic episodes of the final policy, then over seeds. Policy steps per "

@@ -20,6 +20,7 @@ from pydantic import Field, model_validator
 from robot_app.config import FrozenModel
 from robot_app.control.operator import ArmSignals
 from robot_app.learning.algorithms import Algorithm
+from robot_app.learning.telemetry import PASS_MARGIN
 from robot_app.learning.dynamics import DynamicsConfig
 from robot_app.learning.improvers import IMPROVERS
 from robot_app.learning.servers import DataServer, ParamServer
@@ -43,8 +44,11 @@ class AsyncConfig(FrozenModel):
     stop_on_success: bool = True  # stop once an evaluation reaches success_rate
     # The criterion: an evaluation of eval_episodes deterministic episodes (fresh reset seeds
     # training never uses) passes when at least success_rate of them end below the task's
-    # threshold. 20 x 90 %: a skill that works half the time cannot pass by luck.
+    # threshold less pass_margin of it (telemetry.pass_distance: a guard band, so the policy
+    # delivered at the first pass is clear of the threshold it is measured against on fresh
+    # episodes). 20 x 90 %: a skill that works half the time cannot pass by luck.
     success_rate: float = Field(0.9, gt=0, le=1)
+    pass_margin: float = Field(PASS_MARGIN, ge=0, lt=1)
     eval_episodes: int = Field(20, ge=0)  # per evaluation, on a simulated arm; 0: none
     # How the arm gets to each episode's start (MuJoCo; the CAN arm always moves): "physical", a
     # PD move through the control loop and the safety layer whose robot time is counted,

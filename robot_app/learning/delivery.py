@@ -9,7 +9,8 @@ after an evaluation passes, and the policy worker takes steps meanwhile (a step 
 pass); a run that goes on after the pass (--no-stop-on-success) may get worse. So the evaluator
 saves the parameters it evaluated, as they were, whenever they are worth keeping:
 
-- checkpoints/success.pt: the first evaluation whose success rate reached the criterion. It is
+- checkpoints/success.pt: the first evaluation that met the criterion (at least success_rate of
+  its episodes below the pass distance: robot_app.learning.telemetry.evaluation_passes). It is
   never replaced: it is the policy the run's success (and success_robot_time_s) is about.
 - checkpoints/best.pt: the best evaluation so far (highest success rate; at equal rates, the
   lower median final distance), pass or not. A run that never passes delivers this one.
@@ -27,6 +28,7 @@ import numpy as np
 
 from robot_app.learning.checkpoints import POLICY_CHECKPOINT, load_policy, save_policy
 from robot_app.learning.policy import GaussianMLPPolicy
+from robot_app.learning.telemetry import evaluation_passes
 
 SUCCESS_CHECKPOINT = "success.pt"  # the first passing evaluation's deployed parameters
 BEST_CHECKPOINT = "best.pt"  # the best evaluation's, pass or not
@@ -65,7 +67,7 @@ class DeliveredPolicy:
         evaluation = {k: (None if not np.isfinite(v) else float(v))
                       if isinstance(v, (float, np.floating)) else v
                       for k, v in evaluation.items()}
-        if not self.passed and evaluation["success_rate"] >= self.criterion:
+        if not self.passed and evaluation_passes(evaluation, self.criterion):
             self._save(SUCCESS_CHECKPOINT, policy, deployed, version, steps, evaluation)
             self.passed = True
             saved.append(SUCCESS_CHECKPOINT)

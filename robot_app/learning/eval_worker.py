@@ -24,7 +24,7 @@ from robot_app.learning.delivery import DeliveredPolicy
 from robot_app.learning.payloads import PolicyPayload
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import evaluate_deterministic
-from robot_app.learning.telemetry import EvalRecord
+from robot_app.learning.telemetry import EvalRecord, pass_distance
 from robot_app.types import N_JOINTS, OBS_DIM
 
 POLL_S = 0.05  # how often it looks for a new policy version
@@ -72,7 +72,8 @@ class EvalWorker:
                     return  # stopped mid-episode
                 record = EvalRecord.of(
                     episodes, policy_version=version, robot_time_s=counts.robot_time_s,
-                    trajectories=counts.pushed, env_steps=counts.transitions_pushed)
+                    trajectories=counts.pushed, env_steps=counts.transitions_pushed,
+                    pass_distance_m=pass_distance(task.success_threshold_m, config.pass_margin))
                 policy.set_flat_params(payload.theta)  # saved beside what acted (deployed)
                 saved = keeper.offer(policy, payload.deployed, version=version, steps=version,
                                      evaluation=record.to_record())

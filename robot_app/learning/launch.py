@@ -43,7 +43,7 @@ OnRecord = Callable[[str, dict, object], None]  # (stream, record, progress)
 # nothing a caller asks for is silently ignored.
 _COMMON = {"mode", "task", "algo", "seed"}
 _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "stop_on_success",
-                       "reset",
+                       "reset", "pass_margin",
                        "epochs", "policy_steps", "device", "runs_dir", "tensorboard", "backend"}
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
@@ -77,6 +77,9 @@ class RunRequest(FrozenModel):
     data_workers: int | None = Field(None, gt=0)
     eval_episodes: int | None = Field(None, ge=0)  # per evaluation; 0: none
     stop_on_success: bool = True
+    # the guard band of an evaluation's pass, a fraction of the task's threshold (None: 0.2;
+    # learning.telemetry.pass_distance)
+    pass_margin: float | None = Field(None, ge=0, lt=1)
     reset: Literal["physical", "teleport"] = "physical"  # MuJoCo: how episodes start
     learning_order: Literal["interleaved", "in_order"] | None = None
     collection_batch: int | None = Field(None, gt=0)
@@ -266,6 +269,7 @@ def _async_config(request: RunRequest, task_ref: str):
     optional = {"pacing": request.pacing, "total_trajectories": request.trajectories,
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
                 "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
+                "pass_margin": request.pass_margin,
                 "collection_batch": request.collection_batch,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
     values.update({k: v for k, v in optional.items() if v is not None})
@@ -280,7 +284,8 @@ def _sequential_config(request: RunRequest, task_ref: str):
               "stop_on_success": request.stop_on_success, "reset": request.reset}
     optional = {"iterations": request.iterations, "rollouts_per_iteration": request.rollouts,
                 "max_epochs": request.epochs, "policy_steps": request.policy_steps,
-                "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes}
+                "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes,
+                "pass_margin": request.pass_margin}
     values.update({k: v for k, v in optional.items() if v is not None})
     return validate_model(SequentialConfig, values, "run request")
 

@@ -42,7 +42,8 @@ from robot_app.learning.steps import (Episode, collect_episode, collection_param
                                       sample_starts)
 from robot_app.learning.delivery import DeliveredPolicy
 from robot_app.learning.eval_worker import evaluation_seeds
-from robot_app.learning.telemetry import DataRecord, EvalRecord, ModelRecord, PolicyRecord
+from robot_app.learning.telemetry import (DataRecord, EvalRecord, ModelRecord, PolicyRecord,
+                                          PASS_MARGIN, evaluation_passes, pass_distance)
 from robot_app.tasks import Task, load_task
 from robot_app.types import N_JOINTS, OBS_DIM
 
@@ -61,6 +62,7 @@ class SequentialConfig(FrozenModel):
     robot_time_budget_s: float = Field(600.0, gt=0)  # stop when collection used this much
     stop_on_success: bool = True  # stop once the evaluation meets the success rate
     success_rate: float = Field(0.9, gt=0, le=1)  # as AsyncConfig's criterion
+    pass_margin: float = Field(PASS_MARGIN, ge=0, lt=1)  # as AsyncConfig's
     eval_episodes: int = Field(20, ge=0)  # deterministic episodes after each iteration
     seed: int = 0  # the policy, the ensemble, the buffer's split, the improver, the resets
     device: str = "cpu"
@@ -88,6 +90,7 @@ class IterationStats:
     wall_s: float = 0.0
     eval_success_rate: float = float("nan")  # deterministic policy, fresh reset noise
     eval_final_distance_m: float = float("nan")  # median
+    eval_passed: bool = False  # the evaluation met the criterion (telemetry.evaluation_passes)
     eval_robot_time_s: float = 0.0  # cumulative, not part of robot_time_s
     collection_wall_s: float = 0.0  # cumulative wall time spent collecting (s)
 
@@ -169,6 +172,8 @@ class SequentialLearner:
             wall_s=time.monotonic() - started,
             eval_success_rate=evaluation.success_rate if evaluation else float("nan"),
             eval_final_distance_m=evaluation.final_distance_m if evaluation else float("nan"),
+            eval_passed=evaluation is not None and evaluation_passes(evaluation.to_record(),
+                                                                     self.config.success_rate),
             eval_robot_time_s=self.eval_time, collection_wall_s=self.collection_wall)
 
     def collect(self, iteration: int, should_stop: Callable[[], bool]) -> list[Episode] | None:
@@ -246,7 +251,8 @@ class SequentialLearner:
         self.eval_time += sum(e.steps for e in episodes) * self.task.control_period_s
         record = EvalRecord.of(episodes, policy_version=self.policy_version,
                                robot_time_s=self.robot_time, trajectories=len(self.starts),
-                               env_steps=self.env_steps)
+                               env_steps=self.env_steps, pass_distance_m=pass_distance(
+                                   self.task.success_threshold_m, self.config.pass_margin))
         if self.keeper is not None:
             deployed = self.policy.get_flat_params() if self.deployed is None else self.deployed
             saved = self.keeper.offer(self.policy, deployed, version=self.policy_version,
@@ -293,7 +299,7 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
                 on_iteration(stats)
             if stats.robot_time_s >= config.robot_time_budget_s:
                 break
-            if config.stop_on_success and stats.eval_success_rate >= config.success_rate:
+            if config.stop_on_success and stats.eval_passed:
                 break
     finally:
         learner.close()

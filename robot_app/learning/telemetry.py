@@ -143,10 +143,12 @@ class PolicyRecord(_Record):
 @dataclass(frozen=True)
 class EvalRecord(_Record):
     """Deterministic episodes of one policy version on a simulated arm ("eval"), against the
-    training robot time, trajectories and env steps that policy had. success_rate in [0, 1];
-    final_distance_m: the median; episode_return: the mean; episodes: how many. saved: the
-    checkpoints these exact parameters were saved as ("success.pt", "best.pt", both joined by
-    "+", or ""; robot_app.learning.delivery)."""
+    training robot time, trajectories and env steps that policy had. success_rate in [0, 1]:
+    the fraction of episodes that ended below the task's threshold; pass_rate: below the pass
+    distance (the threshold less the run's pass margin; see evaluation_passes); final_distance_m:
+    the median; episode_return: the mean; episodes: how many. saved: the checkpoints these exact
+    parameters were saved as ("success.pt", "best.pt", both joined by "+", or "";
+    robot_app.learning.delivery)."""
 
     stream: ClassVar[str] = "eval"
     policy_version: int
@@ -157,18 +159,50 @@ class EvalRecord(_Record):
     final_distance_m: float
     episode_return: float
     episodes: int = 0
+    pass_rate: float = float("nan")
     saved: str = ""
 
     @classmethod
     def of(cls, episodes, *, policy_version: int, robot_time_s: float, trajectories: int,
-           env_steps: int) -> EvalRecord:
-        """The record of a non-empty list of steps.Episode."""
+           env_steps: int, pass_distance_m: float) -> EvalRecord:
+        """The record of a non-empty list of steps.Episode; pass_distance_m: what pass_rate
+        counts the final distances (m) against (pass_distance)."""
+        distances = [e.final_distance_m for e in episodes]
         return cls(policy_version=policy_version, robot_time_s=float(robot_time_s),
                    trajectories=int(trajectories), env_steps=int(env_steps),
                    success_rate=float(np.mean([e.success for e in episodes])),
-                   final_distance_m=float(np.median([e.final_distance_m for e in episodes])),
+                   final_distance_m=float(np.median(distances)),
                    episode_return=float(np.mean([e.episode_return for e in episodes])),
-                   episodes=len(episodes))
+                   episodes=len(episodes),
+                   pass_rate=float(np.mean([d < pass_distance_m for d in distances])))
+
+
+PASS_MARGIN = 0.2  # the default pass margin: a fraction of the task's threshold
+
+
+def pass_distance(threshold_m: float, pass_margin: float = PASS_MARGIN) -> float:
+    """The final distance (m) an in-run evaluation's episodes must end below to count for its
+    pass: the task's success threshold less the pass margin (a fraction of it).
+
+    Why a margin: a run stops at its first passing evaluation, so the policy it delivers is the
+    first one to cross the bar, and it sits just under it (reach, seeds 0-9 with no margin:
+    25-30 mm against 30 mm); on fresh episodes such a policy misses some (86-88 % of 50 on two
+    seeds). Learning goes on improving after that first crossing (reach seed 9, run on: 28 mm at
+    its pass, 23 mm 31 s of robot time later, 10 mm at 300 s), so a guard band costs a little
+    robot time and leaves the delivered policy clear of the threshold the user measures it
+    against. It makes the criterion stricter, never looser.
+    """
+    return float(threshold_m) * (1.0 - float(pass_margin))
+
+
+def evaluation_passes(evaluation: dict, success_rate: float) -> bool:
+    """Whether an "eval" record (EvalRecord fields) meets a run's criterion: at least
+    success_rate of its episodes ended below the pass distance. A record of a run from before
+    the pass margin has no pass_rate; its success_rate (below the threshold) counts then."""
+    rate = evaluation.get("pass_rate")
+    if not isinstance(rate, (int, float)) or not np.isfinite(rate):
+        rate = evaluation["success_rate"]
+    return float(rate) >= success_rate
 
 
 @dataclass(frozen=True)

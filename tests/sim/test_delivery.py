@@ -63,6 +63,20 @@ def test_the_first_pass_is_kept_as_success_and_the_best_as_best(tmp_path):
     assert load_policy(tmp_path / SUCCESS_CHECKPOINT)[1]["version"] == 3  # never replaced
 
 
+def test_success_pt_waits_for_the_margin_not_just_the_threshold(tmp_path):
+    keeper = DeliveredPolicy(tmp_path, success_rate=0.9, task="reach")
+    policy, deployed = _params(1)
+    just_under = {**_evaluation(1.0, 0.029, 1), "pass_rate": 0.0}  # all below 30 mm, none 24
+    assert keeper.offer(policy, deployed, version=1, steps=1, evaluation=just_under) == (
+        BEST_CHECKPOINT,)
+    assert not (tmp_path / SUCCESS_CHECKPOINT).exists()
+    policy, deployed = _params(2)
+    clear = {**_evaluation(1.0, 0.020, 2), "pass_rate": 0.95}
+    assert keeper.offer(policy, deployed, version=2, steps=2, evaluation=clear) == (
+        SUCCESS_CHECKPOINT, BEST_CHECKPOINT)
+    assert load_policy(tmp_path / SUCCESS_CHECKPOINT)[1]["evaluation"]["pass_rate"] == 0.95
+
+
 def test_delivered_path_order_and_resume_restarts_from_the_passing_parameters(tmp_path):
     checkpoints = tmp_path / "checkpoints"
     assert delivered_policy_path(tmp_path) == checkpoints / POLICY_CHECKPOINT
@@ -166,3 +180,13 @@ def test_cli_reset_teleport_is_refused_on_the_can_arm(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2, err
     assert "cannot teleport" in err and not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("margin", ["1.0", "-0.1", "nan"])
+def test_cli_pass_margin_outside_0_to_1_is_refused_naming_the_option(tmp_path, capsys, margin):
+    from robot_app.cli import main
+
+    code = main(["run", "reach", "--pass-margin", margin, "--runs-dir", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "pass_margin" in err and not any(tmp_path.iterdir())

@@ -22,8 +22,9 @@ from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.sequential import SequentialConfig
 from robot_app.learning.servers import ParamLayout, SharedParamServer, Trajectory
 from robot_app.learning.steps import deploy, member_params, sample_starts
-from robot_app.learning.telemetry import (STREAMS, DataRecord, EvalRecord, ModelRecord,
-                                          PolicyRecord)
+from robot_app.learning.telemetry import (PASS_MARGIN, STREAMS, DataRecord, EvalRecord,
+                                          ModelRecord, PolicyRecord, evaluation_passes,
+                                          pass_distance)
 from robot_app.runs import MetricsWriter, RunError, read_metrics, save_checkpoint
 
 SMALL = {"dynamics": DynamicsConfig(ensemble_size=3, hidden_sizes=(8, 8)), "start_states": 4}
@@ -126,10 +127,26 @@ def test_an_eval_record_summarises_its_episodes():
 
     record = EvalRecord.of([Played(True, 0.01, -1.0), Played(False, 0.2, -3.0),
                             Played(True, 0.03, -2.0)], policy_version=2, robot_time_s=30.0,
-                           trajectories=10, env_steps=300)
+                           trajectories=10, env_steps=300, pass_distance_m=0.024)
     assert record.success_rate == pytest.approx(2 / 3)
+    assert record.pass_rate == pytest.approx(1 / 3)  # 0.03 m is a success, not a pass
     assert (record.final_distance_m, record.episode_return) == (0.03, -2.0)
     assert record.to_record()["return"] == -2.0
+
+
+def test_an_evaluation_passes_below_the_threshold_less_the_margin_and_old_records_still_read():
+    assert pass_distance(0.03, 0.2) == pytest.approx(0.024)
+    assert pass_distance(0.004, 0.0) == 0.004
+    assert pass_distance(0.03) == pytest.approx(0.03 * (1 - PASS_MARGIN))
+    assert AsyncConfig().pass_margin == PASS_MARGIN == 0.2
+    every_success = {"success_rate": 1.0, "pass_rate": 0.85}
+    assert not evaluation_passes(every_success, 0.9)  # all under 30 mm, 15 % over 24 mm
+    assert evaluation_passes({"success_rate": 0.9, "pass_rate": 0.9}, 0.9)
+    # an eval.csv written before the margin has no pass_rate (or NaN in a resumed run's row)
+    assert evaluation_passes({"success_rate": 0.95}, 0.9)
+    assert not evaluation_passes({"success_rate": 0.85, "pass_rate": float("nan")}, 0.9)
+    with pytest.raises(ValueError, match="pass_margin"):
+        AsyncConfig(pass_margin=1.0)
 
 
 # --- the policy checkpoint ------------------------------------------------------------------------

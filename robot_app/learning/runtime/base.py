@@ -44,6 +44,7 @@ from robot_app.learning.servers import DataCounts
 from robot_app.learning.workers import (AsyncConfig, DataWorker, EvalWorker, ModelWorker,
                                         PolicyWorker, Servers, WorkerContext)
 from robot_app.learning.run_checks import check_resumable, quarantine_count
+from robot_app.learning.telemetry import evaluation_passes
 from robot_app.learning.runtime.progress import CARRIED_OVER, Progress  # noqa: F401
 from robot_app.runs import (LIVE_STATES, MetricsWriter, RunLock, read_json, refuse_if_in_use,
                             remove_tmp_files, write_json)
@@ -395,13 +396,14 @@ class Runtime(ABC):
             self.progress.robot_time_s += record["episode_robot_time_s"]
             record = {**record, "total_robot_time_s": self.progress.robot_time_s}
         self.progress.update(stream, record)
-        if stream == "eval" and record["success_rate"] >= self.config.success_rate:
+        if stream == "eval" and evaluation_passes(record, self.config.success_rate):
             if np.isnan(self.progress.success_robot_time_s):
                 self.progress.success_robot_time_s = record["robot_time_s"]
             if self.config.stop_on_success:
                 self.progress.limit = "success"
-                self._end(f"evaluation success ({record['success_rate']:.0%} of the episodes, "
-                          f"target {self.config.success_rate:.0%})", "completed")
+                self._end(f"evaluation success ({record['pass_rate']:.0%} of the episodes "
+                          f"below the pass distance, target {self.config.success_rate:.0%})",
+                          "completed")
         writer.write(stream, record)
         if on_record is not None:
             on_record(stream, record, self.progress)
