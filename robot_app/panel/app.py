@@ -46,7 +46,7 @@ from robot_app.learning.algorithms import ALGORITHMS
 from robot_app.panel.control import names_presser
 from robot_app.panel.live_view import Attachment, live_runs
 from robot_app.panel.plots import add_plots
-from robot_app.panel.render import light_scene, load_pr2_urdf, render
+from robot_app.panel.render import light_scene, load_pr2_urdf, render, robot_configuration
 from robot_app.panel.security import (Refusals, RequestGuard, TokenGate, check_listen,
                                       is_loopback, resolve_token, run_folder,
                                       start_guarded_viser)
@@ -63,6 +63,8 @@ NO_LIVE_RUN = "(none)"
 RUN_LABEL_SEP = " · "  # between a run folder's name and its state in the Runs list
 POINT_COLORS = ((40, 180, 60), (40, 180, 60), (40, 180, 60))  # object points: green
 TARGET_COLOR = (220, 40, 40)  # targets: red
+CAMERA_POSITION = (1.6, 1.2, 1.5)  # m, base frame: front left of the robot, above the arm
+CAMERA_LOOK_AT = (0.55, 0.2, 0.75)  # m, base frame: the left arm's workspace
 
 
 @dataclass
@@ -148,6 +150,10 @@ class Panel:
                              f"what uses it or pass --port")
         self.port = self.server.get_port()
         self.fill_light = light_scene(self.server.scene)
+        # Every page starts looking at the left arm's workspace from the front left, above
+        # (base frame, m), and viser's "Reset View" returns there.
+        self.server.initial_camera.position = CAMERA_POSITION
+        self.server.initial_camera.look_at = CAMERA_LOOK_AT
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
         self._running = True
@@ -238,9 +244,7 @@ class Panel:
         self._build_runs(view)
         view.gui["log"] = gui.add_markdown("")
         view.urdf = ViserUrdf(client, self._urdf_model, root_node_name="/pr2")
-        # Look at the left arm's workspace (base frame, m) from the front left, above.
-        client.camera.position = (1.6, 1.2, 1.5)
-        client.camera.look_at = (0.55, 0.2, 0.75)
+        view.urdf.update_cfg(robot_configuration(self))  # the robot standing, not piled up
         for i in range(3):
             view.points.append(client.scene.add_icosphere(f"/object/p{i}", radius=0.012,
                                                           color=POINT_COLORS[i]))

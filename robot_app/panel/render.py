@@ -102,6 +102,18 @@ def render(panel, view, snap: dict, now: float) -> None:
             set_content(view.gui["rates"], update_plots(view.plots, folder))
 
 
+def robot_configuration(panel, q=None) -> np.ndarray:
+    """The URDF's actuated joint values (rad, in its actuated_joint_names order): the robot's
+    nominal pose, with the left arm at q (7,) when given. A page is sent it as soon as it
+    connects: until a configuration is set, every link sits at the origin, piled up."""
+    names = panel._urdf_model.actuated_joint_names
+    cfg = np.array([panel.nominal.get(n, 0.0) for n in names])
+    if q is not None:
+        for name, value in zip(panel.arm_joints, q):
+            cfg[names.index(name)] = value
+    return cfg
+
+
 def draw_arm(panel, view, now: float, q, points, targets, task: str | None) -> None:
     """q: (7,) rad; points, targets: (9,) m, base frame; task: whose fixture to draw. Skipped
     when drawn less than 1/ARM_HZ s ago or when nothing moved."""
@@ -113,11 +125,7 @@ def draw_arm(panel, view, now: float, q, points, targets, task: str | None) -> N
         return
     view.arm_shown, view.arm_drawn_at = shown, now
     view.arm_draws += 1
-    names = panel._urdf_model.actuated_joint_names
-    cfg = np.array([panel.nominal.get(n, 0.0) for n in names])
-    for name, value in zip(panel.arm_joints, q):
-        cfg[names.index(name)] = value
-    view.urdf.update_cfg(cfg)
+    view.urdf.update_cfg(robot_configuration(panel, q))
     for handle, xyz in zip(view.points, np.reshape(points, (3, 3))):
         handle.position = tuple(float(v) for v in xyz)
     for handle, xyz in zip(view.targets, np.reshape(targets, (3, 3))):

@@ -161,6 +161,26 @@ def test_the_arm_is_redrawn_only_when_it_moved_at_most_every_other_render_tick(p
         assert view.arm_draws == drawn  # an arm that does not move is not redrawn
 
 
+def test_every_page_starts_with_the_robot_standing_and_the_camera_on_its_left_arm(panel):
+    from robot_app.panel.app import CAMERA_LOOK_AT, CAMERA_POSITION
+
+    with WireClient(panel.url) as page:
+        page.view(panel)
+        # Until a joint configuration is set, every link frame sits at the origin, and a page
+        # showed the PR2's meshes piled up there before any run. Each page gets the nominal
+        # pose at once: the torso stands on the base (base frame, m), before any arm moved.
+        torso = wait_until(lambda: [m for m in page.sent("SetPositionMessage")
+                                    if m["name"].endswith("/base_link/torso_lift_link")],
+                           30, "the torso's place")
+        assert torso[-1]["position"][2] > 0.5
+        # The server's initial camera (initial=True: also where viser's "Reset View" goes).
+        placed = wait_until(lambda: page.sent("SetCameraPositionMessage"), 30, "the camera")
+        aimed = wait_until(lambda: page.sent("SetCameraLookAtMessage"), 30, "its target")
+        assert placed[-1]["initial"] is True and aimed[-1]["initial"] is True
+        assert tuple(placed[-1]["position"]) == pytest.approx(CAMERA_POSITION)
+        assert tuple(aimed[-1]["look_at"]) == pytest.approx(CAMERA_LOOK_AT)
+
+
 def test_every_page_is_told_to_draw_without_shadows_or_an_environment_map(panel):
     # viser's page, left to its defaults, draws a shadow-casting cascaded light (3 shadow passes
     # a frame) and image-based lighting from an HDRI: without a GPU that is most of a frame, and
