@@ -203,3 +203,12 @@ def test_deploy_acts_with_the_policy_itself_unless_the_improver_adapts():
     assert rows[1, 0] == pytest.approx(rows[0, 0] + 1)
     flat = deploy(make_improver("mbmpo", 5), policy, adapted=shifted)
     np.testing.assert_allclose(flat, rows.mean(0))
+
+
+def test_a_can_run_is_evaluated_on_its_own_mujoco_arm_like_a_mujoco_run():
+    from robot_app.learning.runtime.base import worker_names
+
+    for backend in ("mujoco", "can"):
+        config = AsyncConfig(backend=backend, calibration="sim" if backend == "can" else None)
+        assert ("eval", 0) in worker_names(config), backend
+    assert ("eval", 0) not in worker_names(AsyncConfig(eval_episodes=0))

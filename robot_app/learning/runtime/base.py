@@ -63,8 +63,12 @@ class WorkerCrashed(RobotAppError):
 
 
 def worker_names(config: AsyncConfig) -> list[tuple[str, int]]:
+    """Every worker of a run. The evaluator runs on its own MuJoCo arm of the task whatever the
+    training backend: for the CAN backend's simulated drives that is the same physics, so a
+    CAN run passes (and stops, and delivers) on the same criterion as a MuJoCo one; for a real
+    arm on CAN it is the simulation's verdict on the policy, not the arm's."""
     names = [("data", i) for i in range(config.data_workers)] + [("model", 0), ("policy", 0)]
-    return names + ([("eval", 0)] if config.eval_episodes and config.backend == "mujoco" else [])
+    return names + ([("eval", 0)] if config.eval_episodes else [])
 
 
 def label(kind: str, index: int) -> str:
