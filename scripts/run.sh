@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Set up robot_app and run the main job: a headless learning run on the MuJoCo backend.
 # Default: asynchronous MB-MPO on the reach task, the simulated arm in real time, until an
-# evaluation succeeds or 300 s of robot time are spent (about 5 minutes of wall time at most).
+# evaluation passes or 450 s of robot time are spent (about 8 minutes of wall time at most).
+# 450 s, not 300: with the pass margin the slowest of seeds 0-9 needed about 350 s
+# (docs/results.md, section 0).
 # Arguments replace the defaults, e.g.
 #   scripts/run.sh shape_matching --budget-s 600
 #   scripts/run.sh reach --mode sequential --algo metrpo
@@ -9,6 +11,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 if [[ $# -eq 0 ]]; then
-  set -- reach --budget-s 300
+  set -- reach --budget-s 450
 fi
 exec .venv/bin/robot-app run "$@"
