@@ -140,4 +140,6 @@ def test_a_cli_run_publishes_its_arm_and_the_flag_stops_it_at_the_next_tick(tmp_
             run.kill()
             output, _ = run.communicate()
     assert "stopped" in output, output
+    # A headless run says why its arm stopped and what brings it back, or it just looks stuck.
+    assert "arm 0: estop latched (" in output and "until the operator's reset" in output, output
     assert not reader.read().writer_alive
