@@ -2,7 +2,7 @@
 # Set up robot_app and run the main job: a headless learning run on the MuJoCo backend.
 # Default: asynchronous MB-MPO on the reach task, the simulated arm in real time, until an
 # evaluation passes or 450 s of robot time are spent (about 8 minutes of wall time at most).
-# 450 s, not 300: with the pass margin, 5 of seeds 0-9 needed 331-431 s (docs/results.md,
+# 450 s, not 300: with the pass margin, 4 of seeds 0-9 passed at 331-431 s (docs/results.md,
 # section 0.1).
 # Arguments replace the defaults, e.g.
 #   scripts/run.sh shape_matching --budget-s 600
