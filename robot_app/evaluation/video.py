@@ -213,8 +213,8 @@ def record_episode_video(source, task: str | Task | None, path: str | Path, widt
 
     source: a run folder (its delivered policy, or the named checkpoint in its checkpoints/;
         task None means the run's task) or a GaussianMLPPolicy (task then required). The
-        episode's reset seed is
-        episode_seeds(seed, 1)[0], the seed of evaluate_policy_checkpoint's first episode.
+        episode's reset seed is episode_seeds(seed, 1)[0], the seed of
+        evaluate_policy_checkpoint's first episode.
     path: the GIF (e.g. RUN/eval/episode.gif). One frame per control step (10 Hz for the
         shipped tasks): the start state, then the state after every step, so a full episode
         has horizon_steps + 1 frames; fps 10 plays it in robot time.
