@@ -24,7 +24,7 @@ import numpy as np
 
 from robot_app import env_ids, rewards
 from robot_app.control import ControlLoop
-from robot_app.control.pd import PDController
+from robot_app.control.pd import JointMove
 from robot_app.errors import ConfigError, FaultLatched
 from robot_app.hal import open_backend
 from robot_app.hal.base import Backend, BackendState
@@ -228,8 +228,9 @@ class PR2Env(gym.Env):
 
     def _move_physically(self, q_goal: np.ndarray, observation: np.ndarray,
                          tolerance_rad: float = 0.02, timeout_s: float = 10.0) -> np.ndarray:
-        """A PD move to q_goal through the loop and the safety layer (robot time passes)."""
-        controller = PDController(self.task, [q_goal])
+        """A move to q_goal (JointMove) through the loop and the safety layer (robot time
+        passes); it ends within tolerance_rad of q_goal and 0.05 rad/s, or at timeout_s."""
+        controller = JointMove(self.task, q_goal, self.kinematics)
         start = self.loop.last_state.robot_time
         while self.loop.last_state.robot_time - start < timeout_s:
             if self.safety.estopped or self.safety.faulted:

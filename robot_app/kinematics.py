@@ -158,6 +158,21 @@ class ArmKinematics:
         ]
         return np.vstack(rows)
 
+    def mass_matrix(self, q) -> np.ndarray:
+        """Joint-space inertia M(q) of the arm at one configuration (7,) rad -> (7, 7) kg·m²,
+        symmetric, in ARM_JOINT_NAMES order (Pinocchio's CRBA on the URDF's link inertias; it
+        agrees with the MuJoCo model's within 1 %, which adds only the 0.05 kg held object)."""
+        q = self._check_q(q)
+        if q.ndim != 1:
+            raise KinematicsError(f"mass_matrix takes one configuration (7,), got {q.shape}")
+        upper = pin.crba(self.model, self.data, self._pin_configurations(q[None])[0])
+        return np.triu(upper) + np.triu(upper, 1).T  # CRBA fills the upper triangle only
+
+    @property
+    def joint_damping(self) -> np.ndarray:
+        """(7,) N·m·s/rad, the URDF's viscous joint damping (what the MuJoCo model uses too)."""
+        return np.array(self.model.damping, dtype=float)
+
     def inverse_kinematics(self, target_points, q_start, *, tolerance_m: float = 1e-4,
                            max_iterations: int = 500, damping: float = 1e-3) -> tuple[np.ndarray, float]:
         """Damped least-squares IK for the 9 point coordinates within the joint limits.

@@ -53,3 +53,60 @@ class PDController:
                 self.index += 1
         goal = self.waypoints[self.index]
         return np.clip(self.kp * (goal - q) - self.kd * qd, -self.limits, self.limits)
+
+
+class JointMove:
+    """The physical reset's move to one joint configuration: computed torque on the arm's
+    joint-space inertia, designed in discrete time for the 10 Hz zero-order hold, and scaled
+    down as a whole to fit the task's torque limits.
+
+        a   = k_p (q_goal - q) - k_d qd                       (rad/s², per joint)
+        tau = s M(q) a + b qd,  s in [0, 1] the largest with |tau| <= the limits   [N·m]
+
+    M(q) is the 7x7 joint-space inertia at the current configuration (Pinocchio's CRBA, kg·m²)
+    and b the URDF joint damping (N·m·s/rad). With both exact and s = 1, every joint is a
+    decoupled double integrator driven by a torque held for the period T, and
+
+        k_p = (1 - p)² / T²,  k_d = (1 - p)(3 + p) / (2 T),  p = exp(-w T)
+
+    put both closed-loop poles of that sampled system at z = p (critically damped, no
+    overshoot from the hold). Here w = 10 rad/s. The discrete loop stays stable for an inertia
+    model up to 1.88x too heavy (2 / (k_d T)); a lighter one only slows it.
+
+    Why not the alternatives (benchmarks/bench_reset.py, 12 resets per task and case):
+    - PDController's continuous-time design on the diagonal inertia at the start pose cannot
+      go past w = 4 rad/s at 10 Hz: the wrist joints' effective inertia over the range
+      (0.007-0.015 kg·m²) is a third of that diagonal, and their damping then reverses their
+      motion every period (a 2-period oscillation that the 0.05 rad/s settle test waits out).
+    - Computed torque clipped joint by joint: a clipped joint no longer gets the torque the
+      coupling terms of the others assumed. After exploration had spun the upper-arm roll
+      2.4 rad away, the coupling drove the shoulder lift down at 10 N·m and pressed the
+      forearm onto the table for the whole 10 s timeout (shape matching and lego stacking).
+      Scaling the whole acceleration keeps the joints coordinated instead: the move goes
+      where the unsaturated one would, only slower.
+    The shoulders are torque-limited, not gain-limited: 10 N·m against 10 N·m·s/rad of damping
+    is 1 rad/s at most.
+    """
+
+    def __init__(self, task: Task, q_goal, kinematics, *, bandwidth_rad_s: float = 10.0) -> None:
+        period_s = 1.0 / task.control.rate_hz
+        pole = float(np.exp(-bandwidth_rad_s * period_s))
+        self.kp = (1.0 - pole) ** 2 / period_s**2  # 1/s², per unit inertia
+        self.kd = (1.0 - pole) * (3.0 + pole) / (2.0 * period_s)  # 1/s
+        self.q_goal = np.asarray(q_goal, dtype=float)
+        self.kinematics = kinematics
+        self.damping = kinematics.joint_damping
+        self.limits = task.torque_limits
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        q, qd = observation[Q_SLICE], observation[QD_SLICE]
+        acceleration = self.kp * (self.q_goal - q) - self.kd * qd  # rad/s², per joint
+        inertial = self.kinematics.mass_matrix(q) @ acceleration  # N·m
+        damping = self.damping * qd  # N·m, cancels the joints' own viscous damping
+        # Per joint, the largest s with |s * inertial + damping| <= limit; the move takes the
+        # smallest (0 when the damping term alone is over a limit: the final clip holds it).
+        magnitude = np.abs(inertial)
+        moving = magnitude > 1e-12
+        room = self.limits - np.sign(inertial) * damping
+        scale = float(np.clip(np.min(room[moving] / magnitude[moving], initial=1.0), 0.0, 1.0))
+        return np.clip(scale * inertial + damping, -self.limits, self.limits)
