@@ -135,6 +135,37 @@ def test_a_physical_reset_moves_the_arm_back_through_the_safety_layer_taking_rob
     env.close()
 
 
+# Where random exploration on shape matching left the arm (rad, from the task's start): the
+# upper-arm roll spun 2.4 rad away and the forearm and fingers resting on the table. Computed
+# torque clipped joint by joint pressed the forearm down there for the whole 10 s timeout.
+EXPLORED_OFF_THE_TABLE_RAD = np.array([-0.32, 0.206, 2.422, 0.252, 0.08, 1.055, 0.651])
+
+
+@pytest.mark.parametrize("task_name, start_offset", [
+    ("reach", None),  # from the reach target: what every late, successful episode ends at
+    ("shape_matching", EXPLORED_OFF_THE_TABLE_RAD),
+])
+def test_a_physical_reset_settles_well_inside_its_timeout_within_the_torque_limits(task_name,
+                                                                                   start_offset):
+    env = PR2Env(task_name, reset_mode="teleport")
+    task = env.task
+    start = (task.initial_q + start_offset if start_offset is not None
+             else np.array(list(task.target.joint_positions.values())))
+    env.reset(options={"initial_q": start})
+    env.reset_mode = "physical"
+    sent = []
+    write = env.backend.write
+    env.backend.write = lambda command: (sent.append(np.array(command.torques)), write(command))[1]
+    _, info = env.reset(options={"initial_q": task.initial_q})
+    env.close()
+    # Robot time is simulated time (no CPU speed in it). A PD move at 10 Hz cannot beat the
+    # shoulders' 1 rad/s (10 N·m against 10 N·m·s/rad of damping); the timeout is 10 s.
+    assert 0.3 < info["reset_robot_time_s"] < 5.0
+    assert np.max(np.abs(env.loop.last_state.q - task.initial_q)) < 0.02
+    assert np.max(np.abs(env.loop.last_state.qd)) < 0.05
+    assert sent and np.all(np.abs(np.array(sent)) <= task.torque_limits + 1e-9)
+
+
 def test_stable_baselines3_ppo_runs_on_pr2_reach():
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import Logger

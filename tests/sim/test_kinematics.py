@@ -93,3 +93,24 @@ def test_the_reduced_model_keeps_exactly_the_seven_arm_joints():
     model = _reduced_arm_model()
     assert tuple(model.names[1:]) == ARM_JOINT_NAMES
     assert (model.nq, model.nv) == (9, 7)  # two continuous roll joints: (cos, sin) each
+
+
+def test_the_mass_matrix_matches_mujocos_and_the_damping_is_the_urdfs(task):
+    """The physical reset's computed torque uses Pinocchio's M(q); MuJoCo's adds only the
+    0.05 kg held object (peg or brick), so the two agree to 2 % of the largest entry."""
+    import mujoco
+
+    kin, sim = ArmKinematics.from_task(task), ArmSim(task)
+    full = np.empty((sim.model.nv, sim.model.nv))
+    for q in random_in_limit_configurations(kin, 50, seed=3):
+        sim.reset(q)
+        mujoco.mj_fullM(sim.model, sim.data, full)
+        expected = full[np.ix_(sim._qvel, sim._qvel)]
+        inertia = kin.mass_matrix(q)
+        assert inertia.shape == (7, 7)
+        np.testing.assert_array_equal(inertia, inertia.T)
+        assert np.min(np.linalg.eigvalsh(inertia)) > 0
+        assert np.max(np.abs(inertia - expected)) <= 0.02 * np.max(np.abs(expected))
+    np.testing.assert_array_equal(kin.joint_damping, sim.joint_damping)
+    with pytest.raises(KinematicsError, match="one configuration"):
+        kin.mass_matrix(np.zeros((2, 7)))
