@@ -134,6 +134,10 @@ class PR2Env(gym.Env):
         self._observation: np.ndarray | None = None
         self._steps = 0
 
+    # The physical reset's controller: (task, q_goal rad, kinematics) -> a callable from the
+    # observation to torques (N·m), which pass the safety layer like a policy's.
+    reset_controller = JointMove
+
     # -- gymnasium API ---------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode at the task's initial configuration plus uniform reset noise.
@@ -230,7 +234,7 @@ class PR2Env(gym.Env):
                          tolerance_rad: float = 0.02, timeout_s: float = 10.0) -> np.ndarray:
         """A move to q_goal (JointMove) through the loop and the safety layer (robot time
         passes); it ends within tolerance_rad of q_goal and 0.05 rad/s, or at timeout_s."""
-        controller = JointMove(self.task, q_goal, self.kinematics)
+        controller = self.reset_controller(self.task, q_goal, self.kinematics)
         start = self.loop.last_state.robot_time
         while self.loop.last_state.robot_time - start < timeout_s:
             if self.safety.estopped or self.safety.faulted:

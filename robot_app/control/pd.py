@@ -57,21 +57,27 @@ class PDController:
 
 class JointMove:
     """The physical reset's move to one joint configuration: computed torque on the arm's
-    joint-space inertia, designed in discrete time for the 10 Hz zero-order hold, and scaled
-    down as a whole to fit the task's torque limits.
+    joint-space inertia and damping, discretized exactly for the 10 Hz zero-order hold, and
+    scaled down as a whole to fit the task's torque limits.
 
-        a   = k_p (q_goal - q) - k_d qd                       (rad/s², per joint)
-        tau = s M(q) a + b qd,  s in [0, 1] the largest with |tau| <= the limits   [N·m]
+        a   = k_p (q_goal - q) - k_d qd                  (rad/s², the designed acceleration)
+        tau = s M(q) W(q) a + B qd,  s in [0, 1] the largest with |tau| <= the limits  [N·m]
 
     M(q) is the 7x7 joint-space inertia at the current configuration (Pinocchio's CRBA, kg·m²)
-    and b the URDF joint damping (N·m·s/rad). With both exact and s = 1, every joint is a
-    decoupled double integrator driven by a torque held for the period T, and
+    and B the diagonal URDF joint damping (N·m·s/rad). Over one period the arm obeys
+    M qdd = tau - B qd with tau held, so qd(T) = Phi qd(0) + Gamma tau, Phi = exp(-M⁻¹B T).
+    The torque above is the exact solution of qd(T) = qd(0) + T a: B qd cancels the damping
+    over the whole period, and W = B^-1/2 V diag(l T / (1 - exp(-l T))) V^T B^1/2 (V, l: the
+    eigenvectors and eigenvalues of B^1/2 M⁻¹ B^1/2) makes up for the velocity the damping
+    takes within the period, which a plain M a + B qd misses: 30 % of the commanded
+    acceleration on the wrist roll (B/M = 8 1/s), enough to overshoot its settle test. Every
+    joint then is a double integrator under the hold, and
 
         k_p = (1 - p)² / T²,  k_d = (1 - p)(3 + p) / (2 T),  p = exp(-w T)
 
-    put both closed-loop poles of that sampled system at z = p (critically damped, no
-    overshoot from the hold). Here w = 10 rad/s. The discrete loop stays stable for an inertia
-    model up to 1.88x too heavy (2 / (k_d T)); a lighter one only slows it.
+    put both closed-loop poles of that sampled system at z = p (critically damped). Here
+    w = 10 rad/s; the loop stays stable for an inertia model up to 1.88x too heavy
+    (2 / (k_d T)), and a lighter one only slows it.
 
     Why not the alternatives (benchmarks/bench_reset.py, 12 resets per task and case):
     - PDController's continuous-time design on the diagonal inertia at the start pose cannot
@@ -84,24 +90,36 @@ class JointMove:
       forearm onto the table for the whole 10 s timeout (shape matching and lego stacking).
       Scaling the whole acceleration keeps the joints coordinated instead: the move goes
       where the unsaturated one would, only slower.
+    - Coriolis and centrifugal terms (Pinocchio's RNEA): no measurable change at these speeds.
     The shoulders are torque-limited, not gain-limited: 10 N·m against 10 N·m·s/rad of damping
     is 1 rad/s at most.
     """
 
     def __init__(self, task: Task, q_goal, kinematics, *, bandwidth_rad_s: float = 10.0) -> None:
-        period_s = 1.0 / task.control.rate_hz
-        pole = float(np.exp(-bandwidth_rad_s * period_s))
-        self.kp = (1.0 - pole) ** 2 / period_s**2  # 1/s², per unit inertia
-        self.kd = (1.0 - pole) * (3.0 + pole) / (2.0 * period_s)  # 1/s
+        self.period_s = 1.0 / task.control.rate_hz
+        pole = float(np.exp(-bandwidth_rad_s * self.period_s))
+        self.kp = (1.0 - pole) ** 2 / self.period_s**2  # 1/s², per unit inertia
+        self.kd = (1.0 - pole) * (3.0 + pole) / (2.0 * self.period_s)  # 1/s
         self.q_goal = np.asarray(q_goal, dtype=float)
         self.kinematics = kinematics
-        self.damping = kinematics.joint_damping
+        # A joint without damping is the plain double integrator (its factor in W is 1).
+        self.damping = np.maximum(kinematics.joint_damping, 1e-9)
+        self._root = np.sqrt(self.damping)
         self.limits = task.torque_limits
+
+    def _hold_gain(self, inertia: np.ndarray) -> np.ndarray:
+        """W = B^-1/2 V diag(l T / (1 - exp(-l T))) V^T B^1/2 (see the class docstring)."""
+        modes, vectors = np.linalg.eigh(self._root[:, None] * np.linalg.inv(inertia)
+                                        * self._root[None, :])
+        decay = np.maximum(modes, 0.0) * self.period_s
+        gain = np.where(decay > 1e-9, decay / -np.expm1(-np.maximum(decay, 1e-9)), 1.0)
+        return (vectors * gain) @ vectors.T * (self._root[None, :] / self._root[:, None])
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         q, qd = observation[Q_SLICE], observation[QD_SLICE]
         acceleration = self.kp * (self.q_goal - q) - self.kd * qd  # rad/s², per joint
-        inertial = self.kinematics.mass_matrix(q) @ acceleration  # N·m
+        inertia = self.kinematics.mass_matrix(q)
+        inertial = inertia @ (self._hold_gain(inertia) @ acceleration)  # N·m
         damping = self.damping * qd  # N·m, cancels the joints' own viscous damping
         # Per joint, the largest s with |s * inertial + damping| <= limit; the move takes the
         # smallest (0 when the damping term alone is over a limit: the final clip holds it).
