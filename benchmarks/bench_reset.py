@@ -15,7 +15,7 @@ the CPU; the script reports and never fails on a miss. Each episode before a res
 - "exploring": 30 steps of uniform random torques at half the task's limits (an early episode);
 - "from target": the arm placed at the reach target (a late, successful reach episode).
 
---quick: 4 resets per task and case instead of 12; about 10 s.
+--quick: 4 resets per task, case and controller instead of 12; about 10 s.
 """
 
 from __future__ import annotations

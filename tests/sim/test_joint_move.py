@@ -44,4 +44,4 @@ def test_one_held_period_gives_the_designed_velocity_change_on_every_joint():
         plain_worst = max(plain_worst, float(np.max(np.abs(got_plain - designed)) / scale))
     # Pinocchio's and MuJoCo's inertias differ by under 1 % on reach (no held object).
     assert exact_worst < 0.03
-    assert plain_worst > 0.15  # why W is there: the damping eats 20-50 % within the period
+    assert plain_worst > 0.15  # why W is there: the damping eats up to 74 % of it (measured)
