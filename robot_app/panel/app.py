@@ -274,7 +274,8 @@ class Panel:
                                                        initial_value="sim")
             view.gui["mode"] = gui.add_dropdown("Mode", ("async", "sequential"))
             view.gui["algo"] = gui.add_dropdown("Algorithm", ALGORITHMS)
-            view.gui["budget"] = gui.add_number("Budget (robot s)", 300.0, min=1.0, step=1.0)
+            view.gui["budget"] = gui.add_number("Budget (robot s)", StartRequest.budget_s,
+                                                min=1.0, step=1.0)
             view.gui["time_scale"] = gui.add_number("Time scale", 1.0, min=0.1, max=20.0,
                                                     step=0.1)
             view.gui["start"] = gui.add_button("Start", color="green")

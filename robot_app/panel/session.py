@@ -53,9 +53,13 @@ class StartRequest:
     calibration: str | None = None
     mode: Literal["async", "sequential"] = "async"
     algo: Algorithm = "mbmpo"  # a name of the improver registry
-    budget_s: float = 300.0  # training robot time (s)
+    # Training robot time (s): scripts/run.sh's default, which 9 of reach's seeds 0-9 passed
+    # inside (docs/results.md, 0.1).
+    budget_s: float = 450.0
     time_scale: float = 1.0  # robot s per wall s; 1: real time
-    eval_episodes: int = 5
+    # Episodes per in-run evaluation; None: the learner's own default (20, as robot-app run),
+    # so a run started here passes on the same evidence as one started from the CLI.
+    eval_episodes: int | None = None
 
     def run_request(self, runs_dir: str | Path) -> RunRequest:
         """The RunRequest of this start (ConfigError when the choices do not fit together)."""
@@ -63,8 +67,10 @@ class StartRequest:
 
         values = {"mode": self.mode, "task": self.task, "algo": self.algo,
                   "backend": self.backend, "budget_s": self.budget_s,
-                  "time_scale": self.time_scale, "eval_episodes": self.eval_episodes,
+                  "time_scale": self.time_scale,
                   "pacing": "realtime", "runs_dir": str(runs_dir), "tensorboard": False}
+        if self.eval_episodes is not None:
+            values["eval_episodes"] = self.eval_episodes
         if self.calibration is not None:
             values["calibration"] = self.calibration
         if self.mode == "sequential":

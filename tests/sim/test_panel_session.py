@@ -295,3 +295,20 @@ def test_a_bad_panel_port_or_host_is_one_error_line_and_exit_2(argv, tmp_path, c
     assert not thread.is_alive(), f"robot-app panel {' '.join(argv)} hangs"
     err = capsys.readouterr().err.strip().splitlines()
     assert result["code"] == 2 and len(err) == 1 and err[0].startswith("error: ")
+
+
+@pytest.mark.parametrize("mode", ["async", "sequential"])
+def test_a_run_started_from_the_panel_passes_on_the_same_evidence_as_robot_app_run(tmp_path, mode):
+    """The panel once asked for 5 episodes per evaluation, so its runs 'passed' on 5 (all of
+    them, at 90 %) where `robot-app run` needs 18 of 20, and on a 300 s budget against the
+    450 s of scripts/run.sh."""
+    from robot_app.cli.parser import build_parser
+    from robot_app.learning.launch import _async_config, _sequential_config
+
+    config_of = _async_config if mode == "async" else _sequential_config
+    panel = config_of(StartRequest(task="reach", mode=mode).run_request(tmp_path), "reach")
+    cli = build_parser().parse_args(["run", "reach", "--mode", mode])
+    assert cli.eval_episodes is None  # the CLI leaves it to the learner's default too
+    assert panel.eval_episodes == 20
+    assert panel.robot_time_budget_s == 450.0
+    assert panel.success_rate == 0.9
