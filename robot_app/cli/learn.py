@@ -29,6 +29,8 @@ def run_request(args: argparse.Namespace):
         values.update(iterations=args.iterations, rollouts=args.rollouts)
     if getattr(args, "no_stop_on_success", False):
         values["stop_on_success"] = False
+    if getattr(args, "no_confirm_pass", False):
+        values["confirm_pass"] = False
     return validate_model(RunRequest, {k: v for k, v in values.items() if v is not None},
                           "command-line options")
 
@@ -125,7 +127,9 @@ def _summary(run, p: dict) -> None:
     threshold = run.task.success_threshold_m
     bar = (f"{config.success_rate:.0%} of {config.eval_episodes} episodes below "
            f"{pass_distance(threshold, config.pass_margin):.4g} m: the {threshold:g} m threshold "
-           f"less a {config.pass_margin:.0%} margin")
+           f"less a {config.pass_margin:.0%} margin"
+           + (", and again on a fresh set of as many" if getattr(config, "confirm_pass", False)
+              else ""))
     if p["success_robot_time_s"] == p["success_robot_time_s"]:
         print(f"evaluation success ({bar}) after {p['success_robot_time_s']:.1f} s "
               f"of training robot time")

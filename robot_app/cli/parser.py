@@ -84,8 +84,11 @@ def _add_run_command(commands) -> None:
     run.add_argument("--no-stop-on-success", action="store_true",
                      help="keep learning after an evaluation passes (the run still delivers "
                           "the policy that passed: checkpoints/success.pt)")
+    run.add_argument("--no-confirm-pass", action="store_true",
+                     help="count an evaluation that passes at once, without the second, fresh "
+                          "set of episodes that must pass too (for ablations)")
     run.add_argument("--reset", choices=("physical", "teleport"), default=None,
-                     help="MuJoCo: how each episode starts. physical (default): a PD move "
+                     help="MuJoCo: how each episode starts. physical (default): a move "
                           "through the safety layer, counted in robot time as on the real arm; "
                           "teleport: 0 s, for plumbing and quick experiments only")
     run.add_argument("--learning-order", choices=("interleaved", "in_order"), default=None,

@@ -49,6 +49,10 @@ class AsyncConfig(FrozenModel):
     # episodes). 20 x 90 %: a skill that works half the time cannot pass by luck.
     success_rate: float = Field(0.9, gt=0, le=1)
     pass_margin: float = Field(PASS_MARGIN, ge=0, lt=1)
+    # A passing evaluation counts only once a second, fresh set of eval_episodes of the same
+    # parameters passes too (telemetry.confirm_evaluation: the stop picks the luckiest of many
+    # evaluations; the second set is not picked).
+    confirm_pass: bool = True
     eval_episodes: int = Field(20, ge=0)  # per evaluation, on a simulated arm; 0: none
     # How the arm gets to each episode's start (MuJoCo; the CAN arm always moves): "physical", a
     # PD move through the control loop and the safety layer whose robot time is counted,

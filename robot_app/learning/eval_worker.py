@@ -24,7 +24,7 @@ from robot_app.learning.delivery import DeliveredPolicy
 from robot_app.learning.payloads import PolicyPayload
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import evaluate_deterministic
-from robot_app.learning.telemetry import EvalRecord, pass_distance
+from robot_app.learning.telemetry import EvalRecord, confirm_evaluation, pass_distance
 from robot_app.types import N_JOINTS, OBS_DIM
 
 POLL_S = 0.05  # how often it looks for a new policy version
@@ -65,15 +65,25 @@ class EvalWorker:
                     continue
                 last = time.monotonic()
                 version, payload = got[0], PolicyPayload.from_params(got[1])
-                seeds = evaluation_seeds(rng, config.eval_episodes)
-                episodes = evaluate_deterministic(env, policy, payload.deployed, seeds,
-                                                  should_stop=self.ctx.should_stop)
+                def episodes_of_fresh_seeds(payload=payload):
+                    return evaluate_deterministic(
+                        env, policy, payload.deployed,
+                        evaluation_seeds(rng, config.eval_episodes),
+                        should_stop=self.ctx.should_stop)
+
+                bar = pass_distance(task.success_threshold_m, config.pass_margin)
+                episodes = episodes_of_fresh_seeds()
                 if episodes is None:
+                    return  # stopped mid-episode
+                confirmation = confirm_evaluation(
+                    episodes, episodes_of_fresh_seeds, pass_distance_m=bar,
+                    success_rate=config.success_rate, confirm=config.confirm_pass)
+                if confirmation is None:
                     return  # stopped mid-episode
                 record = EvalRecord.of(
                     episodes, policy_version=version, robot_time_s=counts.robot_time_s,
                     trajectories=counts.pushed, env_steps=counts.transitions_pushed,
-                    pass_distance_m=pass_distance(task.success_threshold_m, config.pass_margin))
+                    pass_distance_m=bar, confirmation=confirmation)
                 policy.set_flat_params(payload.theta)  # saved beside what acted (deployed)
                 saved = keeper.offer(policy, payload.deployed, version=version, steps=version,
                                      evaluation=record.to_record())

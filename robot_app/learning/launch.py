@@ -43,7 +43,7 @@ OnRecord = Callable[[str, dict, object], None]  # (stream, record, progress)
 # nothing a caller asks for is silently ignored.
 _COMMON = {"mode", "task", "algo", "seed"}
 _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "stop_on_success",
-                       "reset", "pass_margin",
+                       "reset", "pass_margin", "confirm_pass",
                        "epochs", "policy_steps", "device", "runs_dir", "tensorboard", "backend"}
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
@@ -80,6 +80,7 @@ class RunRequest(FrozenModel):
     # the guard band of an evaluation's pass, a fraction of the task's threshold (None: 0.2;
     # learning.telemetry.pass_distance)
     pass_margin: float | None = Field(None, ge=0, lt=1)
+    confirm_pass: bool = True  # a pass needs a second, fresh evaluation set to pass too
     reset: Literal["physical", "teleport"] = "physical"  # MuJoCo: how episodes start
     learning_order: Literal["interleaved", "in_order"] | None = None
     collection_batch: int | None = Field(None, gt=0)
@@ -265,7 +266,8 @@ def _async_config(request: RunRequest, task_ref: str):
     values = {"task": task_ref, "algo": request.algo, "backend": request.backend,
               "calibration": request.calibration, "time_scale": request.time_scale,
               "seed": request.seed, "device": request.device,
-              "stop_on_success": request.stop_on_success, "reset": request.reset}
+              "stop_on_success": request.stop_on_success, "reset": request.reset,
+              "confirm_pass": request.confirm_pass}
     optional = {"pacing": request.pacing, "total_trajectories": request.trajectories,
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
                 "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
@@ -281,7 +283,8 @@ def _sequential_config(request: RunRequest, task_ref: str):
 
     values = {"task": task_ref, "algo": request.algo, "pacing": request.pacing or "fast",
               "time_scale": request.time_scale, "seed": request.seed, "device": request.device,
-              "stop_on_success": request.stop_on_success, "reset": request.reset}
+              "stop_on_success": request.stop_on_success, "reset": request.reset,
+              "confirm_pass": request.confirm_pass}
     optional = {"iterations": request.iterations, "rollouts_per_iteration": request.rollouts,
                 "max_epochs": request.epochs, "policy_steps": request.policy_steps,
                 "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes,

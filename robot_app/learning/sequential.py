@@ -43,7 +43,8 @@ from robot_app.learning.steps import (Episode, collect_episode, collection_param
 from robot_app.learning.delivery import DeliveredPolicy
 from robot_app.learning.eval_worker import evaluation_seeds
 from robot_app.learning.telemetry import (DataRecord, EvalRecord, ModelRecord, PolicyRecord,
-                                          PASS_MARGIN, evaluation_passes, pass_distance)
+                                          PASS_MARGIN, confirm_evaluation, evaluation_passes,
+                                          pass_distance)
 from robot_app.tasks import Task, load_task
 from robot_app.types import N_JOINTS, OBS_DIM
 
@@ -63,6 +64,7 @@ class SequentialConfig(FrozenModel):
     stop_on_success: bool = True  # stop once the evaluation meets the success rate
     success_rate: float = Field(0.9, gt=0, le=1)  # as AsyncConfig's criterion
     pass_margin: float = Field(PASS_MARGIN, ge=0, lt=1)  # as AsyncConfig's
+    confirm_pass: bool = True  # as AsyncConfig's
     eval_episodes: int = Field(20, ge=0)  # deterministic episodes after each iteration
     seed: int = 0  # the policy, the ensemble, the buffer's split, the improver, the resets
     device: str = "cpu"
@@ -246,13 +248,21 @@ class SequentialLearner:
         trained to act with), deterministically on the evaluation arm (None: no episodes)."""
         if self.eval_env is None:
             return None
-        seeds = evaluation_seeds(self.rng, self.config.eval_episodes)  # none of training's
-        episodes = evaluate_deterministic(self.eval_env, self.policy, self.deployed, seeds)
-        self.eval_time += sum(e.steps for e in episodes) * self.task.control_period_s
+        def episodes_of_fresh_seeds():  # none of training's reset seeds
+            return evaluate_deterministic(self.eval_env, self.policy, self.deployed,
+                                          evaluation_seeds(self.rng, self.config.eval_episodes))
+
+        bar = pass_distance(self.task.success_threshold_m, self.config.pass_margin)
+        episodes = episodes_of_fresh_seeds()
+        confirmation = confirm_evaluation(episodes, episodes_of_fresh_seeds, pass_distance_m=bar,
+                                          success_rate=self.config.success_rate,
+                                          confirm=self.config.confirm_pass)
+        self.eval_time += (sum(e.steps for e in episodes) + sum(e.steps for e in confirmation)
+                           ) * self.task.control_period_s
         record = EvalRecord.of(episodes, policy_version=self.policy_version,
                                robot_time_s=self.robot_time, trajectories=len(self.starts),
-                               env_steps=self.env_steps, pass_distance_m=pass_distance(
-                                   self.task.success_threshold_m, self.config.pass_margin))
+                               env_steps=self.env_steps, pass_distance_m=bar,
+                               confirmation=confirmation)
         if self.keeper is not None:
             deployed = self.policy.get_flat_params() if self.deployed is None else self.deployed
             saved = self.keeper.offer(self.policy, deployed, version=self.policy_version,

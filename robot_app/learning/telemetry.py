@@ -146,7 +146,9 @@ class EvalRecord(_Record):
     training robot time, trajectories and env steps that policy had. success_rate in [0, 1]:
     the fraction of episodes that ended below the task's threshold; pass_rate: below the pass
     distance (the threshold less the run's pass margin; see evaluation_passes); final_distance_m:
-    the median; episode_return: the mean; episodes: how many. saved: the checkpoints these exact
+    the median; episode_return: the mean; episodes: how many (twice eval_episodes when a pass
+    was confirmed on a second set: then pass_rate is the lower of the two sets' rates, so each
+    set passes on its own; confirm_evaluation). saved: the checkpoints these exact
     parameters were saved as ("success.pt", "best.pt", both joined by "+", or "";
     robot_app.learning.delivery)."""
 
@@ -164,17 +166,24 @@ class EvalRecord(_Record):
 
     @classmethod
     def of(cls, episodes, *, policy_version: int, robot_time_s: float, trajectories: int,
-           env_steps: int, pass_distance_m: float) -> EvalRecord:
+           env_steps: int, pass_distance_m: float, confirmation=()) -> EvalRecord:
         """The record of a non-empty list of steps.Episode; pass_distance_m: what pass_rate
-        counts the final distances (m) against (pass_distance)."""
+        counts the final distances (m) against (pass_distance). confirmation: the episodes of a
+        second, fresh set of the same parameters (confirm_evaluation): the record covers both
+        sets, and pass_rate is the lower of their two rates."""
+        def rate(of) -> float:
+            return float(np.mean([e.final_distance_m < pass_distance_m for e in of]))
+
+        pass_rate = rate(episodes) if not confirmation else min(rate(episodes),
+                                                                 rate(confirmation))
+        episodes = list(episodes) + list(confirmation)
         distances = [e.final_distance_m for e in episodes]
         return cls(policy_version=policy_version, robot_time_s=float(robot_time_s),
                    trajectories=int(trajectories), env_steps=int(env_steps),
                    success_rate=float(np.mean([e.success for e in episodes])),
                    final_distance_m=float(np.median(distances)),
                    episode_return=float(np.mean([e.episode_return for e in episodes])),
-                   episodes=len(episodes),
-                   pass_rate=float(np.mean([d < pass_distance_m for d in distances])))
+                   episodes=len(episodes), pass_rate=pass_rate)
 
 
 PASS_MARGIN = 0.2  # the default pass margin: a fraction of the task's threshold
@@ -193,6 +202,28 @@ def pass_distance(threshold_m: float, pass_margin: float = PASS_MARGIN) -> float
     against. It makes the criterion stricter, never looser.
     """
     return float(threshold_m) * (1.0 - float(pass_margin))
+
+
+def confirm_evaluation(first, more, *, pass_distance_m: float, success_rate: float,
+                       confirm: bool = True):
+    """The confirmation set of an in-run evaluation: `more()` (another eval_episodes fresh
+    episodes of the same parameters, or None when stopped) when the first set passed and
+    confirm is on; () otherwise. None: stopped during the confirmation.
+
+    Why: a run evaluates every few seconds and stops at the first evaluation that passes, so
+    it picks, among many evaluations of policies that are nearly there, the one that passed by
+    luck. On shape matching (seeds 0 and 2, 2026-12-19) the passing evaluations did 95 % and
+    90 % of 20; the policies they delivered then did 88 % and 74 % of 50 fresh episodes (a
+    policy either inserts or jams: the margin cannot help there). A second set drawn after
+    that selection is not selected on: its rate is an honest estimate, and a pass needs both.
+    At 18 of 20, a set passes 92 % of the time for a policy that truly does 95 %, and 9 % for
+    one at 75 %: the confirmation turns away ten in eleven of the latter's lucky passes, and
+    sends the former back to learning 8 % of the time.
+    """
+    rate = float(np.mean([e.final_distance_m < pass_distance_m for e in first]))
+    if not confirm or rate < success_rate:
+        return ()
+    return more()
 
 
 def evaluation_passes(evaluation: dict, success_rate: float) -> bool:

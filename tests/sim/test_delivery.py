@@ -132,7 +132,8 @@ def test_a_passing_run_delivers_the_evaluated_parameters_and_status_names_them(p
     assert status["delivered_policy"] == "checkpoints/success.pt"
     evals = read_metrics(run_dir, "eval")
     passed = [row for row in evals if "success.pt" in str(row["saved"])]
-    assert len(passed) == 1 and int(passed[0]["episodes"]) == 20
+    # 20 episodes that passed, and the 20 fresh ones that confirmed them (confirm_evaluation)
+    assert len(passed) == 1 and int(passed[0]["episodes"]) == 40
     _, info = load_policy(run_dir / "checkpoints" / SUCCESS_CHECKPOINT)
     assert info["version"] == int(passed[0]["policy_version"]) == status["delivered_policy_version"]
     assert info["evaluation"]["success_rate"] == status["delivered_success_rate"] == 1.0

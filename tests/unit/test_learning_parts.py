@@ -23,8 +23,8 @@ from robot_app.learning.sequential import SequentialConfig
 from robot_app.learning.servers import ParamLayout, SharedParamServer, Trajectory
 from robot_app.learning.steps import deploy, member_params, sample_starts
 from robot_app.learning.telemetry import (PASS_MARGIN, STREAMS, DataRecord, EvalRecord,
-                                          ModelRecord, PolicyRecord, evaluation_passes,
-                                          pass_distance)
+                                          ModelRecord, PolicyRecord, confirm_evaluation,
+                                          evaluation_passes, pass_distance)
 from robot_app.runs import MetricsWriter, RunError, read_metrics, save_checkpoint
 
 SMALL = {"dynamics": DynamicsConfig(ensemble_size=3, hidden_sizes=(8, 8)), "start_states": 4}
@@ -134,6 +134,46 @@ def test_an_eval_record_summarises_its_episodes():
     assert record.to_record()["return"] == -2.0
 
 
+class _Played:  # the fields of steps.Episode that a summary reads
+    def __init__(self, distance):
+        self.final_distance_m, self.success, self.episode_return = distance, distance < 0.03, -1.0
+
+
+def _set(passing: int, of: int = 20) -> list[_Played]:
+    return [_Played(0.01)] * passing + [_Played(0.07)] * (of - passing)  # inserted, or jammed
+
+
+def test_a_passing_evaluation_counts_only_when_a_fresh_second_set_passes_too():
+    asked = []
+
+    def more(result):
+        return lambda: (asked.append(1), result)[1]
+
+    criterion = {"pass_distance_m": 0.024, "success_rate": 0.9}
+    # the lucky pass of a policy that jams one time in four: 19 of 20, then 15 of 20
+    lucky = _set(19)
+    confirmation = confirm_evaluation(lucky, more(_set(15)), **criterion)
+    record = EvalRecord.of(lucky, policy_version=3, robot_time_s=200.0, trajectories=40,
+                           env_steps=1500, pass_distance_m=0.024, confirmation=confirmation)
+    assert len(asked) == 1 and record.episodes == 40
+    assert record.pass_rate == pytest.approx(0.75)  # the lower of the two sets' rates
+    assert record.success_rate == pytest.approx(34 / 40)
+    assert not evaluation_passes(record.to_record(), 0.9)
+    # both sets pass: the record passes, at the lower rate
+    both = EvalRecord.of(_set(20), policy_version=4, robot_time_s=210.0, trajectories=42,
+                         env_steps=1560, pass_distance_m=0.024,
+                         confirmation=confirm_evaluation(_set(20), more(_set(18)), **criterion))
+    assert both.episodes == 40 and both.pass_rate == pytest.approx(0.9)
+    assert evaluation_passes(both.to_record(), 0.9)
+    # a first set that fails, or confirmation turned off, runs no second set
+    asked.clear()
+    assert confirm_evaluation(_set(17), more(_set(20)), **criterion) == ()
+    assert confirm_evaluation(_set(20), more(_set(20)), **criterion, confirm=False) == ()
+    assert asked == []
+    assert confirm_evaluation(_set(20), more(None), **criterion) is None  # stopped meanwhile
+    assert AsyncConfig().confirm_pass and SequentialConfig().confirm_pass
+
+
 def test_an_evaluation_passes_below_the_threshold_less_the_margin_and_old_records_still_read():
     assert pass_distance(0.03, 0.2) == pytest.approx(0.024)
     assert pass_distance(0.004, 0.0) == 0.004
@@ -212,3 +252,16 @@ def test_a_can_run_is_evaluated_on_its_own_mujoco_arm_like_a_mujoco_run():
         config = AsyncConfig(backend=backend, calibration="sim" if backend == "can" else None)
         assert ("eval", 0) in worker_names(config), backend
     assert ("eval", 0) not in worker_names(AsyncConfig(eval_episodes=0))
+
+
+def test_no_confirm_pass_reaches_the_learners_config_in_both_modes():
+    from robot_app.cli.learn import run_request
+    from robot_app.cli.parser import build_parser
+    from robot_app.learning.launch import _async_config, _sequential_config
+
+    for mode, config_of in (("async", _async_config), ("sequential", _sequential_config)):
+        default = run_request(build_parser().parse_args(["run", "reach", "--mode", mode]))
+        ablation = run_request(build_parser().parse_args(
+            ["run", "reach", "--mode", mode, "--no-confirm-pass"]))
+        assert config_of(default, "reach").confirm_pass is True
+        assert config_of(ablation, "reach").confirm_pass is False
