@@ -15,7 +15,7 @@ the CPU; the script reports and never fails on a miss. Each episode before a res
 - "exploring": 30 steps of uniform random torques at half the task's limits (an early episode);
 - "from target": the arm placed at the reach target (a late, successful reach episode).
 
---quick: 4 resets per task, case and controller instead of 12; about 10 s.
+--quick: 4 resets per task and case instead of 12, JointMove only (no baseline); about 6 s.
 """
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     for task in TASKS:
         for case in ("exploring", "from target"):
             medians = {}
-            for controller in CONTROLLERS:
+            for controller in (["JointMove"] if args.quick else CONTROLLERS):
                 times = reset_times(task, episodes, case, controller=controller)
                 if not times:
                     break
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
                 verdict = "PASS" if median <= TARGET_S else "MISS"
                 print(f"  {task:15s} {case:12s} {controller:11s} median {median:5.2f}  "
                       f"max {np.max(times):5.2f}  {verdict}")
-            if len(medians) == len(CONTROLLERS):
+            if len(medians) == len(CONTROLLERS) and not args.quick:
                 print(f"  {'':15s} {'':12s} JointMove / PD median: "
                       f"{medians['JointMove'] / medians['PD 4 rad/s']:.2f}")
     if args.json:

@@ -51,6 +51,7 @@ def test_bench_reset_quick_reports_the_physical_reset_time_of_every_task(tmp_pat
     assert_cpu_header_first(result.stdout, report)
     rows = report["rows"]
     assert {row["task"] for row in rows} == {"reach", "shape_matching", "lego_stacking"}
+    assert {row["controller"] for row in rows} == {"JointMove"}  # the default; no baseline
     for row in rows:  # robot time of real moves: positive, within the move's 10 s timeout
         assert len(row["samples_s"]) == 4 and all(0 < t <= 10.2 for t in row["samples_s"])
         assert (("PASS" if row["median_s"] <= 1.5 else "MISS") in result.stdout)
