@@ -61,7 +61,7 @@ def make_arm(backend: str, task: str | Task, *, pacing: str = "fast", time_scale
     pacing, time_scale: MuJoCo's (the CAN arm always runs in real time). calibration: a name in
     calibration/, a path or a Calibration; required by "can", and it tightens the safety limits
     on any backend. reset_mode: None picks "teleport" where the backend can (MuJoCo), else
-    "physical" (a PD move through the safety layer, taking robot time).
+    "physical" (a JointMove through the safety layer, taking robot time).
     """
     from robot_app.calibration import load_calibration
 
@@ -87,7 +87,7 @@ class PR2Env(gym.Env):
         backend: "mujoco" (default), "can", or a Backend instance.
         pacing: MuJoCo pacing, "fast" (default) or "realtime"; the loop sleeps only in realtime
             or on the CAN backend.
-        reset_mode: "teleport" (MuJoCo only) or "physical" (a PD move to the start through the
+        reset_mode: "teleport" (MuJoCo only) or "physical" (a JointMove to the start through the
             safety layer, taking robot time).
         calibration: for backend "can"; also tightens the safety limits when given.
     """

@@ -55,8 +55,8 @@ class AsyncConfig(FrozenModel):
     confirm_pass: bool = True
     eval_episodes: int = Field(20, ge=0)  # per evaluation, on a simulated arm; 0: none
     # How the arm gets to each episode's start (MuJoCo; the CAN arm always moves): "physical", a
-    # PD move through the control loop and the safety layer whose robot time is counted,
-    # as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick
+    # move (control.pd.JointMove) through the control loop and the safety layer, its robot
+    # time counted as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick
     # experiments only, never for reported robot time.
     reset: Literal["physical", "teleport"] = "physical"
     eval_interval_s: float = Field(5.0, gt=0)  # wall seconds between evaluations, at least

@@ -51,6 +51,7 @@ class EvalWorker:
         rng = np.random.default_rng([config.seed, 2000])
         version, last = 0, -np.inf
         env = PR2Env(task, pacing="fast")
+        bar = pass_distance(task.success_threshold_m, config.pass_margin)  # m
         keeper = DeliveredPolicy(self.ctx.run_dir / "checkpoints",
                                  success_rate=config.success_rate, task=config.task)
         try:
@@ -71,7 +72,6 @@ class EvalWorker:
                         evaluation_seeds(rng, config.eval_episodes),
                         should_stop=self.ctx.should_stop)
 
-                bar = pass_distance(task.success_threshold_m, config.pass_margin)
                 episodes = episodes_of_fresh_seeds()
                 if episodes is None:
                     return  # stopped mid-episode

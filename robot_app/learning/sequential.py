@@ -72,8 +72,8 @@ class SequentialConfig(FrozenModel):
     pacing: str = Field("fast", pattern="^(fast|realtime)$")  # of the training arm (MuJoCo)
     time_scale: float = Field(1.0, gt=0)  # robot seconds per wall second when realtime
     # How the arm gets to each episode's start (MuJoCo; the CAN arm always moves): "physical", a
-    # PD move through the control loop and the safety layer whose robot time is counted,
-    # as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick
+    # move (control.pd.JointMove) through the control loop and the safety layer, its robot
+    # time counted as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick
     # experiments only, never for reported robot time.
     reset: str = Field("physical", pattern="^(physical|teleport)$")
 

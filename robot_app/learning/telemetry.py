@@ -171,11 +171,9 @@ class EvalRecord(_Record):
         counts the final distances (m) against (pass_distance). confirmation: the episodes of a
         second, fresh set of the same parameters (confirm_evaluation): the record covers both
         sets, and pass_rate is the lower of their two rates."""
-        def rate(of) -> float:
-            return float(np.mean([e.final_distance_m < pass_distance_m for e in of]))
-
-        pass_rate = rate(episodes) if not confirmation else min(rate(episodes),
-                                                                 rate(confirmation))
+        pass_rate = pass_rate_of(episodes, pass_distance_m)
+        if confirmation:
+            pass_rate = min(pass_rate, pass_rate_of(confirmation, pass_distance_m))
         episodes = list(episodes) + list(confirmation)
         distances = [e.final_distance_m for e in episodes]
         return cls(policy_version=policy_version, robot_time_s=float(robot_time_s),
@@ -187,6 +185,11 @@ class EvalRecord(_Record):
 
 
 PASS_MARGIN = 0.2  # the default pass margin: a fraction of the task's threshold
+
+
+def pass_rate_of(episodes, pass_distance_m: float) -> float:
+    """The fraction of episodes (steps.Episode) that ended below pass_distance_m (m)."""
+    return float(np.mean([e.final_distance_m < pass_distance_m for e in episodes]))
 
 
 def pass_distance(threshold_m: float, pass_margin: float = PASS_MARGIN) -> float:
@@ -220,8 +223,7 @@ def confirm_evaluation(first, more, *, pass_distance_m: float, success_rate: flo
     one at 75 %: the confirmation turns away ten in eleven of the latter's lucky passes, and
     sends the former back to learning 8 % of the time.
     """
-    rate = float(np.mean([e.final_distance_m < pass_distance_m for e in first]))
-    if not confirm or rate < success_rate:
+    if not confirm or pass_rate_of(first, pass_distance_m) < success_rate:
         return ()
     return more()
 
