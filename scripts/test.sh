@@ -6,7 +6,14 @@
 #
 # --under-load: start one busy-loop process per CPU core before the suite and kill them when it
 #   ends (also on Ctrl-C or an error), to check that no test depends on how fast the CPU is.
-# Extra arguments go to pytest. "No tests collected" (pytest exit 5) counts as a failure.
+# Extra arguments go to pytest (after ours, so they win: `-n 0` runs the suite in one process).
+# "No tests collected" (pytest exit 5) counts as a failure.
+#
+# Two pytest-xdist workers, whole files per worker (module fixtures such as test_delivery's
+# learned run are built once): many tests wait on subprocesses, browsers and paced arms, so
+# two workers keep both cores busy. Measured on a 2-core AMD EPYC: 549 s in one process, 402 s
+# with two (three gave the same 402 s: the suite is then CPU-bound). ROBOT_APP_TEST_WORKERS
+# sets the count.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 
@@ -38,7 +45,8 @@ if [[ $under_load -eq 1 ]]; then
   echo "under load: ${#hogs[@]} busy-loop processes (pids ${hogs[*]}), one per core" >&2
 fi
 
-.venv/bin/python -m pytest -m "not slow and not hardware" "$@"
+.venv/bin/python -m pytest -m "not slow and not hardware" \
+  -n "${ROBOT_APP_TEST_WORKERS:-2}" --dist loadfile "$@"
 rc=$?
 stop_hogs
 if [[ $rc -eq 5 ]]; then
