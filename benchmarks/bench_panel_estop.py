@@ -3,8 +3,9 @@ while a run streams to two pages.
 
     .venv/bin/python benchmarks/bench_panel_estop.py            # 30 clicks, an async reach run
     .venv/bin/python benchmarks/bench_panel_estop.py --quick    # 5 clicks, a sequential run
-    .venv/bin/python benchmarks/bench_panel_estop.py --dpr 0.5  # the pages at half resolution
-    .venv/bin/python benchmarks/bench_panel_estop.py --compare  # viser's lighting, then ours
+    .venv/bin/python benchmarks/bench_panel_estop.py --dpr 1    # the pages at full resolution
+    .venv/bin/python benchmarks/bench_panel_estop.py --compare  # full resolution, then ours
+    .venv/bin/python benchmarks/bench_panel_estop.py --compare-lighting  # viser's, then ours
 
 Headless Chromium (Debian's /usr/bin/chromium, driven by Playwright; never `playwright
 install`) opens the panel twice: the operator's page and a watcher's, both rendering the 3D
@@ -15,6 +16,11 @@ no actionability waits) timed from just before the click to the operator-log ent
 panel's E-STOP thread writes when it latches. The latch is reset between clicks through the
 session (not the page); each click comes a random 0-1 s after the lag probe, so clicks fall
 anywhere between the page's frames.
+
+The pages draw the 3D view at the panel's choice of resolution (robot_app.panel.page: half
+resolution where WebGL has no GPU, as here) unless --dpr sets one (viser's ?fixedDpr=).
+--compare first measures full resolution (--dpr 1, what the panel drew before it chose), then
+the panel's choice, in the same run; --compare-lighting first measures viser's own lighting.
 
 Click-to-latch is the browser's whole path: the page's event loop, its websocket, viser's
 event loop, the E-STOP thread. From the latch to zero torque is one control period, counted
@@ -92,14 +98,14 @@ def viser_lighting(panel: Panel) -> None:
     panel.fill_light.remove()
 
 
-def bench(mode: str, clicks: int, dpr: float | None, lighting: str) -> dict:
+def bench(mode: str, clicks: int, dpr: float | None, lighting: str, label: str) -> dict:
     """One panel, two pages, one streaming run, `clicks` clicks: the figures."""
     from playwright.sync_api import sync_playwright
 
     began = time.monotonic()
 
     def phase(what: str) -> None:
-        print(f"  [{lighting}] {time.monotonic() - began:5.1f} s: {what}", flush=True)
+        print(f"  [{label}] {time.monotonic() - began:5.1f} s: {what}", flush=True)
 
     with tempfile.TemporaryDirectory() as runs:
         session = PanelSession(runs)
@@ -128,6 +134,8 @@ def bench(mode: str, clicks: int, dpr: float | None, lighting: str) -> dict:
                 pages[0].get_by_text("Arm: ACTIVE").wait_for(timeout=120_000)
                 phase("the run streams")
                 figures = measure(session, pages, clicks)
+                figures["view_dpr"] = pages[0].evaluate(
+                    "() => new URLSearchParams(location.search).get('fixedDpr')")
                 browser.close()
                 session.run.request_stop("benchmark done")
         finally:
@@ -135,13 +143,13 @@ def bench(mode: str, clicks: int, dpr: float | None, lighting: str) -> dict:
     return figures
 
 
-def report(lighting: str, clicks: int, figures: dict) -> None:
+def report(label: str, clicks: int, figures: dict) -> None:
     latch, lag = figures["click_to_latch_s"], figures["page_lag_s"] + figures["watcher_lag_s"]
-    print(f"{lighting + ' lighting:':17s} click-to-latch over {clicks} CDP clicks: p50 "
+    print(f"{label + ':':30s} click-to-latch over {clicks} CDP clicks: p50 "
           f"{statistics.median(latch):.3f} s, p95 {pct(latch, 0.95):.3f} s, max "
           f"{max(latch):.3f} s (target p95 <= 0.3 s); page event-loop lag (setTimeout(0)): "
           f"p50 {statistics.median(lag) * 1e3:.0f} ms, p95 {pct(lag, 0.95) * 1e3:.0f} ms, "
-          f"max {max(lag) * 1e3:.0f} ms")
+          f"max {max(lag) * 1e3:.0f} ms; view at fixedDpr={figures['view_dpr']}")
 
 
 def main() -> int:
@@ -153,10 +161,13 @@ def main() -> int:
                              "panel's, robot_app.panel.render.ARM_HZ)")
     parser.add_argument("--dpr", type=float, default=None,
                         help="the pages' fixed device-pixel ratio (viser's ?fixedDpr=; "
-                             "default: viser's adaptive one)")
+                             "default: the panel's choice, robot_app.panel.page)")
     parser.add_argument("--compare", action="store_true",
+                        help="first at full resolution (--dpr 1), then at the panel's choice: "
+                             "the baseline in the same run")
+    parser.add_argument("--compare-lighting", action="store_true",
                         help="first with viser's default lighting (shadows, HDRI), then the "
-                             "panel's: the baseline in the same run")
+                             "panel's")
     parser.add_argument("--json", default=None, help="write the figures to this file")
     args = parser.parse_args()
     if args.arm_hz is not None:
@@ -169,17 +180,26 @@ def main() -> int:
     if not Path(CHROMIUM).exists():
         print(f"error: {CHROMIUM} is missing: run scripts/browser.sh", file=sys.stderr)
         return 2
-    lightings = ("viser", "panel") if args.compare else ("panel",)
-    results = {lighting: bench(mode, clicks, args.dpr, lighting) for lighting in lightings}
-    sizes = ", ".join(f"{w}x{h}" for w, h in PAGE_SIZES)
-    print(f"streaming: a {mode} reach run in real time to two pages ({sizes})"
-          + (f", device-pixel ratio {args.dpr:g}" if args.dpr else ""))
-    for lighting, figures in results.items():
-        report(lighting, clicks, figures)
+    # (label, lighting, dpr): the baseline first, then what the panel does by default
     if args.compare:
-        ratio = (pct(results["panel"]["click_to_latch_s"], 0.95)
-                 / pct(results["viser"]["click_to_latch_s"], 0.95))
-        print(f"click-to-latch p95, panel / viser lighting: {ratio:.2f}")
+        configurations = [("full resolution (dpr 1)", "panel", 1.0),
+                          ("the panel's resolution", "panel", args.dpr)]
+    elif args.compare_lighting:
+        configurations = [("viser's lighting", "viser", args.dpr),
+                          ("the panel's lighting", "panel", args.dpr)]
+    else:
+        configurations = [("the panel", "panel", args.dpr)]
+    results = {label: bench(mode, clicks, dpr, lighting, label)
+               for label, lighting, dpr in configurations}
+    sizes = ", ".join(f"{w}x{h}" for w, h in PAGE_SIZES)
+    print(f"streaming: a {mode} reach run in real time to two pages ({sizes})")
+    for label, figures in results.items():
+        report(label, clicks, figures)
+    if len(results) == 2:
+        (base, base_figures), (ours, our_figures) = results.items()
+        ratio = pct(our_figures["click_to_latch_s"], 0.95) / pct(
+            base_figures["click_to_latch_s"], 0.95)
+        print(f"click-to-latch p95, {ours} / {base}: {ratio:.2f}")
     if args.json:
         write_json(Path(args.json), {"cpu": cpu.header(), "mode": mode, "clicks": clicks,
                                      "dpr": args.dpr, **results})

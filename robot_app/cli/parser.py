@@ -164,6 +164,11 @@ def _add_tool_commands(commands) -> None:
     panel.add_argument("--handover-s", type=float, default=10.0, metavar="S",
                        help="a request for control is granted after the holder's silence of "
                             "S s, or when it confirms (default 10)")
+    panel.add_argument("--view-dpr", type=float, default=None, metavar="X",
+                       help="draw every page's 3D view at X device pixels per CSS pixel, "
+                            "0.1-4 (default: the browser's own, or 0.5 where it draws WebGL "
+                            "without a GPU, so the E-STOP click never waits long behind a "
+                            "frame); a page opened with ?fixedDpr= keeps its own")
     panel.add_argument("--runs-dir", default=None, help="run folders (default: runs/)")
     panel.set_defaults(handler=_cmd_panel)
 

@@ -86,6 +86,7 @@ def _cmd_panel(args: argparse.Namespace) -> int:
     import time
 
     from robot_app.panel.app import is_loopback, resolve_token, serve
+    from robot_app.panel.page import check_view_dpr
     from robot_app.panel.security import TOKEN_ENV, PanelError, check_listen
     from robot_app.panel.session import PanelSession
     from robot_app.paths import project_root
@@ -94,12 +95,13 @@ def _cmd_panel(args: argparse.Namespace) -> int:
         raise PanelError(f"--port {args.port} is not a TCP port: pass 1-65535 (default 8080)")
     if not args.handover_s > 0:
         raise PanelError(f"--handover-s {args.handover_s:g} must be > 0 s")
+    check_view_dpr(args.view_dpr)
     check_listen(args.host, args.port)  # a bad host or a busy port: one line, exit 2
     given = args.token is not None or args.token_file is not None or TOKEN_ENV in os.environ
     token = resolve_token(args.host, args.token, args.token_file)
     session = PanelSession(Path(args.runs_dir or project_root() / "runs"),
                            handover_s=args.handover_s)
-    panel = serve(session, args.host, args.port, token)
+    panel = serve(session, args.host, args.port, token, view_dpr=args.view_dpr)
     try:  # from here on, Ctrl-C (even during the first prints) closes the panel cleanly
         print(f"robot_app panel on {panel.url}  (operator log: {session.log_path})", flush=True)
         if not is_loopback(args.host):

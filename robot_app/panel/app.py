@@ -45,6 +45,7 @@ from robot_app.errors import RobotAppError
 from robot_app.learning.algorithms import ALGORITHMS
 from robot_app.panel.control import names_presser
 from robot_app.panel.live_view import Attachment, live_runs
+from robot_app.panel.page import PanelPage
 from robot_app.panel.plots import add_plots
 from robot_app.panel.render import light_scene, load_pr2_urdf, render, robot_configuration
 from robot_app.panel.security import (Refusals, RequestGuard, TokenGate, check_listen,
@@ -130,8 +131,11 @@ class Panel:
     stops everything."""
 
     def __init__(self, session: PanelSession, host: str = "127.0.0.1", port: int = 8080,
-                 token: str | None = None) -> None:
+                 token: str | None = None, view_dpr: float | None = None) -> None:
         check_listen(host, port)  # PanelError, instead of viser moving port or waiting forever
+        # The 3D view's resolution, chosen in each page before viser starts (robot_app.panel.
+        # page): half resolution where the browser draws without a GPU, unless view_dpr.
+        self.page = PanelPage(view_dpr)
         self.session, self.host, self.token = session, host, token
         self._urdf_model = load_pr2_urdf()
         self._views: dict[int, ClientView] = {}
@@ -140,6 +144,7 @@ class Panel:
         self.refusals = Refusals(lambda action, detail: session._record(None, action, detail))
         self.guard = RequestGuard(host)
         self.guard.on_refused = lambda kind, why: self.refusals.note(f"{kind} request", why)
+        self.guard.page = self.page.respond
         self.estop_line = EstopLine(self._estop)
         self.server = start_guarded_viser(self.guard, host=host, port=port, label="robot_app",
                                           verbose=False)
@@ -462,6 +467,7 @@ class Panel:
         return nominal_pose()
 
 
-def serve(session: PanelSession, host: str, port: int, token: str | None) -> Panel:
+def serve(session: PanelSession, host: str, port: int, token: str | None,
+          view_dpr: float | None = None) -> Panel:
     """Start the panel (returns at once; the server runs in its own threads)."""
-    return Panel(session, host=host, port=port, token=token)
+    return Panel(session, host=host, port=port, token=token, view_dpr=view_dpr)

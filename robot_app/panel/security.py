@@ -76,6 +76,9 @@ class RequestGuard:
         self.host = host
         self.port: int | None = None  # set once the server is bound (port 0 picks one)
         self.on_refused: Callable[[str, str], None] = lambda kind, detail: None
+        # The panel's own page (robot_app.panel.page.PanelPage.respond) for the requests that
+        # pass: a response, or None for viser's own answer.
+        self.page: Callable[[object, object], object | None] | None = None
 
     def refusal(self, headers: Mapping[str, str], upgrade: bool) -> str | None:
         """Why this request is refused, or None when it may pass."""
@@ -107,6 +110,10 @@ class RequestGuard:
                 self.on_refused("websocket" if upgrade else "page", why)
                 return connection.respond(http.HTTPStatus.FORBIDDEN,
                                           f"robot_app panel: refused: {why}\n")
+            if not upgrade and self.page is not None:
+                page = self.page(connection, request)
+                if page is not None:
+                    return page
             return process_request(connection, request) if process_request else None
 
         return guarded

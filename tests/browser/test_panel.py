@@ -169,6 +169,48 @@ def test_an_operator_learns_reach_watches_it_and_stops_it_with_estop(browser, tm
         panel.close()
 
 
+def _view_resolution(page) -> tuple[str | None, float]:
+    """(the page's ?fixedDpr=, the 3D view's drawn pixels per CSS pixel), once it drew."""
+    page.wait_for_function("() => { const c = document.querySelector('canvas[data-engine]');"
+                           " return c && c.width > 0 && c.clientWidth > 0; }",
+                           timeout=GUI_TIMEOUT_MS)
+    fixed = page.evaluate("() => new URLSearchParams(location.search).get('fixedDpr')")
+    ratio = page.evaluate("() => { const c = document.querySelector('canvas[data-engine]');"
+                          " return c.width / c.clientWidth; }")
+    return fixed, ratio
+
+
+def test_a_page_without_a_gpu_draws_its_3d_view_at_reduced_resolution(browser, tmp_path):
+    """Headless Chromium draws WebGL in software (SwiftShader), as a VM or a remote desktop
+    does: the panel's page detects it and draws the view at SOFTWARE_VIEW_DPR, so the E-STOP
+    click waits less behind each frame (benchmarks/bench_panel_estop.py). A page opened with
+    its own ?fixedDpr= keeps it, and --view-dpr sets every page's."""
+    from robot_app.panel.page import SOFTWARE_VIEW_DPR
+
+    panel = Panel(PanelSession(tmp_path / "runs"), host="127.0.0.1", port=free_port())
+    try:
+        page = new_page(browser, panel.url, tmp_path, "software")
+        expect(button(page, "E-STOP")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        fixed, ratio = _view_resolution(page)
+        assert fixed == f"{SOFTWARE_VIEW_DPR:g}"
+        assert ratio == pytest.approx(SOFTWARE_VIEW_DPR, abs=0.01)
+        assert "fixedDpr" in page.url  # a reload keeps it, and the operator can see it
+
+        own = new_page(browser, panel.url + "/?fixedDpr=1", tmp_path, "own choice")
+        expect(button(own, "E-STOP")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        assert _view_resolution(own) == ("1", pytest.approx(1.0, abs=0.01))
+    finally:
+        panel.close()
+    forced = Panel(PanelSession(tmp_path / "runs2"), host="127.0.0.1", port=free_port(),
+                   view_dpr=0.8)
+    try:
+        page = new_page(browser, forced.url, tmp_path, "forced")
+        expect(button(page, "E-STOP")).to_be_visible(timeout=GUI_TIMEOUT_MS)
+        assert _view_resolution(page) == ("0.8", pytest.approx(0.8, abs=0.01))
+    finally:
+        forced.close()
+
+
 def test_without_the_token_a_client_sees_nothing_and_can_do_nothing(browser, tmp_path):
     session = PanelSession(tmp_path / "runs")
     panel = Panel(session, host="0.0.0.0", port=free_port(), token="s3cret-token")

@@ -281,7 +281,9 @@ def test_wrong_tokens_make_the_next_try_wait_and_lock_the_connection_out():
 
 
 @pytest.mark.parametrize("argv", [["--port", "99999"], ["--port", "0"], ["--port", "-1"],
-                                  ["--host", "no-such-host.invalid"], ["--host", "192.0.2.1"]])
+                                  ["--host", "no-such-host.invalid"], ["--host", "192.0.2.1"],
+                                  ["--view-dpr", "0"], ["--view-dpr", "nan"],
+                                  ["--view-dpr", "9"]])
 def test_a_bad_panel_port_or_host_is_one_error_line_and_exit_2(argv, tmp_path, capsys):
     import threading
 
@@ -295,6 +297,7 @@ def test_a_bad_panel_port_or_host_is_one_error_line_and_exit_2(argv, tmp_path, c
     assert not thread.is_alive(), f"robot-app panel {' '.join(argv)} hangs"
     err = capsys.readouterr().err.strip().splitlines()
     assert result["code"] == 2 and len(err) == 1 and err[0].startswith("error: ")
+    assert not any(tmp_path.iterdir())  # refused before anything was written
 
 
 @pytest.mark.parametrize("mode", ["async", "sequential"])
