@@ -74,13 +74,17 @@ def _add_run_command(commands) -> None:
     run.add_argument("--data-workers", type=int, default=None, help="async: arms collecting")
     run.add_argument("--eval-episodes", type=int, default=None,
                      help="episodes per evaluation on a simulated arm (default 20; 0: none); "
-                          "an evaluation passes at 90%% of them below the task's threshold "
-                          "less the pass margin")
+                          "an evaluation passes at --pass-rate of them below the task's "
+                          "threshold less the pass margin")
     run.add_argument("--pass-margin", type=float, default=None, metavar="FRACTION",
                      help="guard band of an evaluation's pass, a fraction of the task's "
                           "threshold (default 0.2: reach's 0.03 m bar becomes 0.024 m), so the "
                           "delivered policy is clear of the threshold on fresh episodes; 0: "
                           "none")
+    run.add_argument("--pass-rate", type=float, default=None, metavar="FRACTION",
+                     help="the fraction of an evaluation's episodes that must end below the "
+                          "pass distance, in its first set and in its confirmation (default "
+                          "0.9; 0.9-1: the criterion is never looser than 90%%)")
     run.add_argument("--no-stop-on-success", action="store_true",
                      help="keep learning after an evaluation passes (the run still delivers "
                           "the policy that passed: checkpoints/success.pt)")

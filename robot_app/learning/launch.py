@@ -43,7 +43,7 @@ OnRecord = Callable[[str, dict, object], None]  # (stream, record, progress)
 # nothing a caller asks for is silently ignored.
 _COMMON = {"mode", "task", "algo", "seed"}
 _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "stop_on_success",
-                       "reset", "pass_margin", "confirm_pass",
+                       "reset", "pass_margin", "pass_rate", "confirm_pass",
                        "epochs", "policy_steps", "device", "runs_dir", "tensorboard", "backend"}
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
@@ -80,6 +80,9 @@ class RunRequest(FrozenModel):
     # the guard band of an evaluation's pass, a fraction of the task's threshold (None: 0.2;
     # learning.telemetry.pass_distance)
     pass_margin: float | None = Field(None, ge=0, lt=1)
+    # the fraction of an evaluation's episodes (each set's) that must end below the pass
+    # distance (None: 0.9). Stricter only: issue 16's reliable criterion is at least 90 %.
+    pass_rate: float | None = Field(None, ge=0.9, le=1)
     confirm_pass: bool = True  # a pass needs a second, fresh evaluation set to pass too
     reset: Literal["physical", "teleport"] = "physical"  # MuJoCo: how episodes start
     learning_order: Literal["interleaved", "in_order"] | None = None
@@ -271,7 +274,7 @@ def _async_config(request: RunRequest, task_ref: str):
     optional = {"pacing": request.pacing, "total_trajectories": request.trajectories,
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
                 "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
-                "pass_margin": request.pass_margin,
+                "pass_margin": request.pass_margin, "success_rate": request.pass_rate,
                 "collection_batch": request.collection_batch,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
     values.update({k: v for k, v in optional.items() if v is not None})
@@ -288,7 +291,7 @@ def _sequential_config(request: RunRequest, task_ref: str):
     optional = {"iterations": request.iterations, "rollouts_per_iteration": request.rollouts,
                 "max_epochs": request.epochs, "policy_steps": request.policy_steps,
                 "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes,
-                "pass_margin": request.pass_margin}
+                "pass_margin": request.pass_margin, "success_rate": request.pass_rate}
     values.update({k: v for k, v in optional.items() if v is not None})
     return validate_model(SequentialConfig, values, "run request")
 

@@ -191,3 +191,28 @@ def test_cli_pass_margin_outside_0_to_1_is_refused_naming_the_option(tmp_path, c
     err = capsys.readouterr().err
     assert code == 2, err
     assert "pass_margin" in err and not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("rate", ["0.8", "1.5", "nan"])
+def test_cli_pass_rate_below_90_percent_or_above_1_is_refused_naming_the_option(tmp_path, capsys,
+                                                                                rate):
+    from robot_app.cli import main
+
+    code = main(["run", "reach", "--pass-rate", rate, "--runs-dir", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "pass_rate" in err and not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("mode", ["async", "sequential"])
+def test_cli_pass_rate_sets_the_runs_criterion_and_defaults_to_90_percent(mode):
+    from robot_app.cli.learn import run_request
+    from robot_app.cli.parser import build_parser
+    from robot_app.learning.launch import _async_config, _sequential_config
+
+    config_of = _async_config if mode == "async" else _sequential_config
+    stricter = run_request(build_parser().parse_args(
+        ["run", "shape_matching", "--mode", mode, "--pass-rate", "0.95"]))
+    default = run_request(build_parser().parse_args(["run", "shape_matching", "--mode", mode]))
+    assert config_of(stricter, "shape_matching").success_rate == 0.95
+    assert config_of(default, "shape_matching").success_rate == 0.9

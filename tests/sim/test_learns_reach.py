@@ -19,7 +19,11 @@ SEED = 2
 BUDGET_S = 450  # scripts/run.sh's default
 
 
+# The suite's 300 s pytest-timeout (pyproject.toml) is shorter than the run itself (450 s of
+# robot time in real time, then 50 episodes of evaluation): the subprocesses' own timeouts bound
+# this test, and the outer one only catches a hang beyond them.
 @pytest.mark.slow
+@pytest.mark.timeout(BUDGET_S * 4 + 600 + 120)
 def test_robot_app_run_reach_passes_and_its_delivered_policy_succeeds_on_fresh_episodes(tmp_path):
     run = subprocess.run(
         [sys.executable, "-m", "robot_app.cli", "run", "reach", "--budget-s", str(BUDGET_S),
