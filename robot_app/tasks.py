@@ -280,6 +280,13 @@ class Task(FrozenModel):
     control: Control
     reward: Annotated[RewardWeights, WrapValidator(_numbers_only)] = RewardWeights()
     success_threshold_m: Positive
+    # The fraction of an in-run evaluation's episodes, in each of its two sets, that must end
+    # below the pass distance (learning.telemetry). At least 0.9, issue 16's reliable criterion;
+    # a task whose episodes either succeed or fail outright (an insertion that jams) may ask for
+    # more: the confirmation set of 20 (the one not selected on) passes at 18 of 20 for 36 % of
+    # the policies that truly do 84 %, at 19 of 20 for 15 % (docs/results.md 0.9).
+    # `robot-app run --pass-rate` overrides it.
+    pass_rate: Annotated[float, Strict(), Field(ge=0.9, le=1.0)] = 0.9
 
     source: Path | None = Field(default=None, exclude=True)  # set by load_task
 

@@ -274,10 +274,11 @@ def _async_config(request: RunRequest, task_ref: str):
     optional = {"pacing": request.pacing, "total_trajectories": request.trajectories,
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
                 "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
-                "pass_margin": request.pass_margin, "success_rate": request.pass_rate,
+                "pass_margin": request.pass_margin,
                 "collection_batch": request.collection_batch,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
     values.update({k: v for k, v in optional.items() if v is not None})
+    values["success_rate"] = _pass_rate(request, task_ref)
     return validate_model(AsyncConfig, values, "run request")
 
 
@@ -291,9 +292,20 @@ def _sequential_config(request: RunRequest, task_ref: str):
     optional = {"iterations": request.iterations, "rollouts_per_iteration": request.rollouts,
                 "max_epochs": request.epochs, "policy_steps": request.policy_steps,
                 "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes,
-                "pass_margin": request.pass_margin, "success_rate": request.pass_rate}
+                "pass_margin": request.pass_margin}
     values.update({k: v for k, v in optional.items() if v is not None})
+    values["success_rate"] = _pass_rate(request, task_ref)
     return validate_model(SequentialConfig, values, "run request")
+
+
+def _pass_rate(request: RunRequest, task_ref: str) -> float:
+    """The run's criterion: --pass-rate if given, else the task file's pass_rate (0.9 unless
+    the task asks for more)."""
+    if request.pass_rate is not None:
+        return request.pass_rate
+    from robot_app.tasks import load_task
+
+    return load_task(task_ref).pass_rate
 
 
 def _runtime(mode: str, config, run_dir: Path, runtime: str, address: str | None, *,

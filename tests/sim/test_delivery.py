@@ -205,14 +205,19 @@ def test_cli_pass_rate_below_90_percent_or_above_1_is_refused_naming_the_option(
 
 
 @pytest.mark.parametrize("mode", ["async", "sequential"])
-def test_cli_pass_rate_sets_the_runs_criterion_and_defaults_to_90_percent(mode):
+def test_the_runs_criterion_is_the_tasks_pass_rate_unless_the_cli_asks_for_another(mode):
     from robot_app.cli.learn import run_request
     from robot_app.cli.parser import build_parser
     from robot_app.learning.launch import _async_config, _sequential_config
 
     config_of = _async_config if mode == "async" else _sequential_config
-    stricter = run_request(build_parser().parse_args(
-        ["run", "shape_matching", "--mode", mode, "--pass-rate", "0.95"]))
-    default = run_request(build_parser().parse_args(["run", "shape_matching", "--mode", mode]))
-    assert config_of(stricter, "shape_matching").success_rate == 0.95
-    assert config_of(default, "shape_matching").success_rate == 0.9
+
+    def rate(*argv):
+        request = run_request(build_parser().parse_args(["run", *argv, "--mode", mode]))
+        return config_of(request, argv[0]).success_rate
+
+    assert rate("reach") == 0.9  # the default: the task file says nothing
+    assert rate("shape_matching") == 0.95  # tasks/shape_matching.toml's pass_rate
+    assert rate("lego_stacking") == 0.9
+    assert rate("reach", "--pass-rate", "0.95") == 0.95
+    assert rate("shape_matching", "--pass-rate", "1.0") == 1.0

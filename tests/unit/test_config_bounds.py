@@ -80,6 +80,20 @@ def test_a_control_rate_outside_1_to_1000_hz_is_refused(tmp_path: Path, value: A
     assert "control.rate_hz" in str(info.value), str(info.value)
 
 
+@pytest.mark.parametrize("value", [0.8, 1.5, float("nan"), True, "0.95"])
+def test_a_task_pass_rate_below_90_percent_or_not_a_number_is_refused(tmp_path: Path,
+                                                                      value: Any) -> None:
+    path = _task(tmp_path, "pass_rate", value)  # issue 16: the criterion is never looser
+    with pytest.raises(ConfigError) as info:
+        load_task(path)
+    assert "pass_rate" in str(info.value), str(info.value)
+
+
+def test_a_task_pass_rate_defaults_to_90_percent_and_loads_up_to_1(tmp_path: Path) -> None:
+    assert load_task("reach").pass_rate == 0.9
+    assert load_task(_task(tmp_path, "pass_rate", 1.0)).pass_rate == 1.0
+
+
 @pytest.mark.parametrize("value", [1.0, 10, 1000.0])
 def test_control_rates_inside_the_range_load(tmp_path: Path, value: Any) -> None:
     assert load_task(_task(tmp_path, "control.rate_hz", value)).control.rate_hz == value
