@@ -58,10 +58,11 @@ def machine_info() -> dict:
             "torch_threads_in_process": torch.get_num_threads()}
 
 
-def first_success(rows: list[dict]) -> dict | None:
+def first_success(rows: list[dict], success_rate: float = SUCCESS_RATE) -> dict | None:
+    """The first eval row that meets a cell's criterion (its config's success_rate)."""
     from robot_app.learning.telemetry import evaluation_passes
 
-    return next((r for r in rows if evaluation_passes(r, SUCCESS_RATE)), None)
+    return next((r for r in rows if evaluation_passes(r, success_rate)), None)
 
 
 def run_cell(cell: Cell) -> dict:
@@ -74,7 +75,7 @@ def run_cell(cell: Cell) -> dict:
     outcome = method.run(cell, **method.params)
     wall = time.monotonic() - started
     rows = read_metrics(cell.folder, "eval")
-    hit = first_success(rows)
+    hit = first_success(rows, outcome["config"].get("success_rate", SUCCESS_RATE))
     result = {
         "task": cell.task, "method": cell.method, "seed": cell.seed,
         "robot_time_to_success_s": hit["robot_time_s"] if hit else None,

@@ -26,6 +26,14 @@ def edit_toml_value(text: str, section: str, key: str, value: float) -> str:
     return "".join(lines)
 
 
+def cell_pass_rate(task: str) -> float:
+    """A cell's criterion, as `robot-app run` has it: the task file's pass_rate (at least
+    SUCCESS_RATE, 0.9; shape matching asks for 0.95)."""
+    from robot_app.tasks import load_task
+
+    return max(SUCCESS_RATE, load_task(task).pass_rate)
+
+
 def task_for(cell: Cell, overrides: dict[str, dict[str, float]] | None) -> str:
     """The cell's task name, or, for a variant, the path of a copy of the task's TOML in the
     cell folder with the values of `overrides` ({section: {key: value}}) changed, so that the
@@ -58,11 +66,12 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
     # The ensemble's seed follows the cell's: AsyncConfig.dynamics.seed is 0 unless set.
     dynamics = DynamicsConfig(seed=cell.seed, **({} if ema_weight is None
                                                  else {"ema_weight": ema_weight}))
-    config = AsyncConfig(task=task_for(cell, task_overrides), algo=algo, seed=cell.seed,
+    task = task_for(cell, task_overrides)
+    config = AsyncConfig(task=task, algo=algo, seed=cell.seed,
                          pacing="realtime",
                          time_scale=s.time_scale, total_trajectories=1_000_000,
                          robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
-                         success_rate=SUCCESS_RATE, eval_episodes=s.eval_episodes,
+                         success_rate=cell_pass_rate(task), eval_episodes=s.eval_episodes,
                          eval_interval_s=EVAL_INTERVAL_ROBOT_S / s.time_scale, dynamics=dynamics,
                          policy_max_kl=max_kl, learning_order=learning_order,
                          collection_batch=collection_batch)
@@ -84,7 +93,8 @@ def run_sequential(cell: Cell, algo: str) -> dict:
     config = SequentialConfig(task=cell.task, algo=algo, seed=cell.seed, pacing="realtime",
                               time_scale=s.time_scale, iterations=100_000,
                               robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
-                              success_rate=SUCCESS_RATE, eval_episodes=s.eval_episodes)
+                              success_rate=cell_pass_rate(cell.task),
+                              eval_episodes=s.eval_episodes)
     write_run_config(cell.folder, "sequential", config)
     # SequentialRun writes the same metrics/eval.csv and status.json as an async run.
     progress = finished(SequentialRun(config, cell.folder, tensorboard=False).run())

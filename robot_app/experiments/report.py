@@ -93,7 +93,8 @@ def aggregate_markdown(table: dict, success_rate: float) -> str:
         return "not reached" if value is None else format(value, fmt)
 
     lines = ["# Experiment grid", "",
-             f"Success: the first evaluation with >= {success_rate:.0%} of its episodes below "
+             f"Success: the first evaluation with >= {success_rate:.0%} of its episodes (or the "
+             "task file's pass_rate where it asks for more: shape matching 95 %) below "
              "the task's threshold less the pass margin (a run's pass_margin; its eval.csv's "
              "pass_rate, or the success rate in a run from before the margin). Medians over "
              "seeds; a seed that never succeeded counts as infinite (\"not reached\" when half "

@@ -320,3 +320,17 @@ def test_contact_diagnostics_refuse_a_refit_without_time(tmp_path, make_policy_r
                           capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert done.returncode == 2 and "--refit-seconds > 0" in done.stderr, done.stderr
     assert done.stdout == ""  # refused before any work
+
+
+def test_a_grid_cell_uses_the_tasks_pass_rate_as_robot_app_run_does(tmp_path):
+    from robot_app.experiments.grid import first_success
+    from robot_app.experiments.model_based import cell_pass_rate
+
+    assert cell_pass_rate("reach") == 0.9
+    assert cell_pass_rate("shape_matching") == 0.95  # tasks/shape_matching.toml
+    variant = task_for(Cell("shape_matching", "async-mbmpo", 0, tmp_path, None),
+                       {"initial": {"noise_rad": 0.005}})
+    assert cell_pass_rate(variant) == 0.95  # a variant keeps its task's criterion
+    rows = [{"pass_rate": 0.9, "robot_time_s": 10.0}, {"pass_rate": 0.95, "robot_time_s": 20.0}]
+    assert first_success(rows, 0.95)["robot_time_s"] == 20.0
+    assert first_success(rows)["robot_time_s"] == 10.0
