@@ -83,8 +83,9 @@ def _add_run_command(commands) -> None:
                           "none")
     run.add_argument("--pass-rate", type=float, default=None, metavar="FRACTION",
                      help="the fraction of an evaluation's episodes that must end below the "
-                          "pass distance, in its first set and in its confirmation (default "
-                          "0.9; 0.9-1: the criterion is never looser than 90%%)")
+                          "pass distance, in its first set and in its confirmation (default: "
+                          "the task file's pass_rate, 0.9 unless it asks for more, shape "
+                          "matching 0.95; 0.9-1: the criterion is never looser than 90%%)")
     run.add_argument("--no-stop-on-success", action="store_true",
                      help="keep learning after an evaluation passes (the run still delivers "
                           "the policy that passed: checkpoints/success.pt)")

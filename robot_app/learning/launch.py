@@ -81,7 +81,7 @@ class RunRequest(FrozenModel):
     # learning.telemetry.pass_distance)
     pass_margin: float | None = Field(None, ge=0, lt=1)
     # the fraction of an evaluation's episodes (each set's) that must end below the pass
-    # distance (None: 0.9). Stricter only: issue 16's reliable criterion is at least 90 %.
+    # distance (None: the task file's pass_rate, 0.9 unless it asks for more). Stricter only: issue 16's reliable criterion is at least 90 %.
     pass_rate: float | None = Field(None, ge=0.9, le=1)
     confirm_pass: bool = True  # a pass needs a second, fresh evaluation set to pass too
     reset: Literal["physical", "teleport"] = "physical"  # MuJoCo: how episodes start
