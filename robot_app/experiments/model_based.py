@@ -4,7 +4,7 @@ TOML with some values edited, in the cell folder)."""
 
 from __future__ import annotations
 
-from robot_app.experiments.cell import (EVAL_INTERVAL_ROBOT_S, SUCCESS_RATE, Cell,
+from robot_app.experiments.cell import (EVAL_INTERVAL_ROBOT_S, Cell,
                                         final_evaluation, finished)
 
 
@@ -27,11 +27,11 @@ def edit_toml_value(text: str, section: str, key: str, value: float) -> str:
 
 
 def cell_pass_rate(task: str) -> float:
-    """A cell's criterion, as `robot-app run` has it: the task file's pass_rate (at least
-    SUCCESS_RATE, 0.9; shape matching asks for 0.95)."""
+    """A cell's criterion, as `robot-app run` has it: the task file's pass_rate (0.9, the
+    task's validation refuses less; shape matching asks for 0.95)."""
     from robot_app.tasks import load_task
 
-    return max(SUCCESS_RATE, load_task(task).pass_rate)
+    return load_task(task).pass_rate
 
 
 def task_for(cell: Cell, overrides: dict[str, dict[str, float]] | None) -> str:
