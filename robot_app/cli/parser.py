@@ -100,6 +100,10 @@ def _add_run_command(commands) -> None:
                      help="async: in_order fits the model to early stopping, then takes "
                           "--policy-steps policy steps on it, in turns, while the arm collects "
                           "(the seed paper's partially asynchronous mode; default interleaved)")
+    run.add_argument("--obs-normalizer", choices=("start_to_target", "first_data"), default=None,
+                     help="what the policy's observation normaliser is fitted to, once: the "
+                          "first trajectory and the poses from the start to the target, or the "
+                          "first trajectory alone (default: first_data)")
     run.add_argument("--collection-batch", type=_positive_int, default=None,
                      help="async: the arm takes a new policy at most every N trajectories "
                           "(default 1, the latest before each one)")

@@ -54,7 +54,7 @@ def task_for(cell: Cell, overrides: dict[str, dict[str, float]] | None) -> str:
 
 def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
               max_kl: float | None = None, learning_order: str = "interleaved",
-              collection_batch: int = 1,
+              collection_batch: int = 1, obs_normalizer: str | None = None,
               task_overrides: dict | None = None) -> dict:
     """An asynchronous run (local worker processes) of the cell; see cell.Method."""
     from robot_app.learning.dynamics import DynamicsConfig
@@ -74,7 +74,8 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
                          success_rate=cell_pass_rate(task), eval_episodes=s.eval_episodes,
                          eval_interval_s=EVAL_INTERVAL_ROBOT_S / s.time_scale, dynamics=dynamics,
                          policy_max_kl=max_kl, learning_order=learning_order,
-                         collection_batch=collection_batch)
+                         collection_batch=collection_batch,
+                         **({} if obs_normalizer is None else {"obs_normalizer": obs_normalizer}))
     write_run_config(cell.folder, "async", config, runtime="local")
     progress = finished(LocalRuntime(config, cell.folder, tensorboard=False).run())
     return {"config": config.model_dump(mode="json"), "trajectories": progress.trajectories,

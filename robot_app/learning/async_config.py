@@ -23,6 +23,7 @@ from robot_app.learning.algorithms import Algorithm
 from robot_app.learning.telemetry import PASS_MARGIN
 from robot_app.learning.dynamics import DynamicsConfig
 from robot_app.learning.improvers import IMPROVERS
+from robot_app.learning.normaliser import ObsNormalizer
 from robot_app.learning.servers import DataServer, ParamServer
 from robot_app.tasks import Task, load_task
 
@@ -86,6 +87,9 @@ class AsyncConfig(FrozenModel):
     # The data worker takes a new policy at most once per this many trajectories (1: before
     # every trajectory; 5, the sequential mode's N: the paper's batch collection, section 5.3).
     collection_batch: int = Field(1, gt=0)
+    # What the policy's observation normaliser is fitted to, once (learning.normaliser):
+    # the first trajectory and the start-to-target path, or the first trajectory alone.
+    obs_normalizer: ObsNormalizer = "first_data"
     dynamics: DynamicsConfig = DynamicsConfig()  # its seed follows `seed` unless given
 
     @model_validator(mode="before")

@@ -44,7 +44,8 @@ OnRecord = Callable[[str, dict, object], None]  # (stream, record, progress)
 _COMMON = {"mode", "task", "algo", "seed"}
 _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "stop_on_success",
                        "reset", "pass_margin", "pass_rate", "confirm_pass",
-                       "epochs", "policy_steps", "device", "runs_dir", "tensorboard", "backend"}
+                       "epochs", "policy_steps", "device", "runs_dir", "tensorboard", "backend",
+                       "obs_normalizer"}
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
                          "learning_order", "collection_batch"},
@@ -85,6 +86,9 @@ class RunRequest(FrozenModel):
     pass_rate: float | None = Field(None, ge=0.9, le=1)
     confirm_pass: bool = True  # a pass needs a second, fresh evaluation set to pass too
     reset: Literal["physical", "teleport"] = "physical"  # MuJoCo: how episodes start
+    # what the policy's observation normaliser is fitted to (learning.normaliser; None: the
+    # config's default)
+    obs_normalizer: Literal["start_to_target", "first_data"] | None = None
     learning_order: Literal["interleaved", "in_order"] | None = None
     collection_batch: int | None = Field(None, gt=0)
     iterations: int | None = Field(None, gt=0)  # sequential: at most this many rounds
@@ -274,7 +278,7 @@ def _async_config(request: RunRequest, task_ref: str):
     optional = {"pacing": request.pacing, "total_trajectories": request.trajectories,
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
                 "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
-                "pass_margin": request.pass_margin,
+                "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer,
                 "collection_batch": request.collection_batch,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
     values.update({k: v for k, v in optional.items() if v is not None})
@@ -292,7 +296,7 @@ def _sequential_config(request: RunRequest, task_ref: str):
     optional = {"iterations": request.iterations, "rollouts_per_iteration": request.rollouts,
                 "max_epochs": request.epochs, "policy_steps": request.policy_steps,
                 "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes,
-                "pass_margin": request.pass_margin}
+                "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer}
     values.update({k: v for k, v in optional.items() if v is not None})
     values["success_rate"] = _pass_rate(request, task_ref)
     return validate_model(SequentialConfig, values, "run request")

@@ -42,6 +42,7 @@ from robot_app.learning.steps import (Episode, collect_episode, collection_param
                                       sample_starts)
 from robot_app.learning.delivery import DeliveredPolicy
 from robot_app.learning.eval_worker import evaluation_seeds
+from robot_app.learning.normaliser import ObsNormalizer, policy_obs_stats
 from robot_app.learning.telemetry import (DataRecord, EvalRecord, ModelRecord, PolicyRecord,
                                           PASS_MARGIN, confirm_evaluation, evaluation_passes,
                                           pass_distance)
@@ -66,6 +67,7 @@ class SequentialConfig(FrozenModel):
     pass_margin: float = Field(PASS_MARGIN, ge=0, lt=1)  # as AsyncConfig's
     confirm_pass: bool = True  # as AsyncConfig's
     eval_episodes: int = Field(20, ge=0)  # deterministic episodes after each iteration
+    obs_normalizer: ObsNormalizer = "first_data"  # as AsyncConfig's
     seed: int = 0  # the policy, the ensemble, the buffer's split, the improver, the resets
     device: str = "cpu"
     buffer_capacity: int = Field(100_000, gt=0)
@@ -158,8 +160,8 @@ class SequentialLearner:
         if episodes is None:
             return None
         if iteration == 0:  # fixed once: a moving normaliser would shift the trust region
-            obs = self.buffer.all_arrays()[0]
-            self.policy.set_obs_normalizer(obs.mean(0), obs.std(0) + 1e-3)
+            self.policy.set_obs_normalizer(*policy_obs_stats(
+                self.buffer.all_arrays()[0], self.task, self.config.obs_normalizer))
         losses, epochs = self.fit(iteration, pulled=len(episodes))
         stats = self.improve(iteration)
         self.deployed = deploy(self.improver, self.policy, self.trainer.model, self.starts_batch(),

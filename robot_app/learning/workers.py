@@ -41,6 +41,7 @@ from robot_app.learning.delivery import SUCCESS_CHECKPOINT
 from robot_app.learning.dynamics import EnsembleTrainer
 from robot_app.learning.eval_worker import EvalWorker  # noqa: F401 (re-export)
 from robot_app.learning.improvers import make_improver
+from robot_app.learning.normaliser import policy_obs_stats
 from robot_app.learning.payloads import (ModelPayload, PolicyPayload,  # noqa: F401 (re-exports)
                                          deployed_theta, ensemble_of, model_payload_template,
                                          policy_payload_template)
@@ -191,6 +192,7 @@ class ModelWorker:
     def run(self) -> None:
         config = self.config
         self.trainer = EnsembleTrainer(config.dynamics.model_copy(update={"device": config.device}))
+        self.task = config.load_task()  # the start and the target, for the policy's normaliser
         self.buffer = TransitionBuffer(config.buffer_capacity, seed=config.seed)
         self.starts: list[np.ndarray] = []
         self.rng = np.random.default_rng([config.seed, 1000])
@@ -271,8 +273,8 @@ class ModelWorker:
 
     def _epoch_done(self, losses: np.ndarray, step_s: float, *, publish: bool) -> None:
         if self.obs_stats is None:  # the policy's normaliser, fixed from the first data
-            obs = self.buffer.all_arrays()[0]
-            self.obs_stats = (obs.mean(0).astype(np.float64), obs.std(0).astype(np.float64) + 1e-3)
+            self.obs_stats = policy_obs_stats(self.buffer.all_arrays()[0], self.task,
+                                              self.config.obs_normalizer)
         if publish:
             self._publish()
         self._record(float(np.mean(losses)), pulled=self._last_pulled, step_s=step_s)

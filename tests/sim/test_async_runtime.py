@@ -16,11 +16,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from robot_app.kinematics import target_points
+from robot_app.learning.normaliser import policy_obs_stats
 from robot_app.learning.runtime import LocalRuntime, WorkerCrashed
 from robot_app.learning.servers import TrajectoryJournal
 from robot_app.learning.workers import AsyncConfig
 from robot_app.paths import calibration_dir
 from robot_app.runs import load_checkpoint, read_json, read_metrics
+from robot_app.types import OBS_DIM
 
 ROOT = Path(__file__).resolve().parents[2]
 HORIZON = 30  # reach: steps per episode
@@ -125,12 +128,14 @@ def policy_changes(versions: list[int]) -> list[int]:
 def capped_batch_run(tmp_path_factory) -> Path:
     """One run for two ablations that do not interact (one run's start-up saved): the data
     worker takes a new policy at most every COLLECTION_BATCH trajectories, the policy worker
-    takes at most 0.5 steps per trajectory the model has seen. It runs until the data worker
+    takes at most 0.5 steps per trajectory the model has seen; and the policy's normaliser
+    is fitted to the start-to-target path as well (it does not interact either). It runs until the data worker
     took a new policy twice (so the policy worker stepped twice), however fast the CPU."""
     folder = tmp_path_factory.mktemp("capped_batch_run")
     config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=500,
                          eval_episodes=0, stop_on_success=False, reset="teleport",
-                         collection_batch=COLLECTION_BATCH, policy_steps_per_trajectory=0.5)
+                         collection_batch=COLLECTION_BATCH, policy_steps_per_trajectory=0.5,
+                         obs_normalizer="start_to_target")
 
     def took_a_new_policy_twice() -> bool:
         return len(policy_changes([r["policy_version"] for r in read_metrics(folder, "data")])) >= 2
@@ -147,6 +152,26 @@ def test_policy_steps_per_trajectory_bounds_the_policy_worker(capped_batch_run):
     # model never sees more than were collected: with 8 trajectories, at most 4 steps.
     assert len(policy) - 1 < 0.5 * len(data), (len(policy), len(data))
     assert policy[-1]["version"] == len(policy)
+
+
+def test_the_policy_normaliser_is_fitted_once_to_the_first_data_and_the_path_to_the_target(
+        capped_batch_run):
+    """The model worker fixes the policy's normaliser at its first epoch, from the trajectories
+    it had then (the first one, or the first few when they arrived together), as
+    learning.normaliser says for the run's obs_normalizer; the policy checkpoint carries it."""
+    config = AsyncConfig.model_validate(read_json(capped_batch_run / "config.json")["config"])
+    saved = load_checkpoint(capped_batch_run / "checkpoints" / "policy.pt")["theta"].numpy()
+    mean, std = saved[-2 * OBS_DIM:-OBS_DIM], saved[-OBS_DIM:]
+    model = load_checkpoint(capped_batch_run / "checkpoints" / "model.pt")["obs_stats"].numpy()
+    np.testing.assert_allclose(model, np.stack([mean, std]), rtol=1e-6)
+    journal = sorted(TrajectoryJournal(capped_batch_run / "data").load_all(), key=lambda t: t.seq)
+    task = config.load_task()
+    fits = [policy_obs_stats(np.concatenate([t.obs for t in journal[:k]]), task,
+                             config.obs_normalizer) for k in range(1, len(journal) + 1)]
+    assert any(np.allclose(m, mean) and np.allclose(s, std) for m, s in fits)
+    goal = np.concatenate([task.target_q, np.zeros(7), target_points(task).reshape(-1)])
+    if config.obs_normalizer == "start_to_target":  # the target inside the policy's inputs
+        assert np.abs((goal - mean) / std)[:7].max() < 3
 
 
 def test_in_order_learning_takes_turns_fit_then_policy_steps(tmp_path):

@@ -1,0 +1,68 @@
+"""The policy's observation normaliser: per-feature mean and std, fixed once, from the first data.
+
+    mean, std = policy_obs_stats(first_obs, task, "start_to_target")   # each (23,)
+
+Fixed once because a moving normaliser would shift the trust region under the policy. Fitted to
+what, is the question this module answers:
+
+- "first_data": the first trajectory's observations alone (the learner's rule until
+  2026-12-22). That trajectory is the untrained policy's random torques around the start pose,
+  so a heavily damped joint hardly moves in it: on reach the shoulder pan's std came out at
+  0.026 rad, and the target, 0.38 rad away, sat 5-15 std out, past the policy's +-10 std input
+  clip (policy.OBS_CLIP) on seed 0. Near the goal, where the last millimetres are learned, the
+  policy then sees that joint clipped, through tanh units its initial weights saturate.
+- "start_to_target" (the default): the same first trajectory, plus the states on the way from
+  the start pose to the target, as many as there are first observations: the joint-space
+  straight line from the initial joint angles to the target's (the task's target angles, or
+  inverse kinematics of its target points from the start), with the points by forward
+  kinematics (Pinocchio). It only widens the joint-angle and point features (rad, m, base
+  frame); the velocity features (rad/s) keep the first trajectory's statistics, since a path
+  of poses says nothing about speed. Every state between the start and the target then lies
+  within a few std (reach seed 0: the target pan at -2.3 std instead of -15).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+from robot_app.kinematics import ArmKinematics, target_points
+from robot_app.tasks import Task
+from robot_app.types import OBS_DIM, POINTS_SLICE, Q_SLICE
+
+ObsNormalizer = Literal["start_to_target", "first_data"]
+STD_FLOOR = 1e-3  # added to every std (rad, rad/s, m): a feature that never moved stays finite
+
+
+def start_to_target_poses(task: Task, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """n >= 2 evenly spaced poses from the task's initial joint angles to its target's:
+    (q (n, 7) rad, points (n, 9) m in the base frame)."""
+    kin = ArmKinematics.from_task(task)
+    q_start = task.initial_q
+    q_target = task.target_q
+    if q_target is None:  # a pose target: the joint angles that reach it from the start
+        q_target, _ = kin.inverse_kinematics(target_points(task), q_start, tolerance_m=1e-6)
+    q = q_start + np.linspace(0.0, 1.0, max(n, 2))[:, None] * (q_target - q_start)
+    return q, np.stack([kin.fk_points(qi).reshape(-1) for qi in q])
+
+
+def policy_obs_stats(first_obs: np.ndarray, task: Task | None,
+                     kind: ObsNormalizer = "start_to_target") -> tuple[np.ndarray, np.ndarray]:
+    """(mean, std), each (23,) float64, of the policy's observation normaliser.
+
+    first_obs (N, 23): the observations of the first data. task: the task (None, or kind
+    "first_data": first_obs alone). Raises ValueError on an empty or wrongly shaped first_obs.
+    """
+    obs = np.asarray(first_obs, dtype=np.float64)
+    if obs.ndim != 2 or obs.shape[1] != OBS_DIM or len(obs) == 0:
+        raise ValueError(f"first_obs must have shape (N >= 1, {OBS_DIM}), got {obs.shape}")
+    mean, std = obs.mean(0), obs.std(0)
+    if kind == "start_to_target" and task is not None:
+        q, points = start_to_target_poses(task, len(obs))
+        for cols, path in ((Q_SLICE, q), (POINTS_SLICE, points)):
+            both = np.concatenate([obs[:, cols], path])
+            mean[cols], std[cols] = both.mean(0), both.std(0)
+    elif kind not in ("start_to_target", "first_data"):
+        raise ValueError(f"unknown obs normaliser {kind!r}: use 'start_to_target' or 'first_data'")
+    return mean, std + STD_FLOOR
