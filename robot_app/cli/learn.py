@@ -16,7 +16,7 @@ from pathlib import Path
 _RUN_FIELDS = ("task", "mode", "algo", "runtime", "address", "backend", "calibration", "pacing",
                "time_scale", "budget_s", "trajectories", "data_workers", "eval_episodes",
                "learning_order", "collection_batch", "epochs", "policy_steps", "seed", "device",
-               "runs_dir", "reset", "pass_margin", "pass_rate", "obs_normalizer")
+               "runs_dir", "reset", "pass_margin", "pass_rate", "obs_normalizer", "max_kl")
 
 
 def run_request(args: argparse.Namespace):

@@ -48,7 +48,7 @@ _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "sto
                        "obs_normalizer"}
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
-                         "learning_order", "collection_batch"},
+                         "learning_order", "collection_batch", "max_kl"},
     "sequential": _LEARNING | {"iterations", "rollouts"},
     "gym": _COMMON | {"env_steps", "rollouts", "epochs", "policy_steps", "eval_episodes",
                       "reward", "out"},
@@ -91,6 +91,9 @@ class RunRequest(FrozenModel):
     obs_normalizer: Literal["start_to_target", "first_data"] | None = None
     learning_order: Literal["interleaved", "in_order"] | None = None
     collection_batch: int | None = Field(None, gt=0)
+    # async: the trust region (mean KL per policy step) of MB-MPO and ME-TRPO (None: the
+    # improver's default, MB-MPO 0.03, ME-TRPO 0.01)
+    max_kl: float | None = Field(None, gt=0, le=1)
     iterations: int | None = Field(None, gt=0)  # sequential: at most this many rounds
     rollouts: int | None = Field(None, gt=0)  # sequential, gym: N rollouts per round
     epochs: int | None = Field(None, gt=0)  # E: model epochs per fit (async: in_order only)
@@ -279,7 +282,7 @@ def _async_config(request: RunRequest, task_ref: str):
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
                 "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
                 "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer,
-                "collection_batch": request.collection_batch,
+                "collection_batch": request.collection_batch, "policy_max_kl": request.max_kl,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
     values.update({k: v for k, v in optional.items() if v is not None})
     values["success_rate"] = _pass_rate(request, task_ref)
