@@ -172,7 +172,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from robot_app.evaluation import evaluate_run
 
     report = evaluate_run(Path(args.run), episodes=args.episodes, video=not args.no_video,
-                          plot=not args.no_plot, checkpoint=args.checkpoint)
+                          plot=not args.no_plot, checkpoint=args.checkpoint,
+                          planner=args.planner)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
@@ -182,6 +183,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
               f"simulated arm")
         print(f"  median final distance {report['median_final_distance_m']:.4f} m (threshold "
               f"{report['success_threshold_m']:g} m), success {report['success_rate']:.0%}")
+        if report.get("planner"):
+            t = report["plan_ms"]
+            print(f"  through the {report['planner']} planner on the run's last ensemble: "
+                  f"{t['p50']:.0f} ms per control period (p95 {t['p95']:.0f}, max "
+                  f"{t['max']:.0f})")
     else:
         print(f"{report['task']}: learning curves only (--episodes 0)")
     for key in ("video", "plot"):

@@ -144,6 +144,10 @@ def _add_run_folder_commands(commands) -> None:
                           help="a file in RUN/checkpoints/ (success.pt, best.pt, policy.pt: the "
                                "last policy); default: the delivered policy (success.pt, else "
                                "best.pt, else policy.pt)")
+    evaluate.add_argument("--planner", choices=("mppi",), default=None,
+                          help="act through the planner: MPPI over a torque offset around the "
+                               "policy, on the run's last ensemble (checkpoints/model.pt), "
+                               "within the 0.1 s period; default: the policy alone")
     evaluate.add_argument("--no-video", action="store_true", help="skip the episode video")
     evaluate.add_argument("--no-plot", action="store_true", help="skip the learning-curve plot")
     evaluate.add_argument("--json", action="store_true", help="print the report as JSON")

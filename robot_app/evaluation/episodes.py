@@ -46,27 +46,38 @@ class EvalReport:
     mean_return: float = float("nan")
     wall_s: float = 0.0
     checkpoint: str = ""  # the file evaluated (a run delivers success.pt, else best.pt, ...)
+    # "mppi": the policy acted through the planner (robot_app.learning.planner) on the run's
+    # last ensemble; "": the policy alone. plan_ms: the planner's time per control period
+    # (p50, p95, max; ms), against the task's period.
+    planner: str = ""
+    plan_ms: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10, seed: int = 0,
-                               checkpoint: str | None = None) -> EvalReport:
+                               checkpoint: str | None = None, planner: str | None = None,
+                               planner_config=None) -> EvalReport:
     """Run `episodes` deterministic episodes of run_dir's policy checkpoint (MuJoCo, fast).
 
     checkpoint: a file name in run_dir/checkpoints/ (success.pt, best.pt, policy.pt: the last
-    policy); None: the run's delivered policy (see load_policy).
+    policy); None: the run's delivered policy (see load_policy). planner: None (the policy
+    alone) or "mppi": the policy through robot_app.learning.planner.PolicyMPPI on the run's
+    last ensemble (checkpoints/model.pt), same reset seeds; planner_config: its PlannerConfig
+    (None: the defaults).
 
     Success is the env's: final distance (norm of the 9-vector of point errors, m) below the
     task's success_threshold_m. Raises RunError (see load_policy) and ConfigError (a ValueError)
     for episodes < 1.
     """
     from robot_app.env import PR2Env
-    from robot_app.learning.steps import evaluate_deterministic
+    from robot_app.learning.planner import planner_for_run
+    from robot_app.learning.steps import collect_episode, evaluate_deterministic
 
     if episodes < 1:
         raise ConfigError(f"episodes must be >= 1, got {episodes}")
+    check_planner(planner)
     policy, info = load_policy(run_dir, checkpoint)
     task = load_task(info["task"])
     report = EvalReport(run_dir=str(run_dir), task=task.name, mode=info["mode"],
@@ -76,11 +87,23 @@ def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10, seed: in
                         horizon_steps=int(task.control.horizon_steps),
                         seeds=episode_seeds(seed, episodes), checkpoint=info["checkpoint"])
     started = time.monotonic()
+    mppi = planner_for_run(run_dir, policy, task, planner_config) if planner else None
+    plan_ms: list[float] = []
     env = PR2Env(task, pacing="fast")
     try:
-        episodes = evaluate_deterministic(env, policy, None, report.seeds)
+        if mppi is None:
+            episodes = evaluate_deterministic(env, policy, None, report.seeds)
+        else:
+            episodes = []
+            for episode_seed in report.seeds:
+                mppi.reset()
+                episodes.append(collect_episode(env, timed(mppi.act, plan_ms), episode_seed))
     finally:
         env.close()
+    if mppi is not None:
+        report.planner = planner
+        report.plan_ms = {name: float(np.percentile(plan_ms, q)) for name, q
+                          in (("p50", 50), ("p95", 95), ("max", 100))}
     report.final_distances_m = [e.final_distance_m for e in episodes]
     report.successes = [e.success for e in episodes]
     report.returns = [e.episode_return for e in episodes]
@@ -92,11 +115,31 @@ def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10, seed: in
     return report
 
 
+def check_planner(planner: str | None) -> None:
+    """ConfigError unless planner is None or a name of robot_app.learning.planner.PLANNERS."""
+    from robot_app.learning.planner import PLANNERS
+
+    if planner is not None and planner not in PLANNERS:
+        raise ConfigError(f"unknown planner {planner!r}: use one of {', '.join(PLANNERS)} "
+                          f"(or none, for the policy alone)")
+
+
+def timed(act, times_ms: list[float]):
+    """act, appending each call's wall time (ms) to times_ms."""
+    def wrapped(obs):
+        began = time.perf_counter()
+        action = act(obs)
+        times_ms.append((time.perf_counter() - began) * 1e3)
+        return action
+    return wrapped
+
+
 # --- 4. all of it ------------------------------------------------------------------------------
 
 
 def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, plot: bool = True,
-                 seed: int = 0, checkpoint: str | None = None) -> dict:
+                 seed: int = 0, checkpoint: str | None = None,
+                 planner: str | None = None) -> dict:
     """Episodes, video and plot of a run folder, written to run_dir/eval/; a JSON-able dict.
 
     The dict holds every EvalReport field at the top level (task, policy_version,
@@ -110,6 +153,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
     metrics when only the plot is asked for) and RenderError (no offscreen OpenGL).
     """
     run_dir = Path(run_dir)
+    check_planner(planner)
     mode, config, status = read_run_config(run_dir)
     out = run_dir / EVAL_DIR
     notes: list[str] = []
@@ -117,7 +161,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
                     "state": status.get("state", "unknown")}
     if episodes > 0:
         report = evaluate_policy_checkpoint(run_dir, episodes=episodes, seed=seed,
-                                            checkpoint=checkpoint)
+                                            checkpoint=checkpoint, planner=planner)
         result.update(report.to_dict())
     else:
         if episodes < 0:
@@ -131,7 +175,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
     result["video"] = result["video_mp4"] = result["video_info"] = None
     if video:
         info = record_episode_video(run_dir, None, out / VIDEO_NAME, seed=seed,
-                                    checkpoint=checkpoint)
+                                    checkpoint=checkpoint, planner=planner)
         result.update(video=info.path, video_mp4=info.mp4_path, video_info=info.to_dict())
         notes += info.notes
         if result.get("policy_version") is None:

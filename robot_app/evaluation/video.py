@@ -208,7 +208,7 @@ def _write_mp4(frames: list[np.ndarray], path: Path, fps: float, plugin: str) ->
 def record_episode_video(source, task: str | Task | None, path: str | Path, width: int = 320,
                          height: int = 240, fps: float = 10, seed: int = 0,
                          annotate: bool = True, mp4: bool = True,
-                         checkpoint: str | None = None) -> VideoInfo:
+                         checkpoint: str | None = None, planner: str | None = None) -> VideoInfo:
     """Render one deterministic episode offscreen and write it as an animated GIF.
 
     source: a run folder (its delivered policy, or the named checkpoint in its checkpoints/;
@@ -223,6 +223,8 @@ def record_episode_video(source, task: str | Task | None, path: str | Path, widt
         keeps every frame, so the GIF holds exactly steps + 1 frames.)
     mp4: also write path.with_suffix(".mp4"), but only when an ffmpeg writer is installed
         (imageio-ffmpeg or PyAV); without one, GIF only, and VideoInfo.notes says so.
+    planner: None (the policy alone) or "mppi": the policy through the planner on the run's
+        last ensemble (robot_app.learning.planner; source must then be a run folder).
 
     The camera is the scene's first camera if it has one, else a free camera looking at the
     midpoint of the held object's points (green markers) and the target points (red markers).
@@ -244,12 +246,20 @@ def record_episode_video(source, task: str | Task | None, path: str | Path, widt
         raise ConfigError(f"need width, height >= 16 and fps > 0, got {width}x{height} at {fps}")
     path = Path(path)
     episode_seed = episode_seeds(seed, 1)[0]
+    choose = lambda obs: policy.act(obs, deterministic=True)  # noqa: E731
+    if planner is not None:
+        from robot_app.learning.planner import PLANNERS, planner_for_run
+
+        if planner not in PLANNERS or isinstance(source, GaussianMLPPolicy):
+            raise ConfigError(f"planner {planner!r} needs a run folder as the source and one of "
+                              f"{', '.join(PLANNERS)}")
+        choose = planner_for_run(source, policy, task).act
     env = PR2Env(task, pacing="fast")
     film = _EpisodeFilm(env, width, height, annotate)
 
     def act(obs: np.ndarray) -> np.ndarray:
         film.shoot()  # the state the action is chosen in
-        return policy.act(obs, deterministic=True)
+        return choose(obs)
 
     try:
         rollout = collect_rollout(env, act, seed=episode_seed)

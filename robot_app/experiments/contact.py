@@ -172,13 +172,9 @@ def error_table(model, trajectories, contacts) -> dict[str, dict[str, float]]:
 
 def saved_model(run_dir: Path):
     """The ensemble of the run's checkpoints/model.pt."""
-    from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
-    from robot_app.runs import load_checkpoint
+    from robot_app.learning.planner import run_ensemble
 
-    state = load_checkpoint(run_dir / "checkpoints" / "model.pt")
-    trainer = EnsembleTrainer(DynamicsConfig(**state["trainer"]["config"]))
-    trainer.load_state_dict(state["trainer"])
-    return trainer.model
+    return run_ensemble(run_dir)
 
 
 def refit_model(trajectories, hidden_sizes: tuple[int, ...], seconds: float, seed: int):

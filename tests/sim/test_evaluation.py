@@ -253,3 +253,64 @@ def test_rendering_works_in_a_fresh_interpreter_whatever_was_imported_first(tmp_
         """)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["egl", "mujoco.egl"]
+
+
+@pytest.fixture(scope="module")
+def planner_run(run_dir, tmp_path_factory) -> Path:
+    """run_dir's folder with a model checkpoint as the model worker writes one: an ensemble
+    fitted for a few epochs to real MuJoCo transitions of random torques on reach."""
+    import shutil
+
+    from robot_app.env import PR2Env
+    from robot_app.learning.buffer import TransitionBuffer
+    from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
+
+    run = tmp_path_factory.mktemp("planner") / run_dir.name
+    shutil.copytree(run_dir, run)
+    env, rng = PR2Env(TASK, pacing="fast", reset_mode="teleport"), np.random.default_rng(0)
+    buffer = TransitionBuffer(1000, seed=0)
+    try:
+        for seed in range(4):
+            obs, _ = env.reset(seed=seed)
+            rows = []
+            for _ in range(HORIZON):
+                a = rng.uniform(-0.5, 0.5, 7)
+                nxt, *_ = env.step(a * TASK.torque_limits)
+                rows.append((obs, a, nxt))
+                obs = nxt
+            buffer.add(*(np.array(c) for c in zip(*rows)))
+    finally:
+        env.close()
+    trainer = EnsembleTrainer(DynamicsConfig(ensemble_size=2, hidden_sizes=(32, 32), seed=0))
+    trainer.set_data(buffer)
+    for _ in range(5):
+        trainer.fit_one_epoch()
+    save_checkpoint(run / "checkpoints" / "model.pt", {
+        "trainer": trainer.state_dict(), "version": 1,
+        "obs_stats": torch.stack([torch.zeros(23), torch.ones(23)]).double()})
+    return run
+
+
+def test_the_planner_acts_on_the_runs_ensemble_and_reports_its_time_per_period(planner_run,
+                                                                              report):
+    planned = evaluate_policy_checkpoint(planner_run, episodes=3, seed=0, planner="mppi")
+    assert planned.planner == "mppi" and planned.seeds == report.seeds
+    assert planned.steps == [HORIZON] * 3
+    assert all(math.isfinite(d) for d in planned.final_distances_m)
+    # The same policy and reset seeds: the planner's offsets changed what the arm did.
+    assert planned.final_distances_m != report.final_distances_m
+    assert 0 < planned.plan_ms["p50"] <= planned.plan_ms["p95"] <= planned.plan_ms["max"]
+    alone = evaluate_policy_checkpoint(planner_run, episodes=3, seed=0)
+    assert alone.planner == "" and alone.final_distances_m == report.final_distances_m
+    video = record_episode_video(planner_run, None, planner_run / "eval" / "planned.gif",
+                                 width=32, height=24, mp4=False, planner="mppi")
+    assert video.frames == HORIZON + 1
+    assert video.final_distance_m == planned.final_distances_m[0]
+
+
+def test_the_planner_needs_the_runs_model_and_a_known_name(run_dir):
+    with pytest.raises(RunError, match="no checkpoints/model.pt: the planner plans on the run's "
+                                       "ensemble"):
+        evaluate_policy_checkpoint(run_dir, episodes=1, planner="mppi")
+    with pytest.raises(ValueError, match="unknown planner 'cem': use one of mppi"):
+        evaluate_run(run_dir, episodes=1, video=False, plot=False, planner="cem")
