@@ -4,6 +4,7 @@ on the same fresh episodes.
 
     .venv/bin/python benchmarks/bench_planner.py RUN [RUN ...] [--episodes N] [--json FILE]
         [--horizon H] [--samples N] [--iterations I] [--noise S] [--temperature T]
+        [--pessimism P]
 
 For every run folder: `--episodes` deterministic episodes on the MuJoCo arm (fast pacing, the
 reset seeds of `robot-app eval`) of the delivered policy alone (what `robot-app eval RUN` runs)
@@ -49,14 +50,14 @@ def main(argv=None) -> int:
     defaults = PlannerConfig()
     for name in ("horizon", "samples", "iterations"):
         parser.add_argument(f"--{name}", type=int, default=getattr(defaults, name))
-    for name in ("noise", "temperature"):
+    for name in ("noise", "temperature", "pessimism"):
         parser.add_argument(f"--{name}", type=float, default=getattr(defaults, name))
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
     config = PlannerConfig(horizon=args.horizon, samples=args.samples,
                            iterations=args.iterations, noise=args.noise,
-                           temperature=args.temperature)
+                           temperature=args.temperature, pessimism=args.pessimism)
     torch.set_num_threads(1)  # as each learning worker has
     print(cpu.header(threads=1))
     print(f"planner: {config}")

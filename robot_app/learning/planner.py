@@ -52,6 +52,9 @@ class PlannerConfig(FrozenModel):
     iterations: int = Field(3, gt=0)  # MPPI refinements per period
     noise: float = Field(0.05, gt=0)  # std of the candidates around the offset (normalised)
     temperature: float = Field(0.1, gt=0)  # softmax temperature, in std of the scores
+    # A candidate's score is the members' mean summed reward less this many of their standard
+    # deviations: 0 trusts the mean; > 0 shuns offsets the members disagree on (contact).
+    pessimism: float = Field(0.0, ge=0)
     seed: int = 0
 
 
@@ -91,7 +94,10 @@ class PolicyMPPI:
             next_state = self.ensemble.predict(state, action, members)
             total += self.reward_fn(state, action * self.scale, next_state).to(torch.float32)
             state = next_state
-        return total.view(k, n).mean(0)
+        per_member = total.view(k, n)
+        if self.config.pessimism == 0.0:
+            return per_member.mean(0)
+        return per_member.mean(0) - self.config.pessimism * per_member.std(0)
 
     @torch.no_grad()
     def act(self, obs) -> np.ndarray:
