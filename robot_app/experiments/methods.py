@@ -31,9 +31,6 @@ METHODS: dict[str, Method] = {
         run_async, {"algo": "mbmpo", "obs_normalizer": "start_to_target"},
         about="async MB-MPO, the policy's normaliser fitted to the first trajectory and the "
               "start-to-target poses"),
-    "async-mbmpo-norm-first-data": Method(
-        run_async, {"algo": "mbmpo", "obs_normalizer": "first_data"},
-        about="async MB-MPO, the policy's normaliser fitted to the first trajectory alone"),
     # The seed paper's ablations: model and policy learning in turns while the arm collects
     # (section 5.2, "partially asynchronous"), a new policy once per N = 5 trajectories (5.3).
     "partial-async-metrpo": Method(run_async, {"algo": "metrpo", "learning_order": "in_order"},

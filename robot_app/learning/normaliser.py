@@ -5,20 +5,20 @@
 Fixed once because a moving normaliser would shift the trust region under the policy. Fitted to
 what, is the question this module answers:
 
-- "first_data": the first trajectory's observations alone (the learner's rule until
-  2026-12-22). That trajectory is the untrained policy's random torques around the start pose,
-  so a heavily damped joint hardly moves in it: on reach the shoulder pan's std came out at
-  0.026 rad, and the target, 0.38 rad away, sat 5-15 std out, past the policy's +-10 std input
-  clip (policy.OBS_CLIP) on seed 0. Near the goal, where the last millimetres are learned, the
-  policy then sees that joint clipped, through tanh units its initial weights saturate.
-- "start_to_target" (the default): the same first trajectory, plus the states on the way from
-  the start pose to the target, as many as there are first observations: the joint-space
-  straight line from the initial joint angles to the target's (the task's target angles, or
-  inverse kinematics of its target points from the start), with the points by forward
-  kinematics (Pinocchio). It only widens the joint-angle and point features (rad, m, base
-  frame); the velocity features (rad/s) keep the first trajectory's statistics, since a path
-  of poses says nothing about speed. Every state between the start and the target then lies
-  within a few std (reach seed 0: the target pan at -2.3 std instead of -15).
+- "first_data" (the default): the first trajectory's observations alone. That trajectory is
+  the untrained policy's random torques around the start pose, so a heavily damped joint
+  hardly moves in it: on reach the shoulder pan's std came out at 0.026 rad, and the target,
+  0.38 rad away, sat 5-15 std out (seeds 0-3), past the policy's +-10 std input clip
+  (policy.OBS_CLIP) on seed 0.
+- "start_to_target": the same first trajectory, plus as many states on the way from the start
+  pose to the target: the joint-space straight line from the initial joint angles to the
+  target's (the task's target angles, or inverse kinematics of its target points from the
+  start), with the points by forward kinematics (Pinocchio). It only widens the joint-angle
+  and point features (rad, m, base frame); the velocity features (rad/s) keep the first
+  trajectory's statistics, since a path of poses says nothing about speed. Every state between
+  the start and the target then lies within a few std (reach seed 0: the target pan at -2.2
+  std instead of -15). Measured on reach seeds 0-3 (docs/results.md 0.10): no better than the
+  default beyond the run-to-run spread, so it is an option (`robot-app run --obs-normalizer`).
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def start_to_target_poses(task: Task, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def policy_obs_stats(first_obs: np.ndarray, task: Task | None,
-                     kind: ObsNormalizer = "start_to_target") -> tuple[np.ndarray, np.ndarray]:
+                     kind: ObsNormalizer = "first_data") -> tuple[np.ndarray, np.ndarray]:
     """(mean, std), each (23,) float64, of the policy's observation normaliser.
 
     first_obs (N, 23): the observations of the first data. task: the task (None, or kind

@@ -314,3 +314,18 @@ def test_the_planner_needs_the_runs_model_and_a_known_name(run_dir):
         evaluate_policy_checkpoint(run_dir, episodes=1, planner="mppi")
     with pytest.raises(ValueError, match="unknown planner 'cem': use one of mppi"):
         evaluate_run(run_dir, episodes=1, video=False, plot=False, planner="cem")
+
+
+def test_robot_app_eval_with_the_planner_says_so_and_refuses_a_run_without_a_model(
+        planner_run, run_dir, capsys):
+    from robot_app.cli import main
+
+    code = main(["eval", str(planner_run), "--episodes", "1", "--planner", "mppi",
+                 "--no-video", "--no-plot"])
+    out = capsys.readouterr().out
+    assert code == 0 and "through the mppi planner on the run's last ensemble" in out
+    assert "ms per control period" in out
+    code = main(["eval", str(run_dir), "--episodes", "1", "--planner", "mppi", "--no-video",
+                 "--no-plot"])
+    captured = capsys.readouterr()
+    assert code == 2 and "has no checkpoints/model.pt" in captured.err

@@ -80,6 +80,10 @@ def test_the_ray_runtime_is_built_for_runtime_ray_and_a_failed_build_leaves_no_f
     ({"mode": "replay"}, "needs source"),
     ({"mode": "gym", "task": "Reacher-v99"}, "unknown gymnasium env 'Reacher-v99'"),
     ({"collection_batch": 0}, "collection_batch"),
+    ({"max_kl": 0}, "max_kl"),
+    ({"mode": "sequential", "max_kl": 0.05}, "max_kl does not apply to a sequential"),
+    ({"algo": "meppo", "max_kl": 0.05}, "meppo has none"),
+    ({"obs_normalizer": "running"}, "obs_normalizer"),
 ])
 def test_a_refused_request_raises_config_error_and_creates_no_folder(tmp_path, fields, message):
     runs = tmp_path / "runs"
@@ -130,6 +134,21 @@ def test_the_cli_and_the_panel_write_the_same_config_json_for_the_same_request(
     assert saved[0] == saved[1]
     assert saved[0]["mode"] == mode and saved[0]["config"]["algo"] == "metrpo"
     assert saved[0]["config"]["robot_time_budget_s"] == 45.0
+
+
+@pytest.mark.parametrize("mode", ["async", "sequential"])
+def test_the_normaliser_and_trust_region_options_reach_the_saved_config(tmp_path, mode):
+    extra = ["--max-kl", "0.05"] if mode == "async" else []
+    args = build_parser().parse_args(["run", "reach", "--mode", mode, "--obs-normalizer",
+                                      "start_to_target", "--runs-dir", str(tmp_path), *extra])
+    saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
+    assert saved["config"]["obs_normalizer"] == "start_to_target"
+    if mode == "async":
+        assert saved["config"]["policy_max_kl"] == 0.05
+    default = build_parser().parse_args(["run", "reach", "--mode", mode, "--runs-dir",
+                                         str(tmp_path / "default")])
+    saved = json.loads((make_run(run_request(default)).run_dir / "config.json").read_text())
+    assert saved["config"]["obs_normalizer"] == "first_data"
 
 
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):
