@@ -159,7 +159,7 @@ def test_the_policy_normaliser_is_fitted_once_to_the_first_data_and_the_path_to_
     """The model worker fixes the policy's normaliser at its first epoch, from the trajectories
     it had then (the first one, or the first few when they arrived together), as
     learning.normaliser says for the run's obs_normalizer; the policy checkpoint carries it."""
-    config = AsyncConfig.model_validate(read_json(capped_batch_run / "config.json")["config"])
+    config = AsyncConfig(task="reach", obs_normalizer="start_to_target")  # as the fixture's
     saved = load_checkpoint(capped_batch_run / "checkpoints" / "policy.pt")["theta"].numpy()
     mean, std = saved[-2 * OBS_DIM:-OBS_DIM], saved[-OBS_DIM:]
     model = load_checkpoint(capped_batch_run / "checkpoints" / "model.pt")["obs_stats"].numpy()
@@ -170,8 +170,7 @@ def test_the_policy_normaliser_is_fitted_once_to_the_first_data_and_the_path_to_
                              config.obs_normalizer) for k in range(1, len(journal) + 1)]
     assert any(np.allclose(m, mean) and np.allclose(s, std) for m, s in fits)
     goal = np.concatenate([task.target_q, np.zeros(7), target_points(task).reshape(-1)])
-    if config.obs_normalizer == "start_to_target":  # the target inside the policy's inputs
-        assert np.abs((goal - mean) / std)[:7].max() < 3
+    assert np.abs((goal - mean) / std)[:7].max() < 3  # the target inside the policy's inputs
 
 
 def test_in_order_learning_takes_turns_fit_then_policy_steps(tmp_path):
