@@ -329,3 +329,24 @@ def test_robot_app_eval_with_the_planner_says_so_and_refuses_a_run_without_a_mod
                  "--no-plot"])
     captured = capsys.readouterr()
     assert code == 2 and "has no checkpoints/model.pt" in captured.err
+
+
+@pytest.mark.parametrize("script, expect", [
+    ("bench_planner.py", ["policy+mppi", "planning per period"]),
+    ("diag_policy_end.py", ["members", "last actions"]),
+])
+def test_the_planner_benchmark_and_the_end_diagnostic_run_on_a_real_run_folder(
+        planner_run, tmp_path, script, expect):
+    out = tmp_path / "out.json"
+    done = subprocess.run([sys.executable, str(REPO / "benchmarks" / script), str(planner_run),
+                           "--episodes", "1", "--json", str(out)], capture_output=True,
+                          text=True, timeout=300, cwd=REPO)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert all(text in done.stdout for text in expect), done.stdout
+    result = json.loads(out.read_text())[0]
+    assert result["run"] == str(planner_run)
+    if script == "bench_planner.py":
+        assert {"policy", "policy+mppi", "plan_ms"} <= set(result)
+        assert len(result["policy+mppi"]["final_distances_m"]) == 1
+    else:
+        assert len(result["episodes"][0]["members_final_mm"]) == 2  # the fixture's 2 members

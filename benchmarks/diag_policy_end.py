@@ -1,0 +1,105 @@
+"""Where a finished run's delivered policy stops, on the arm and in the run's own ensemble.
+
+    .venv/bin/python benchmarks/diag_policy_end.py RUN [RUN ...] [--episodes N] [--json FILE]
+
+For every run folder, `--episodes` deterministic episodes of the delivered policy on the MuJoCo
+arm (fast pacing, `robot-app eval`'s reset seeds), and the same policy closed-loop in each member
+of the run's last ensemble (checkpoints/model.pt) from each episode's real first observation.
+It prints, per episode: the final distance on the arm and in each member (mm), the distance at
+steps 10 and 20, the largest joint speed at the last step (rad/s), and the last three actions
+of the joint whose actions swing most (normalised; alternating signs mean the policy sits in a
+period-2 cycle of its own feedback). docs/results.md 0.10 has what it showed on reach.
+
+A diagnostic, not a speed benchmark: nothing in it depends on the CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from robot_app.env import PR2Env  # noqa: E402
+from robot_app.evaluation.run_policy import episode_seeds, load_policy  # noqa: E402
+from robot_app.kinematics import target_points  # noqa: E402
+from robot_app.learning.planner import run_ensemble  # noqa: E402
+from robot_app.learning.steps import evaluate_deterministic  # noqa: E402
+from robot_app.tasks import load_task  # noqa: E402
+from robot_app.types import POINTS_SLICE  # noqa: E402
+
+
+@torch.no_grad()
+def imagined_final_mm(policy, ensemble, first_obs: np.ndarray, steps: int,
+                      target: np.ndarray) -> list[float]:
+    """The deterministic policy closed-loop for `steps` in each member from first_obs: the final
+    distance (mm) per member."""
+    k = ensemble.ensemble_size
+    obs = torch.as_tensor(first_obs, dtype=torch.float32).expand(k, -1).clone()
+    members = torch.arange(k)
+    for _ in range(steps):
+        action = torch.as_tensor(np.clip(policy.act(obs.double().numpy(), deterministic=True),
+                                         -1, 1), dtype=torch.float32)
+        obs = ensemble.predict(obs, action, members)
+    return (np.linalg.norm(obs[:, POINTS_SLICE].double().numpy() - target, axis=1) * 1e3).tolist()
+
+
+def diagnose(run_dir: Path, episodes: int) -> dict:
+    policy, info = load_policy(run_dir)
+    task = load_task(info["task"])
+    target = target_points(task).reshape(-1)
+    env = PR2Env(task, pacing="fast")
+    try:
+        played = evaluate_deterministic(env, policy, None, episode_seeds(0, episodes))
+    finally:
+        env.close()
+    ensemble = run_ensemble(run_dir)
+    rows = []
+    for episode in played:
+        d_mm = np.linalg.norm(episode.next_obs[:, POINTS_SLICE] - target, axis=1) * 1e3
+        last = episode.actions[-3:]
+        joint = int(np.argmax(np.abs(np.diff(last, axis=0)).sum(0)))
+        rows.append({
+            "arm_final_mm": float(d_mm[-1]), "arm_mm_at_10_20": [float(d_mm[9]), float(d_mm[19])],
+            "members_final_mm": imagined_final_mm(policy, ensemble, episode.obs[0],
+                                                  len(episode.obs), target),
+            "last_max_speed_rad_s": float(np.abs(episode.next_obs[-1, 7:14]).max()),
+            "swinging_joint": task.joint_names[joint],
+            "its_last_actions": [float(a) for a in last[:, joint]]})
+    return {"run": str(run_dir), "task": task.name, "checkpoint": info["checkpoint"],
+            "episodes": rows}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path)
+    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error("--episodes must be >= 1")
+    torch.set_num_threads(1)
+    results = []
+    for run in args.runs:
+        result = diagnose(run, args.episodes)
+        results.append(result)
+        print(f"{result['task']} {run.name} ({Path(result['checkpoint']).name}):")
+        for e in result["episodes"]:
+            members = ", ".join(f"{m:.1f}" for m in e["members_final_mm"])
+            actions = ", ".join(f"{a:+.2f}" for a in e["its_last_actions"])
+            print(f"  arm {e['arm_final_mm']:.1f} mm (step 10: {e['arm_mm_at_10_20'][0]:.1f}, "
+                  f"20: {e['arm_mm_at_10_20'][1]:.1f}); members {members} mm; last speed "
+                  f"<= {e['last_max_speed_rad_s']:.2f} rad/s; {e['swinging_joint']} last "
+                  f"actions {actions}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
