@@ -81,7 +81,8 @@ class PolicyMPPI:
 
     @torch.no_grad()
     def scores(self, obs: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-        """obs (23,), offsets (N, A) -> (N,) reward summed over the horizon, mean over members."""
+        """obs (23,), offsets (N, A) -> (N,): reward summed over the horizon, mean over the
+        members (less `pessimism` times their standard deviation)."""
         k = self.ensemble.ensemble_size
         n = offsets.shape[0]
         members = torch.arange(k).repeat_interleave(n)  # row r: candidate r % n on member r // n
