@@ -136,10 +136,10 @@ def run_ensemble(run_dir) -> DynamicsEnsemble:
 
     path = Path(run_dir) / "checkpoints" / "model.pt"
     if not path.exists():
-        raise RunError(f"{run_dir} has no checkpoints/model.pt: the planner plans on the run's "
-                       f"ensemble, and this run stopped before its model worker saved one (or "
-                       f"it is not a model-based run). Evaluate without the planner, or "
-                       f"`robot-app resume` the run first")
+        raise RunError(f"{run_dir} has no checkpoints/model.pt, the ensemble the planner plans "
+                       f"on: an async run saves it from its first model epoch on, a sequential "
+                       f"run keeps none. Evaluate without --planner, or `robot-app resume` an "
+                       f"async run that stopped before its model was saved")
     state = load_checkpoint(path)
     trainer_state = state.get("trainer") if isinstance(state, dict) else None
     try:  # the sizes the run trained with; a damaged file is reported by the check below

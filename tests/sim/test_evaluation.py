@@ -309,8 +309,8 @@ def test_the_planner_acts_on_the_runs_ensemble_and_reports_its_time_per_period(p
 
 
 def test_the_planner_needs_the_runs_model_and_a_known_name(run_dir):
-    with pytest.raises(RunError, match="no checkpoints/model.pt: the planner plans on the run's "
-                                       "ensemble"):
+    with pytest.raises(RunError, match="no checkpoints/model.pt, the ensemble the planner "
+                                       "plans on: an async run saves it"):
         evaluate_policy_checkpoint(run_dir, episodes=1, planner="mppi")
     with pytest.raises(ValueError, match="unknown planner 'cem': use one of mppi"):
         evaluate_run(run_dir, episodes=1, video=False, plot=False, planner="cem")
