@@ -13,6 +13,7 @@ from robot_app.errors import ConfigError
 from robot_app.evaluation.plots import PLOT_NAME, _threshold, plot_learning_curves
 from robot_app.evaluation.run_policy import episode_seeds, load_policy, read_run_config  # noqa: F401
 from robot_app.evaluation.video import VIDEO_NAME, record_episode_video
+from robot_app.learning.planner import check_planner
 from robot_app.runs import RunError, write_json
 from robot_app.tasks import load_task
 
@@ -113,15 +114,6 @@ def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10, seed: in
     report.success_rate = float(np.mean(report.successes))
     report.mean_return = float(np.mean(report.returns))
     return report
-
-
-def check_planner(planner: str | None) -> None:
-    """ConfigError unless planner is None or a name of robot_app.learning.planner.PLANNERS."""
-    from robot_app.learning.planner import PLANNERS
-
-    if planner is not None and planner not in PLANNERS:
-        raise ConfigError(f"unknown planner {planner!r}: use one of {', '.join(PLANNERS)} "
-                          f"(or none, for the policy alone)")
 
 
 def timed(act, times_ms: list[float]):

@@ -248,11 +248,12 @@ def record_episode_video(source, task: str | Task | None, path: str | Path, widt
     episode_seed = episode_seeds(seed, 1)[0]
     choose = lambda obs: policy.act(obs, deterministic=True)  # noqa: E731
     if planner is not None:
-        from robot_app.learning.planner import PLANNERS, planner_for_run
+        from robot_app.learning.planner import check_planner, planner_for_run
 
-        if planner not in PLANNERS or isinstance(source, GaussianMLPPolicy):
-            raise ConfigError(f"planner {planner!r} needs a run folder as the source and one of "
-                              f"{', '.join(PLANNERS)}")
+        check_planner(planner)
+        if isinstance(source, GaussianMLPPolicy):
+            raise ConfigError("the planner plans on a run's ensemble: give a run folder as the "
+                              "source, not a policy")
         choose = planner_for_run(source, policy, task).act
     env = PR2Env(task, pacing="fast")
     film = _EpisodeFilm(env, width, height, annotate)

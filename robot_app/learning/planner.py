@@ -37,6 +37,7 @@ import torch
 from pydantic import Field
 
 from robot_app.config import FrozenModel
+from robot_app.errors import ConfigError
 from robot_app.learning.dynamics import DynamicsEnsemble
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.types import OBS_DIM
@@ -120,6 +121,13 @@ class PolicyMPPI:
 
 
 PLANNERS = ("mppi",)  # the names `robot-app eval --planner` takes
+
+
+def check_planner(planner: str | None) -> None:
+    """ConfigError unless planner is None (the policy alone) or a name in PLANNERS."""
+    if planner is not None and planner not in PLANNERS:
+        raise ConfigError(f"unknown planner {planner!r}: use one of {', '.join(PLANNERS)} "
+                          f"(or none, for the policy alone)")
 
 
 def run_ensemble(run_dir) -> DynamicsEnsemble:
