@@ -5,6 +5,8 @@
     robot-app experiments report [--out DIR]       the aggregate of a grid's finished cells
     robot-app experiments contact RUN [RUN ...] [--refit W,W,W ...] [--last N]
                                   [--refit-seconds S]
+    robot-app experiments seeds RUN [RUN ...] [--curves PNG] [--label NAME] [--json]
+                                   each seed, the worst seed, their curves
 
 grid exits 0; 1 when a cell failed (its folder is left to rerun); 130 on Ctrl-C (the running
 cell restarts); 2 for a bad command line, an unknown task or method, or a finished cell of
@@ -34,9 +36,10 @@ Exit status: 0; 2 for a bad command line (or a finished cell of OUT run with oth
 
 
 def add_parser(commands) -> None:
-    """Add `experiments grid|report|contact` to the robot-app subcommands."""
+    """Add `experiments grid|report|contact|seeds` to the robot-app subcommands."""
     experiments = commands.add_parser(
-        "experiments", help="the experiment grid, its aggregate and the contact diagnostics")
+        "experiments", help="the experiment grid, its aggregate, the contact diagnostics and the "
+                                       "per-seed report")
     sub = experiments.add_subparsers(dest="experiments_command", required=True, metavar="COMMAND")
     _add_grid(sub)
     report = sub.add_parser("report", help="aggregate.json / .md and the plots of a grid's "
@@ -45,6 +48,7 @@ def add_parser(commands) -> None:
                         help="the grid's folder (default results/grid)")
     report.set_defaults(handler=_cmd_experiments_report)
     _add_contact(sub)
+    _add_seeds(sub)
 
 
 def _add_grid(sub) -> None:
@@ -95,6 +99,25 @@ def _add_contact(sub) -> None:
     contact.set_defaults(handler=_cmd_experiments_contact)
 
 
+def _add_seeds(sub) -> None:
+    seeds = sub.add_parser(
+        "seeds", help="per-seed table of run folders of one task: time to the pass, the "
+                      "delivered policy's check, the worst seed; their curves",
+        description="One row per run folder (a seed): the training robot time to the first "
+                    "passing evaluation (resets included), the resets and trajectories up to "
+                    "it, the delivered checkpoint and its check (`robot-app eval RUN "
+                    "--episodes 50` of that checkpoint), then the median and the worst seed "
+                    "(a seed that did not pass counts as the slowest). See "
+                    "robot_app/experiments/seeds.py.")
+    seeds.add_argument("runs", nargs="+", type=Path, help="run folders, one per seed, one task")
+    seeds.add_argument("--curves", type=Path, metavar="PNG",
+                       help="also plot the evaluations' final distance against robot time: "
+                            "the median over the seeds and their min-max band")
+    seeds.add_argument("--label", help="the curve's legend (default: the runs' mode)")
+    seeds.add_argument("--json", action="store_true", help="print rows and summary as JSON")
+    seeds.set_defaults(handler=_cmd_experiments_seeds)
+
+
 def _cmd_experiments_grid(args: argparse.Namespace) -> int:
     from robot_app.experiments.cell import Settings
     from robot_app.experiments.grid import DEFAULTS, QUICK, run_experiment_grid
@@ -122,4 +145,24 @@ def _cmd_experiments_contact(args: argparse.Namespace) -> int:
     from robot_app.experiments.contact import diagnose
 
     diagnose(args.runs, refit=args.refit, last=args.last, refit_seconds=args.refit_seconds)
+    return 0
+
+
+def _cmd_experiments_seeds(args: argparse.Namespace) -> int:
+    import json
+
+    from robot_app.experiments.seeds import (plot_seed_curves, report_seeds, rows_as_dicts,
+                                             seeds_markdown)
+    from robot_app.runs import finite_or_null
+
+    rows, summary = report_seeds(args.runs)
+    plotted = plot_seed_curves(rows, args.curves, args.label) if args.curves else None
+    if args.json:
+        print(json.dumps(finite_or_null({"rows": rows_as_dicts(rows), "summary": summary,
+                                         "curves": str(plotted) if plotted else None}),
+                         indent=2))
+    else:
+        print(seeds_markdown(rows, summary))
+        if plotted:
+            print(f"curves in {plotted}")
     return 0

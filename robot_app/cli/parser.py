@@ -25,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_tool_commands(commands)
     from robot_app.cli.experiments import add_parser as add_experiments_parser
 
-    add_experiments_parser(commands)  # robot-app experiments grid|report|contact
+    add_experiments_parser(commands)  # robot-app experiments grid|report|contact|seeds
     return parser
 
 
