@@ -105,8 +105,9 @@ def _add_run_command(commands) -> None:
                           "first trajectory and the poses from the start to the target, or the "
                           "first trajectory alone (default: first_data)")
     run.add_argument("--max-kl", type=float, default=None, metavar="KL",
-                     help="async MB-MPO and ME-TRPO: the trust region, the mean KL a policy "
-                          "step may reach (default: MB-MPO 0.03, ME-TRPO 0.01)")
+                     help="MB-MPO and ME-TRPO (async or sequential): the trust region, the "
+                          "mean KL a policy step may reach (default: the task file's "
+                          "mbmpo_max_kl for MB-MPO, else MB-MPO 0.03, ME-TRPO 0.01)")
     run.add_argument("--collection-batch", type=_positive_int, default=None,
                      help="async: the arm takes a new policy at most every N trajectories "
                           "(default 1, the latest before each one)")

@@ -34,6 +34,15 @@ def cell_pass_rate(task: str) -> float:
     return load_task(task).pass_rate
 
 
+def cell_max_kl(task: str, algo: str, max_kl: float | None = None) -> float | None:
+    """A cell's trust region, as `robot-app run` has it: the method's own (max_kl), else the
+    task file's mbmpo_max_kl for MB-MPO, else None (the improver's default)."""
+    from robot_app.learning.improvers import trust_region
+    from robot_app.tasks import load_task
+
+    return trust_region(algo, load_task(task), max_kl)
+
+
 def task_for(cell: Cell, overrides: dict[str, dict[str, float]] | None) -> str:
     """The cell's task name, or, for a variant, the path of a copy of the task's TOML in the
     cell folder with the values of `overrides` ({section: {key: value}}) changed, so that the
@@ -73,7 +82,8 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
                          robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
                          success_rate=cell_pass_rate(task), eval_episodes=s.eval_episodes,
                          eval_interval_s=EVAL_INTERVAL_ROBOT_S / s.time_scale, dynamics=dynamics,
-                         policy_max_kl=max_kl, learning_order=learning_order,
+                         policy_max_kl=cell_max_kl(task, algo, max_kl),
+                         learning_order=learning_order,
                          collection_batch=collection_batch,
                          **({} if obs_normalizer is None else {"obs_normalizer": obs_normalizer}))
     write_run_config(cell.folder, "async", config, runtime="local")
@@ -95,6 +105,7 @@ def run_sequential(cell: Cell, algo: str) -> dict:
                               time_scale=s.time_scale, iterations=100_000,
                               robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
                               success_rate=cell_pass_rate(cell.task),
+                              policy_max_kl=cell_max_kl(cell.task, algo),
                               eval_episodes=s.eval_episodes)
     write_run_config(cell.folder, "sequential", config)
     # SequentialRun writes the same metrics/eval.csv and status.json as an async run.

@@ -22,7 +22,7 @@ from robot_app.control.operator import ArmSignals
 from robot_app.learning.algorithms import Algorithm
 from robot_app.learning.telemetry import PASS_MARGIN
 from robot_app.learning.dynamics import DynamicsConfig
-from robot_app.learning.improvers import IMPROVERS
+from robot_app.learning.improvers import check_trust_region
 from robot_app.learning.normaliser import ObsNormalizer
 from robot_app.learning.servers import DataServer, ParamServer
 from robot_app.tasks import Task, load_task
@@ -110,12 +110,7 @@ class AsyncConfig(FrozenModel):
 
     @model_validator(mode="after")
     def _options_fit_algo_and_order(self):
-        if self.policy_max_kl is not None:
-            with_trust_region = [n for n, (c, _) in IMPROVERS.items() if "max_kl" in c.model_fields]
-            if self.algo not in with_trust_region:
-                raise ValueError(f"policy_max_kl is the trust region of "
-                                 f"{' and '.join(with_trust_region)}; {self.algo} has none "
-                                 f"(leave it unset)")
+        check_trust_region(self.algo, self.policy_max_kl)
         if self.learning_order == "in_order" and self.policy_steps_per_trajectory is not None:
             # The cap would hold the policy below its G steps on a model, while the model
             # worker waits for those G steps before it fits the data the cap waits for.

@@ -442,6 +442,26 @@ if tuple(IMPROVERS) != ALGORITHMS:  # the torch-free list the CLI and the config
                       f"{ALGORITHMS} must name the same algorithms; edit both together")
 
 
+def check_trust_region(algo: str, max_kl: float | None) -> None:
+    """ValueError (a config validator's) when max_kl is set for an algorithm without a trust
+    region (ME-PPO)."""
+    if max_kl is not None:
+        with_trust_region = [n for n, (c, _) in IMPROVERS.items() if "max_kl" in c.model_fields]
+        if algo not in with_trust_region:
+            raise ValueError(f"policy_max_kl is the trust region of "
+                             f"{' and '.join(with_trust_region)}; {algo} has none "
+                             f"(leave it unset)")
+
+
+def trust_region(algo: str, task, requested: float | None = None) -> float | None:
+    """The max_kl a run of `algo` on `task` (a robot_app.tasks.Task) takes: the one asked for
+    (--max-kl), else the task file's mbmpo_max_kl for MB-MPO, else None (the improver's own
+    default). The caller's config checks that the algorithm has a trust region."""
+    if requested is not None:
+        return requested
+    return task.mbmpo_max_kl if algo == "mbmpo" else None
+
+
 def make_improver(name: str, horizon: int, **overrides) -> _Improver:
     """The improver registered as `name`, imagining `horizon` steps (the task's or the env's).
 

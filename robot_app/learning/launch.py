@@ -49,7 +49,7 @@ _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "sto
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
                          "learning_order", "collection_batch", "max_kl"},
-    "sequential": _LEARNING | {"iterations", "rollouts"},
+    "sequential": _LEARNING | {"iterations", "rollouts", "max_kl"},
     "gym": _COMMON | {"env_steps", "rollouts", "epochs", "policy_steps", "eval_episodes",
                       "reward", "out"},
     "replay": {"mode", "source", "pacing", "time_scale", "seed"},
@@ -91,8 +91,8 @@ class RunRequest(FrozenModel):
     obs_normalizer: Literal["start_to_target", "first_data"] | None = None
     learning_order: Literal["interleaved", "in_order"] | None = None
     collection_batch: int | None = Field(None, gt=0)
-    # async: the trust region (mean KL per policy step) of MB-MPO and ME-TRPO (None: the
-    # improver's default, MB-MPO 0.03, ME-TRPO 0.01)
+    # the trust region (mean KL per policy step) of MB-MPO and ME-TRPO (None: the task file's
+    # mbmpo_max_kl for MB-MPO, else the improver's default, MB-MPO 0.03, ME-TRPO 0.01)
     max_kl: float | None = Field(None, gt=0, le=1)
     iterations: int | None = Field(None, gt=0)  # sequential: at most this many rounds
     rollouts: int | None = Field(None, gt=0)  # sequential, gym: N rollouts per round
@@ -282,10 +282,10 @@ def _async_config(request: RunRequest, task_ref: str):
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
                 "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
                 "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer,
-                "collection_batch": request.collection_batch, "policy_max_kl": request.max_kl,
+                "collection_batch": request.collection_batch,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
     values.update({k: v for k, v in optional.items() if v is not None})
-    values["success_rate"] = _pass_rate(request, task_ref)
+    values.update(_from_the_task(request, task_ref))
     return validate_model(AsyncConfig, values, "run request")
 
 
@@ -301,18 +301,25 @@ def _sequential_config(request: RunRequest, task_ref: str):
                 "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes,
                 "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer}
     values.update({k: v for k, v in optional.items() if v is not None})
-    values["success_rate"] = _pass_rate(request, task_ref)
+    values.update(_from_the_task(request, task_ref))
     return validate_model(SequentialConfig, values, "run request")
 
 
-def _pass_rate(request: RunRequest, task_ref: str) -> float:
-    """The run's criterion: --pass-rate if given, else the task file's pass_rate (0.9 unless
-    the task asks for more)."""
-    if request.pass_rate is not None:
-        return request.pass_rate
+def _from_the_task(request: RunRequest, task_ref: str) -> dict:
+    """What the task file sets unless the request overrides it: the criterion (success_rate:
+    --pass-rate, else the task's pass_rate, 0.9 unless it asks for more) and, for MB-MPO, the
+    trust region (policy_max_kl: --max-kl, else the task's mbmpo_max_kl; absent: the improver's
+    default)."""
+    from robot_app.learning.improvers import trust_region
     from robot_app.tasks import load_task
 
-    return load_task(task_ref).pass_rate
+    task = load_task(task_ref)
+    values = {"success_rate": (request.pass_rate if request.pass_rate is not None
+                               else task.pass_rate)}
+    max_kl = trust_region(request.algo, task, request.max_kl)
+    if max_kl is not None:
+        values["policy_max_kl"] = max_kl
+    return values
 
 
 def _runtime(mode: str, config, run_dir: Path, runtime: str, address: str | None, *,

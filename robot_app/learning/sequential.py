@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from robot_app.config import FrozenModel
 from robot_app.control.operator import ArmSignals, ArmWatch
@@ -35,7 +35,7 @@ from robot_app.learning.algorithms import ALGORITHMS, Algorithm  # noqa: F401 (r
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.checkpoints import POLICY_CHECKPOINT, save_policy
 from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
-from robot_app.learning.improvers import make_improver
+from robot_app.learning.improvers import check_trust_region, make_improver
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import (Episode, collect_episode, collection_params, deploy,
                                       evaluate_deterministic, fit_until_stopped, improve,
@@ -68,6 +68,8 @@ class SequentialConfig(FrozenModel):
     confirm_pass: bool = True  # as AsyncConfig's
     eval_episodes: int = Field(20, ge=0)  # deterministic episodes after each iteration
     obs_normalizer: ObsNormalizer = "first_data"  # as AsyncConfig's
+    # as AsyncConfig's: the trust region of MB-MPO and ME-TRPO (None: the improver's default)
+    policy_max_kl: float | None = Field(None, gt=0)
     seed: int = 0  # the policy, the ensemble, the buffer's split, the improver, the resets
     device: str = "cpu"
     buffer_capacity: int = Field(100_000, gt=0)
@@ -78,6 +80,11 @@ class SequentialConfig(FrozenModel):
     # time counted as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick
     # experiments only, never for reported robot time.
     reset: str = Field("physical", pattern="^(physical|teleport)$")
+
+    @model_validator(mode="after")
+    def _trust_region_fits_algo(self):
+        check_trust_region(self.algo, self.policy_max_kl)
+        return self
 
 
 @dataclass
@@ -129,7 +136,9 @@ class SequentialLearner:
         self.buffer = TransitionBuffer(config.buffer_capacity, seed=config.seed)
         self.trainer = EnsembleTrainer(DynamicsConfig(seed=config.seed, device=config.device))
         self.policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
-        self.improver = make_improver(config.algo, task.control.horizon_steps, seed=config.seed)
+        max_kl = {} if config.policy_max_kl is None else {"max_kl": config.policy_max_kl}
+        self.improver = make_improver(config.algo, task.control.horizon_steps, seed=config.seed,
+                                      **max_kl)
         self.starts: list[np.ndarray] = []  # every episode's first observation
         self.robot_time = self.eval_time = self.collection_wall = 0.0
         self.env_steps = self.policy_version = 0  # policy versions count policy steps

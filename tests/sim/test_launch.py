@@ -81,7 +81,7 @@ def test_the_ray_runtime_is_built_for_runtime_ray_and_a_failed_build_leaves_no_f
     ({"mode": "gym", "task": "Reacher-v99"}, "unknown gymnasium env 'Reacher-v99'"),
     ({"collection_batch": 0}, "collection_batch"),
     ({"max_kl": 0}, "max_kl"),
-    ({"mode": "sequential", "max_kl": 0.05}, "max_kl does not apply to a sequential"),
+    ({"mode": "sequential", "algo": "meppo", "max_kl": 0.05}, "meppo has none"),
     ({"algo": "meppo", "max_kl": 0.05}, "meppo has none"),
     ({"obs_normalizer": "running"}, "obs_normalizer"),
 ])
@@ -138,13 +138,12 @@ def test_the_cli_and_the_panel_write_the_same_config_json_for_the_same_request(
 
 @pytest.mark.parametrize("mode", ["async", "sequential"])
 def test_the_normaliser_and_trust_region_options_reach_the_saved_config(tmp_path, mode):
-    extra = ["--max-kl", "0.05"] if mode == "async" else []
     args = build_parser().parse_args(["run", "reach", "--mode", mode, "--obs-normalizer",
-                                      "start_to_target", "--runs-dir", str(tmp_path), *extra])
+                                      "start_to_target", "--runs-dir", str(tmp_path),
+                                      "--max-kl", "0.05"])
     saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
     assert saved["config"]["obs_normalizer"] == "start_to_target"
-    if mode == "async":
-        assert saved["config"]["policy_max_kl"] == 0.05
+    assert saved["config"]["policy_max_kl"] == 0.05
     default = build_parser().parse_args(["run", "reach", "--mode", mode, "--runs-dir",
                                          str(tmp_path / "default")])
     saved = json.loads((make_run(run_request(default)).run_dir / "config.json").read_text())
@@ -208,3 +207,33 @@ def test_a_seed_beyond_32_bits_is_refused_by_the_request_itself():
     for bad in (2**32, -1):
         with pytest.raises(ConfigError, match="seed"):
             RunRequest.checked(seed=bad)
+
+
+@pytest.mark.parametrize("mode", ["async", "sequential"])
+def test_the_task_files_trust_region_reaches_mbmpo_runs_and_max_kl_overrides_it(tmp_path, mode):
+    from robot_app.learning.sequential import SequentialConfig, SequentialLearner
+    from robot_app.tasks import load_task
+
+    text = load_task("reach").source.read_text()
+    task_file = tmp_path / "reach_kl.toml"  # top level, before the first table
+    task_file.write_text(text.replace("success_threshold_m =", "mbmpo_max_kl = 0.05\n"
+                                      "success_threshold_m =", 1))
+    assert load_task(task_file).mbmpo_max_kl == 0.05
+
+    def saved_max_kl(*extra: str):
+        args = build_parser().parse_args(["run", str(task_file), "--mode", mode, "--runs-dir",
+                                          str(tmp_path / "runs"), *extra])
+        run = make_run(run_request(args))
+        return json.loads((run.run_dir / "config.json").read_text())["config"]["policy_max_kl"]
+
+    assert saved_max_kl() == 0.05  # MB-MPO takes the task's
+    assert saved_max_kl("--max-kl", "0.02") == 0.02  # the command line wins
+    assert saved_max_kl("--algo", "metrpo") is None  # ME-TRPO keeps its own default (0.01)
+    assert saved_max_kl("--algo", "meppo") is None  # ME-PPO has no trust region to take
+    if mode == "sequential":  # and the sequential learner's improver steps with it
+        learner = SequentialLearner(SequentialConfig(task=str(task_file), policy_max_kl=0.05),
+                                    load_task(task_file))
+        try:
+            assert learner.improver.config.max_kl == 0.05
+        finally:
+            learner.close()

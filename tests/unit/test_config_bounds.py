@@ -94,6 +94,21 @@ def test_a_task_pass_rate_defaults_to_90_percent_and_loads_up_to_1(tmp_path: Pat
     assert load_task(_task(tmp_path, "pass_rate", 1.0)).pass_rate == 1.0
 
 
+@pytest.mark.parametrize("value", [0.0, -0.03, 1.5, float("nan"), True, "0.06"])
+def test_a_task_trust_region_that_is_not_a_kl_in_0_to_1_is_refused(tmp_path: Path,
+                                                                  value: Any) -> None:
+    path = _task(tmp_path, "mbmpo_max_kl", value)
+    with pytest.raises(ConfigError) as info:
+        load_task(path)
+    assert "mbmpo_max_kl" in str(info.value) and str(path) in str(info.value), str(info.value)
+
+
+def test_a_task_trust_region_loads_and_is_unset_where_a_task_sets_none(tmp_path: Path) -> None:
+    assert load_task(_task(tmp_path, "mbmpo_max_kl", 0.05)).mbmpo_max_kl == 0.05
+    for name in ("shape_matching", "lego_stacking"):  # measured on reach only
+        assert load_task(name).mbmpo_max_kl is None
+
+
 @pytest.mark.parametrize("value", [1.0, 10, 1000.0])
 def test_control_rates_inside_the_range_load(tmp_path: Path, value: Any) -> None:
     assert load_task(_task(tmp_path, "control.rate_hz", value)).control.rate_hz == value
