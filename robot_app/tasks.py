@@ -288,9 +288,9 @@ class Task(FrozenModel):
     # `robot-app run --pass-rate` overrides it.
     pass_rate: Annotated[float, Strict(), Field(ge=0.9, le=1.0)] = 0.9
     # MB-MPO's trust region on this task: the mean KL one policy step may reach (None: the
-    # improver's default, 0.03). A task sets it where it was measured on seeds 0-9 (reach:
-    # docs/results.md 0.11). Async and sequential MB-MPO use it; ME-TRPO and ME-PPO do not;
-    # `robot-app run --max-kl` overrides it.
+    # improver's default, 0.03). Async and sequential MB-MPO use it; ME-TRPO and ME-PPO do
+    # not; `robot-app run --max-kl` overrides it. Reach sets 0.06, measured on seeds 0-9
+    # (docs/results.md 0.11); the insertion tasks keep the default.
     mbmpo_max_kl: Annotated[float, Strict(), Field(gt=0.0, le=1.0)] | None = None
 
     source: Path | None = Field(default=None, exclude=True)  # set by load_task
