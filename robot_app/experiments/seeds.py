@@ -155,7 +155,7 @@ def seeds_markdown(rows: list[SeedRow], summary: dict) -> str:
     if s["checked"]:
         lines.append(f"delivered policies checked on {s['checked']} of {s['seeds']} seeds: "
                      f"worst {s['delivered_min_success_rate']:.0%}, mean "
-                     f"{s['delivered_mean_success_rate']:.0%}")
+                     f"{s['delivered_mean_success_rate']:.1%}")
     unchecked = [r for r in rows if not r.check_episodes]
     if unchecked:
         lines.append("not checked: " + ", ".join(f"seed {r.seed}" for r in unchecked)

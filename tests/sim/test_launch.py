@@ -148,6 +148,7 @@ def test_the_normaliser_and_trust_region_options_reach_the_saved_config(tmp_path
                                          str(tmp_path / "default")])
     saved = json.loads((make_run(run_request(default)).run_dir / "config.json").read_text())
     assert saved["config"]["obs_normalizer"] == "first_data"
+    assert saved["config"]["policy_max_kl"] == 0.06  # tasks/reach.toml's
 
 
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):
@@ -214,10 +215,11 @@ def test_the_task_files_trust_region_reaches_mbmpo_runs_and_max_kl_overrides_it(
     from robot_app.learning.sequential import SequentialConfig, SequentialLearner
     from robot_app.tasks import load_task
 
-    text = load_task("reach").source.read_text()
+    lines = load_task("reach").source.read_text().splitlines(keepends=True)
+    lines = [line for line in lines if not line.startswith("mbmpo_max_kl")]  # the shipped 0.06
     task_file = tmp_path / "reach_kl.toml"  # top level, before the first table
-    task_file.write_text(text.replace("success_threshold_m =", "mbmpo_max_kl = 0.05\n"
-                                      "success_threshold_m =", 1))
+    task_file.write_text("".join(lines).replace("success_threshold_m =", "mbmpo_max_kl = 0.05\n"
+                                                "success_threshold_m =", 1))
     assert load_task(task_file).mbmpo_max_kl == 0.05
 
     def saved_max_kl(*extra: str):

@@ -105,6 +105,7 @@ def test_a_task_trust_region_that_is_not_a_kl_in_0_to_1_is_refused(tmp_path: Pat
 
 def test_a_task_trust_region_loads_and_is_unset_where_a_task_sets_none(tmp_path: Path) -> None:
     assert load_task(_task(tmp_path, "mbmpo_max_kl", 0.05)).mbmpo_max_kl == 0.05
+    assert load_task("reach").mbmpo_max_kl == 0.06  # tasks/reach.toml, docs/results.md 0.11
     for name in ("shape_matching", "lego_stacking"):  # measured on reach only
         assert load_task(name).mbmpo_max_kl is None
 
