@@ -76,17 +76,21 @@ def seed_row(run_dir: str | Path) -> SeedRow:
                   robot_time_s=float(summary.get("robot_time_s") or
                                      (_total_robot_time(data[-1]) if data else 0.0)),
                   time_to_pass_s=passed_at, delivered=delivered.name,
-                  resets_to_pass_s=float(sum(r.get("reset_robot_time_s", 0.0) or 0.0
+                  resets_to_pass_s=float(sum(_number(r.get("reset_robot_time_s"))
                                              for r in upto)),
                   trajectories_to_pass=len(upto))
     check = run_dir / "eval" / "eval.json"
     if check.exists():
         report = read_json(check)
         same = Path(str(report.get("checkpoint", ""))).name == delivered.name
-        distances = [d for d in report.get("final_distances_m") or [] if d is not None]
-        if same and not report.get("planner") and distances:  # the policy alone, as delivered
+        distances = [d for d in report.get("final_distances_m") or []
+                     if isinstance(d, (int, float))]
+        rate = report.get("success_rate")
+        # the policy alone, as delivered; a report without its figures (hand-edited, cut
+        # short) counts as no check rather than failing the whole table
+        if same and not report.get("planner") and distances and isinstance(rate, (int, float)):
             row.check_episodes = len(distances)
-            row.check_success_rate = float(report["success_rate"])
+            row.check_success_rate = float(rate)
             row.check_median_distance_m = float(statistics.median(distances))
             row.check_worst_distance_m = float(max(distances))
     row.curve = [(float(r["robot_time_s"]), float(r["final_distance_m"]))
@@ -97,10 +101,15 @@ def seed_row(run_dir: str | Path) -> SeedRow:
     return row
 
 
+def _number(value) -> float:
+    """A metrics cell as read_metrics gives it: its float, or 0 for an empty or text cell."""
+    return float(value) if isinstance(value, float) and math.isfinite(value) else 0.0
+
+
 def _total_robot_time(row: dict) -> float:
     """A data.csv row's cumulative training robot time (s; older runs: robot_time_s)."""
     value = row.get("total_robot_time_s")
-    return float(value if isinstance(value, float) else row.get("robot_time_s", 0.0))
+    return value if isinstance(value, float) else _number(row.get("robot_time_s"))
 
 
 def summarise(rows: list[SeedRow]) -> dict:

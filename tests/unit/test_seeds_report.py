@@ -82,6 +82,14 @@ def test_a_check_of_another_checkpoint_or_through_the_planner_is_not_the_deliver
     assert row.check_episodes is None and row.check_success_rate is None
 
 
+def test_an_eval_report_without_its_figures_counts_as_no_check(tmp_path):
+    run = make_run(tmp_path / "a", seed=0, trajectories=4, passed_after=2, check="success.pt")
+    write_json(run / "eval" / "eval.json", {"checkpoint": str(run / "checkpoints" / "success.pt"),
+                                            "success_rate": None, "final_distances_m": ["x"]})
+    row = seed_row(run)
+    assert row.check_episodes is None and row.time_to_pass_s == pytest.approx(8.0)
+
+
 def test_a_seed_that_never_passed_is_the_worst_and_counts_into_the_median(tmp_path):
     runs = [make_run(tmp_path / "s0", seed=0, trajectories=8, passed_after=3, check="success.pt"),
             make_run(tmp_path / "s1", seed=1, trajectories=9, passed_after=None, check="best.pt"),
