@@ -113,9 +113,19 @@ def _header(run) -> None:
               f"{run.initial_counts.robot_time_s:.1f} s of robot time")
 
 
-def _summary(run, p: dict) -> None:
+def pass_bar(config, threshold_m: float) -> str:
+    """What an evaluation of this run had to do to pass, in words (the end-of-run summary)."""
     from robot_app.learning.telemetry import pass_distance
 
+    margin = (f": the {threshold_m:g} m threshold less a {config.pass_margin:.0%} margin"
+              if config.pass_margin > 0 else ", the task's threshold (no margin)")
+    return (f"{config.success_rate:.0%} of {config.eval_episodes} episodes below "
+            f"{pass_distance(threshold_m, config.pass_margin):.4g} m{margin}"
+            + (", and again on a fresh set of as many" if getattr(config, "confirm_pass", False)
+               else ""))
+
+
+def _summary(run, p: dict) -> None:
     config, run_dir = run.config, run.run_dir
     span = p["collection_ended"] - p["collection_started"]
     print(f"{p['state']} ({p['reason']}): {p['trajectories']} trajectories, "
@@ -124,12 +134,7 @@ def _summary(run, p: dict) -> None:
     if p.get("quarantined"):
         print(f"{p['quarantined']} bad trajectories (NaN or a wrong shape) were set aside in "
               f"{run_dir / 'data' / 'quarantine'} (why: quarantine.jsonl there)")
-    threshold = run.task.success_threshold_m
-    bar = (f"{config.success_rate:.0%} of {config.eval_episodes} episodes below "
-           f"{pass_distance(threshold, config.pass_margin):.4g} m: the {threshold:g} m threshold "
-           f"less a {config.pass_margin:.0%} margin"
-           + (", and again on a fresh set of as many" if getattr(config, "confirm_pass", False)
-              else ""))
+    bar = pass_bar(config, run.task.success_threshold_m)
     if p["success_robot_time_s"] == p["success_robot_time_s"]:
         print(f"evaluation success ({bar}) after {p['success_robot_time_s']:.1f} s "
               f"of training robot time")

@@ -3,6 +3,7 @@
     from robot_app.evaluation import evaluate_run
     result = evaluate_run("runs/20250101-120000-reach-async", episodes=10)
     # writes RUN/eval/eval.json, RUN/eval/episode.gif, RUN/eval/learning_curves.png
+    # (planner="mppi": eval_mppi.json and episode_mppi.gif instead, beside the plain ones)
 
     evaluate_policy_checkpoint(run_dir, episodes=10, seed=0) -> EvalReport   (episodes.py)
     record_episode_video(source, task, path, width=320, height=240, fps=10, seed=0) -> VideoInfo
@@ -42,6 +43,7 @@ from robot_app.evaluation.episodes import (  # noqa: E402
     REPORT_NAME,
     EvalReport,
     episode_seeds,
+    eval_file_names,
     evaluate_policy_checkpoint,
     evaluate_run,
     load_policy,
@@ -57,6 +59,7 @@ from robot_app.evaluation.video import (  # noqa: E402
 )
 
 __all__ = ["EVAL_DIR", "PLOT_NAME", "REPORT_NAME", "VIDEO_MP4_NAME", "VIDEO_NAME", "EvalReport",
-           "RenderError", "VideoInfo", "episode_seeds", "evaluate_policy_checkpoint",
+           "RenderError", "VideoInfo", "episode_seeds", "eval_file_names",
+           "evaluate_policy_checkpoint",
            "evaluate_run", "load_policy", "plot_learning_curves", "read_run_config",
            "record_episode_video"]

@@ -21,6 +21,18 @@ EVAL_DIR = "eval"
 REPORT_NAME = "eval.json"
 
 
+def eval_file_names(planner: str | None) -> tuple[str, str]:
+    """(report, video) file names in RUN/eval/ for the policy alone or through a planner.
+
+    A planner's evaluation gets its own files (eval_mppi.json, episode_mppi.gif), so that it
+    never replaces the plain check of the delivered policy, which `robot-app experiments
+    seeds` reads, nor the video the panel replays.
+    """
+    if not planner:
+        return REPORT_NAME, VIDEO_NAME
+    return f"eval_{planner}.json", f"episode_{planner}.gif"
+
+
 # --- 1. deterministic episodes -----------------------------------------------------------------
 
 
@@ -138,7 +150,8 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
     median_final_distance_m, success_rate, success_threshold_m, final_distances_m, ...; None
     when episodes is 0), "video" (the GIF's path or None), "video_mp4", "plot" (the PNG's path
     or None), "report" (the eval.json path), "video_info", "plot_info" and "notes". It is also
-    written to run_dir/eval/eval.json.
+    written to run_dir/eval/eval.json; through a planner, to eval_<planner>.json with the video
+    episode_<planner>.gif (eval_file_names), leaving the plain check and video as they were.
 
     episodes 0 with video=False plots the curves only, which works for a run without a policy
     checkpoint. Raises RunError (no such run, no checkpoint when episodes or video need it, no
@@ -148,6 +161,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
     check_planner(planner)
     mode, config, status = read_run_config(run_dir)
     out = run_dir / EVAL_DIR
+    report_name, video_name = eval_file_names(planner)
     notes: list[str] = []
     result: dict = {"run_dir": str(run_dir), "mode": mode, "task": config.get("task"),
                     "state": status.get("state", "unknown")}
@@ -166,7 +180,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
     out.mkdir(parents=True, exist_ok=True)
     result["video"] = result["video_mp4"] = result["video_info"] = None
     if video:
-        info = record_episode_video(run_dir, None, out / VIDEO_NAME, seed=seed,
+        info = record_episode_video(run_dir, None, out / video_name, seed=seed,
                                     checkpoint=checkpoint, planner=planner)
         result.update(video=info.path, video_mp4=info.mp4_path, video_info=info.to_dict())
         notes += info.notes
@@ -182,6 +196,6 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
                 raise  # the plot was all that was asked for
             notes.append(f"no plot: {exc}")
     result["notes"] = notes
-    result["report"] = str(out / REPORT_NAME)
-    write_json(out / REPORT_NAME, result)
+    result["report"] = str(out / report_name)
+    write_json(out / report_name, result)
     return json.loads(json.dumps(result, default=str))

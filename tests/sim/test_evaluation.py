@@ -331,6 +331,28 @@ def test_robot_app_eval_with_the_planner_says_so_and_refuses_a_run_without_a_mod
     assert code == 2 and "has no checkpoints/model.pt" in captured.err
 
 
+def test_a_planner_evaluation_has_its_own_report_and_leaves_the_plain_check_alone(planner_run,
+                                                                                  tmp_path):
+    import shutil
+
+    run = tmp_path / planner_run.name
+    shutil.copytree(planner_run, run)
+    shutil.rmtree(run / "eval", ignore_errors=True)
+    # The plain check of the delivered policy (eval/eval.json) is what `experiments seeds`
+    # counts and the panel's video is eval/episode.gif: a planner evaluation must not replace
+    # either.
+    plain = evaluate_run(run, episodes=2, video=False, plot=False)
+    planned = evaluate_run(run, episodes=2, video=True, plot=False, planner="mppi")
+    eval_dir = run / "eval"
+    assert Path(plain["report"]) == eval_dir / "eval.json"
+    assert Path(planned["report"]) == eval_dir / "eval_mppi.json"
+    assert Path(planned["video"]) == eval_dir / "episode_mppi.gif"
+    assert Path(planned["video"]).exists() and not (eval_dir / "episode.gif").exists()
+    kept = json.loads((eval_dir / "eval.json").read_text())
+    assert kept["planner"] == "" and kept["final_distances_m"] == plain["final_distances_m"]
+    assert json.loads((eval_dir / "eval_mppi.json").read_text())["planner"] == "mppi"
+
+
 @pytest.mark.parametrize("script, expect", [
     ("bench_planner.py", ["policy+mppi", "planning per period"]),
     ("diag_policy_end.py", ["members", "last actions"]),

@@ -189,6 +189,19 @@ def test_an_evaluation_passes_below_the_threshold_less_the_margin_and_old_record
         AsyncConfig(pass_margin=1.0)
 
 
+def test_the_end_of_run_summary_states_the_pass_bar_with_or_without_a_margin():
+    from robot_app.cli.learn import pass_bar
+
+    assert pass_bar(AsyncConfig(), 0.03) == (
+        "90% of 20 episodes below 0.024 m: the 0.03 m threshold less a 20% margin, and again "
+        "on a fresh set of as many")
+    # --pass-margin 0 is no "0% margin": the bar is the task's threshold itself
+    assert pass_bar(AsyncConfig(pass_margin=0.0, success_rate=0.95), 0.004) == (
+        "95% of 20 episodes below 0.004 m, the task's threshold (no margin), and again on a "
+        "fresh set of as many")
+    assert pass_bar(SequentialConfig(confirm_pass=False), 0.03).endswith("20% margin")
+
+
 # --- the policy checkpoint ------------------------------------------------------------------------
 
 
