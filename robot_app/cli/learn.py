@@ -16,7 +16,8 @@ from pathlib import Path
 _RUN_FIELDS = ("task", "mode", "algo", "runtime", "address", "backend", "calibration", "pacing",
                "time_scale", "budget_s", "trajectories", "data_workers", "eval_episodes",
                "learning_order", "collection_batch", "epochs", "policy_steps", "seed", "device",
-               "runs_dir", "reset", "pass_margin", "pass_rate", "obs_normalizer", "max_kl")
+               "runs_dir", "reset", "pass_margin", "pass_rate", "obs_normalizer", "max_kl",
+               "confirm_episodes")
 
 
 def run_request(args: argparse.Namespace):
@@ -121,8 +122,16 @@ def pass_bar(config, threshold_m: float) -> str:
               if config.pass_margin > 0 else ", the task's threshold (no margin)")
     return (f"{config.success_rate:.0%} of {config.eval_episodes} episodes below "
             f"{pass_distance(threshold_m, config.pass_margin):.4g} m{margin}"
-            + (", and again on a fresh set of as many" if getattr(config, "confirm_pass", False)
-               else ""))
+            + _confirmation(config))
+
+
+def _confirmation(config) -> str:
+    if not getattr(config, "confirm_pass", False):
+        return ""
+    n = getattr(config, "confirm_episodes", None)
+    if n is None or n == config.eval_episodes:
+        return ", and again on a fresh set of as many"
+    return f", and again on a fresh set of {n}"
 
 
 def _summary(run, p: dict) -> None:

@@ -89,6 +89,10 @@ def _add_run_command(commands) -> None:
     run.add_argument("--no-stop-on-success", action="store_true",
                      help="keep learning after an evaluation passes (the run still delivers "
                           "the policy that passed: checkpoints/success.pt)")
+    run.add_argument("--confirm-episodes", type=int, default=None, metavar="N",
+                     help="episodes of the confirmation set, run only after a first set passed "
+                          "(default: as many as --eval-episodes; at least 20); it must pass at "
+                          "--pass-rate too")
     run.add_argument("--no-confirm-pass", action="store_true",
                      help="count an evaluation that passes at once, without the second, fresh "
                           "set of episodes that must pass too (for ablations)")

@@ -55,6 +55,11 @@ class AsyncConfig(FrozenModel):
     # evaluations; the second set is not picked).
     confirm_pass: bool = True
     eval_episodes: int = Field(20, ge=0)  # per evaluation, on a simulated arm; 0: none
+    # The confirmation set's size (None: as many as eval_episodes). It runs only after a first
+    # set passed, so a larger one costs little CPU, and it is the unbiased estimate: 19 of 20
+    # then 47 of 50 passes a policy that truly does 88 % half as often as 19 + 19 of 20, and
+    # one at 96 % more often (telemetry.confirm_evaluation; docs/results.md 0.12).
+    confirm_episodes: int | None = Field(None, ge=20)
     # How the arm gets to each episode's start (MuJoCo; the CAN arm always moves): "physical", a
     # move (control.pd.JointMove) through the control loop and the safety layer, its robot
     # time counted as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick

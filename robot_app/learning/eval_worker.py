@@ -66,17 +66,17 @@ class EvalWorker:
                     continue
                 last = time.monotonic()
                 version, payload = got[0], PolicyPayload.from_params(got[1])
-                def episodes_of_fresh_seeds(payload=payload):
+                def episodes_of_fresh_seeds(n=config.eval_episodes, payload=payload):
                     return evaluate_deterministic(
-                        env, policy, payload.deployed,
-                        evaluation_seeds(rng, config.eval_episodes),
+                        env, policy, payload.deployed, evaluation_seeds(rng, n),
                         should_stop=self.ctx.should_stop)
 
                 episodes = episodes_of_fresh_seeds()
                 if episodes is None:
                     return  # stopped mid-episode
+                confirm_n = config.confirm_episodes or config.eval_episodes
                 confirmation = confirm_evaluation(
-                    episodes, episodes_of_fresh_seeds, pass_distance_m=bar,
+                    episodes, lambda: episodes_of_fresh_seeds(confirm_n), pass_distance_m=bar,
                     success_rate=config.success_rate, confirm=config.confirm_pass)
                 if confirmation is None:
                     return  # stopped mid-episode

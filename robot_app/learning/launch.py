@@ -43,7 +43,7 @@ OnRecord = Callable[[str, dict, object], None]  # (stream, record, progress)
 # nothing a caller asks for is silently ignored.
 _COMMON = {"mode", "task", "algo", "seed"}
 _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "stop_on_success",
-                       "reset", "pass_margin", "pass_rate", "confirm_pass",
+                       "reset", "pass_margin", "pass_rate", "confirm_pass", "confirm_episodes",
                        "epochs", "policy_steps", "device", "runs_dir", "tensorboard", "backend",
                        "obs_normalizer"}
 MODE_FIELDS: dict[str, set[str]] = {
@@ -85,6 +85,7 @@ class RunRequest(FrozenModel):
     # distance (None: the task file's pass_rate, 0.9 unless it asks for more). Stricter only: issue 16's reliable criterion is at least 90 %.
     pass_rate: float | None = Field(None, ge=0.9, le=1)
     confirm_pass: bool = True  # a pass needs a second, fresh evaluation set to pass too
+    confirm_episodes: int | None = Field(None, ge=20)  # that set's size (None: eval_episodes)
     reset: Literal["physical", "teleport"] = "physical"  # MuJoCo: how episodes start
     # what the policy's observation normaliser is fitted to (learning.normaliser; None: the
     # config's default)
@@ -281,6 +282,7 @@ def _async_config(request: RunRequest, task_ref: str):
     optional = {"pacing": request.pacing, "total_trajectories": request.trajectories,
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
                 "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
+                "confirm_episodes": request.confirm_episodes,
                 "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer,
                 "collection_batch": request.collection_batch,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
@@ -299,6 +301,7 @@ def _sequential_config(request: RunRequest, task_ref: str):
     optional = {"iterations": request.iterations, "rollouts_per_iteration": request.rollouts,
                 "max_epochs": request.epochs, "policy_steps": request.policy_steps,
                 "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes,
+                "confirm_episodes": request.confirm_episodes,
                 "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer}
     values.update({k: v for k, v in optional.items() if v is not None})
     values.update(_from_the_task(request, task_ref))

@@ -66,6 +66,7 @@ class SequentialConfig(FrozenModel):
     success_rate: float = Field(0.9, gt=0, le=1)  # as AsyncConfig's criterion
     pass_margin: float = Field(PASS_MARGIN, ge=0, lt=1)  # as AsyncConfig's
     confirm_pass: bool = True  # as AsyncConfig's
+    confirm_episodes: int | None = Field(None, ge=20)  # as AsyncConfig's
     eval_episodes: int = Field(20, ge=0)  # deterministic episodes after each iteration
     obs_normalizer: ObsNormalizer = "first_data"  # as AsyncConfig's
     # as AsyncConfig's: the trust region of MB-MPO and ME-TRPO (None: the improver's default)
@@ -259,13 +260,15 @@ class SequentialLearner:
         trained to act with), deterministically on the evaluation arm (None: no episodes)."""
         if self.eval_env is None:
             return None
-        def episodes_of_fresh_seeds():  # none of training's reset seeds
+        def episodes_of_fresh_seeds(n: int = self.config.eval_episodes):  # none of training's
             return evaluate_deterministic(self.eval_env, self.policy, self.deployed,
-                                          evaluation_seeds(self.rng, self.config.eval_episodes))
+                                          evaluation_seeds(self.rng, n))
 
         bar = pass_distance(self.task.success_threshold_m, self.config.pass_margin)
         episodes = episodes_of_fresh_seeds()
-        confirmation = confirm_evaluation(episodes, episodes_of_fresh_seeds, pass_distance_m=bar,
+        confirm_n = self.config.confirm_episodes or self.config.eval_episodes
+        confirmation = confirm_evaluation(episodes, lambda: episodes_of_fresh_seeds(confirm_n),
+                                          pass_distance_m=bar,
                                           success_rate=self.config.success_rate,
                                           confirm=self.config.confirm_pass)
         self.eval_time += (sum(e.steps for e in episodes) + sum(e.steps for e in confirmation)

@@ -209,9 +209,10 @@ def pass_distance(threshold_m: float, pass_margin: float = PASS_MARGIN) -> float
 
 def confirm_evaluation(first, more, *, pass_distance_m: float, success_rate: float,
                        confirm: bool = True):
-    """The confirmation set of an in-run evaluation: `more()` (another eval_episodes fresh
-    episodes of the same parameters, or None when stopped) when the first set passed and
-    confirm is on; () otherwise. None: stopped during the confirmation.
+    """The confirmation set of an in-run evaluation: `more()` (confirm_episodes, by default
+    another eval_episodes, fresh episodes of the same parameters, or None when stopped) when
+    the first set passed and confirm is on; () otherwise. None: stopped during the
+    confirmation.
 
     Why: a run evaluates every few seconds and stops at the first evaluation that passes, so
     it picks, among many evaluations of policies that are nearly there, the one that passed by

@@ -117,7 +117,7 @@ def passing_run(tmp_path_factory):
     # The budget is far beyond what the first evaluation needs on any CPU: the run must end
     # by its success, however slow the learning side is beside the arm.
     config = AsyncConfig(task=str(task), pacing="fast", robot_time_budget_s=1e5,
-                         eval_interval_s=0.1)
+                         eval_interval_s=0.1, confirm_episodes=30)
     run_dir.mkdir()
     write_run_config(run_dir, "async", config)  # as make_run does (eval reads it)
     progress = LocalRuntime(config, run_dir, tensorboard=False).run()
@@ -132,8 +132,9 @@ def test_a_passing_run_delivers_the_evaluated_parameters_and_status_names_them(p
     assert status["delivered_policy"] == "checkpoints/success.pt"
     evals = read_metrics(run_dir, "eval")
     passed = [row for row in evals if "success.pt" in str(row["saved"])]
-    # 20 episodes that passed, and the 20 fresh ones that confirmed them (confirm_evaluation)
-    assert len(passed) == 1 and int(passed[0]["episodes"]) == 40
+    # 20 episodes that passed, and the confirm_episodes = 30 fresh ones that confirmed them
+    # (confirm_evaluation; by default as many as the first set)
+    assert len(passed) == 1 and int(passed[0]["episodes"]) == 50
     _, info = load_policy(run_dir / "checkpoints" / SUCCESS_CHECKPOINT)
     assert info["version"] == int(passed[0]["policy_version"]) == status["delivered_policy_version"]
     assert info["evaluation"]["success_rate"] == status["delivered_success_rate"] == 1.0

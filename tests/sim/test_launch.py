@@ -84,6 +84,8 @@ def test_the_ray_runtime_is_built_for_runtime_ray_and_a_failed_build_leaves_no_f
     ({"mode": "sequential", "algo": "meppo", "max_kl": 0.05}, "meppo has none"),
     ({"algo": "meppo", "max_kl": 0.05}, "meppo has none"),
     ({"obs_normalizer": "running"}, "obs_normalizer"),
+    ({"confirm_episodes": 5}, "confirm_episodes"),
+    ({"mode": "gym", "task": "Reacher-v5", "confirm_episodes": 50}, "confirm_episodes"),
 ])
 def test_a_refused_request_raises_config_error_and_creates_no_folder(tmp_path, fields, message):
     runs = tmp_path / "runs"
@@ -140,15 +142,17 @@ def test_the_cli_and_the_panel_write_the_same_config_json_for_the_same_request(
 def test_the_normaliser_and_trust_region_options_reach_the_saved_config(tmp_path, mode):
     args = build_parser().parse_args(["run", "reach", "--mode", mode, "--obs-normalizer",
                                       "start_to_target", "--runs-dir", str(tmp_path),
-                                      "--max-kl", "0.05"])
+                                      "--max-kl", "0.05", "--confirm-episodes", "50"])
     saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
     assert saved["config"]["obs_normalizer"] == "start_to_target"
     assert saved["config"]["policy_max_kl"] == 0.05
+    assert saved["config"]["confirm_episodes"] == 50
     default = build_parser().parse_args(["run", "reach", "--mode", mode, "--runs-dir",
                                          str(tmp_path / "default")])
     saved = json.loads((make_run(run_request(default)).run_dir / "config.json").read_text())
     assert saved["config"]["obs_normalizer"] == "first_data"
     assert saved["config"]["policy_max_kl"] == 0.06  # tasks/reach.toml's
+    assert saved["config"]["confirm_episodes"] is None  # as many as eval_episodes
 
 
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):

@@ -200,6 +200,31 @@ def test_the_end_of_run_summary_states_the_pass_bar_with_or_without_a_margin():
         "95% of 20 episodes below 0.004 m, the task's threshold (no margin), and again on a "
         "fresh set of as many")
     assert pass_bar(SequentialConfig(confirm_pass=False), 0.03).endswith("20% margin")
+    assert pass_bar(AsyncConfig(confirm_episodes=50), 0.03).endswith("on a fresh set of 50")
+
+
+@pytest.mark.parametrize("config", [AsyncConfig, SequentialConfig])
+def test_a_confirmation_set_defaults_to_the_first_sets_size_and_has_at_least_20(config):
+    assert config().confirm_episodes is None  # as many as eval_episodes
+    assert config(confirm_episodes=50).confirm_episodes == 50
+    with pytest.raises(ValidationError, match="confirm_episodes"):
+        config(confirm_episodes=10)  # issue 16: an evaluation set has at least 20 episodes
+
+
+def test_a_sequential_evaluation_confirms_on_confirm_episodes_fresh_episodes():
+    from robot_app.learning.sequential import SequentialLearner
+    from robot_app.tasks import load_task
+
+    task = load_task("reach")
+    # every episode passes a 5 m bar, so the first set passes and the confirmation runs
+    easy = task.model_copy(update={"success_threshold_m": 5.0})
+    learner = SequentialLearner(SequentialConfig(eval_episodes=20, confirm_episodes=25,
+                                                 reset="teleport"), easy)
+    try:
+        record = learner.evaluate()
+    finally:
+        learner.close()
+    assert record.episodes == 45 and record.pass_rate == 1.0
 
 
 # --- the policy checkpoint ------------------------------------------------------------------------
