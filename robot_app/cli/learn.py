@@ -143,7 +143,8 @@ def _summary(run, p: dict) -> None:
     if p.get("quarantined"):
         print(f"{p['quarantined']} bad trajectories (NaN or a wrong shape) were set aside in "
               f"{run_dir / 'data' / 'quarantine'} (why: quarantine.jsonl there)")
-    bar = pass_bar(config, run.task.success_threshold_m)
+    threshold = run.task.success_threshold_m
+    bar = pass_bar(config, threshold)
     if p["success_robot_time_s"] == p["success_robot_time_s"]:
         print(f"evaluation success ({bar}) after {p['success_robot_time_s']:.1f} s "
               f"of training robot time")

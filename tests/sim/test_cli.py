@@ -120,6 +120,9 @@ def test_run_sequential_with_a_tiny_budget_writes_the_async_runs_metrics_streams
         in result.stdout
     progress_rows = [line for line in result.stdout.splitlines() if line.strip()[:1].isdigit()]
     assert len(progress_rows) == 4  # one per trajectory, as an async run prints them
+    # 4 trajectories cannot bring reach to 24 mm: the summary says what the pass needed
+    assert ("no evaluation passed (90% of 20 episodes below 0.024 m: the 0.03 m threshold less "
+            "a 20% margin, and again on a fresh set of as many; last: ") in result.stdout
     # The same streams as an async run (the panel's plots read them): one data row per
     # trajectory, model rows up to the second iteration's model, one policy row per iteration.
     data = read_metrics(run_dir, "data")
