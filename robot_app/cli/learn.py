@@ -128,10 +128,11 @@ def pass_bar(config, threshold_m: float) -> str:
 def _confirmation(config) -> str:
     if not getattr(config, "confirm_pass", False):
         return ""
-    n = getattr(config, "confirm_episodes", None)
-    if n is None or n == config.eval_episodes:
-        return ", and again on a fresh set of as many"
-    return f", and again on a fresh set of {n}"
+    from robot_app.learning.telemetry import confirmation_episodes
+
+    n = confirmation_episodes(config)
+    return (", and again on a fresh set of as many" if n == config.eval_episodes
+            else f", and again on a fresh set of {n}")
 
 
 def _summary(run, p: dict) -> None:

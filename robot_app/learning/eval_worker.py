@@ -24,7 +24,8 @@ from robot_app.learning.delivery import DeliveredPolicy
 from robot_app.learning.payloads import PolicyPayload
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import evaluate_deterministic
-from robot_app.learning.telemetry import EvalRecord, confirm_evaluation, pass_distance
+from robot_app.learning.telemetry import (EvalRecord, confirm_evaluation, confirmation_episodes,
+                                          pass_distance)
 from robot_app.types import N_JOINTS, OBS_DIM
 
 POLL_S = 0.05  # how often it looks for a new policy version
@@ -74,7 +75,7 @@ class EvalWorker:
                 episodes = episodes_of_fresh_seeds()
                 if episodes is None:
                     return  # stopped mid-episode
-                confirm_n = config.confirm_episodes or config.eval_episodes
+                confirm_n = confirmation_episodes(config)
                 confirmation = confirm_evaluation(
                     episodes, lambda: episodes_of_fresh_seeds(confirm_n), pass_distance_m=bar,
                     success_rate=config.success_rate, confirm=config.confirm_pass)

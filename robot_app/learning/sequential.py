@@ -44,8 +44,8 @@ from robot_app.learning.delivery import DeliveredPolicy
 from robot_app.learning.eval_worker import evaluation_seeds
 from robot_app.learning.normaliser import ObsNormalizer, policy_obs_stats
 from robot_app.learning.telemetry import (DataRecord, EvalRecord, ModelRecord, PolicyRecord,
-                                          PASS_MARGIN, confirm_evaluation, evaluation_passes,
-                                          pass_distance)
+                                          PASS_MARGIN, confirm_evaluation, confirmation_episodes,
+                                          evaluation_passes, pass_distance)
 from robot_app.tasks import Task, load_task
 from robot_app.types import N_JOINTS, OBS_DIM
 
@@ -266,7 +266,7 @@ class SequentialLearner:
 
         bar = pass_distance(self.task.success_threshold_m, self.config.pass_margin)
         episodes = episodes_of_fresh_seeds()
-        confirm_n = self.config.confirm_episodes or self.config.eval_episodes
+        confirm_n = confirmation_episodes(self.config)
         confirmation = confirm_evaluation(episodes, lambda: episodes_of_fresh_seeds(confirm_n),
                                           pass_distance_m=bar,
                                           success_rate=self.config.success_rate,

@@ -229,6 +229,12 @@ def confirm_evaluation(first, more, *, pass_distance_m: float, success_rate: flo
     return more()
 
 
+def confirmation_episodes(config) -> int:
+    """The size of a run's confirmation set: its confirm_episodes, else as many as the first
+    set (eval_episodes)."""
+    return config.confirm_episodes or config.eval_episodes
+
+
 def evaluation_passes(evaluation: dict, success_rate: float) -> bool:
     """Whether an "eval" record (EvalRecord fields) meets a run's criterion: at least
     success_rate of its episodes ended below the pass distance. A record of a run from before
