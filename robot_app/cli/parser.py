@@ -93,6 +93,11 @@ def _add_run_command(commands) -> None:
                      help="episodes of the confirmation set, run only after a first set passed "
                           "(default: as many as --eval-episodes; at least 20); it must pass at "
                           "--pass-rate too")
+    run.add_argument("--deploy-average", type=int, default=None, metavar="STEPS",
+                     help="async: evaluate and deliver the Polyak (exponential moving) average "
+                          "of the policy's versions, with a time constant of STEPS policy steps "
+                          "(at least 2), instead of the latest version; the arm still explores "
+                          "with the latest")
     run.add_argument("--no-confirm-pass", action="store_true",
                      help="count an evaluation that passes at once, without the second, fresh "
                           "set of episodes that must pass too (for ablations)")

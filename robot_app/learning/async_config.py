@@ -60,6 +60,12 @@ class AsyncConfig(FrozenModel):
     # then 47 of 50 passes a policy that truly does 88 % half as often as 19 + 19 of 20, and
     # one at 96 % more often (telemetry.confirm_evaluation; docs/results.md 0.12).
     confirm_episodes: int | None = Field(None, ge=20)
+    # What is deployed (evaluated, delivered, checkpointed as deployed_theta): the latest policy
+    # step's adaptation (None), or the Polyak average of those over the policy steps with this
+    # time constant, in steps (payloads.polyak_average). The data workers explore with the
+    # latest adaptations either way. An option for the insertion tasks' swing between versions
+    # (docs/results.md 0.12, 0.13); not the default until it is measured to help.
+    deploy_average_steps: int | None = Field(None, ge=2)
     # How the arm gets to each episode's start (MuJoCo; the CAN arm always moves): "physical", a
     # move (control.pd.JointMove) through the control loop and the safety layer, its robot
     # time counted as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick

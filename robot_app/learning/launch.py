@@ -48,7 +48,7 @@ _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "sto
                        "obs_normalizer"}
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
-                         "learning_order", "collection_batch", "max_kl"},
+                         "learning_order", "collection_batch", "max_kl", "deploy_average"},
     "sequential": _LEARNING | {"iterations", "rollouts", "max_kl"},
     "gym": _COMMON | {"env_steps", "rollouts", "epochs", "policy_steps", "eval_episodes",
                       "reward", "out"},
@@ -86,6 +86,9 @@ class RunRequest(FrozenModel):
     pass_rate: float | None = Field(None, ge=0.9, le=1)
     confirm_pass: bool = True  # a pass needs a second, fresh evaluation set to pass too
     confirm_episodes: int | None = Field(None, ge=20)  # that set's size (None: eval_episodes)
+    # async: deploy the Polyak average of the policy steps' adaptations, this many steps' time
+    # constant (AsyncConfig.deploy_average_steps; None: the latest step's)
+    deploy_average: int | None = Field(None, ge=2)
     reset: Literal["physical", "teleport"] = "physical"  # MuJoCo: how episodes start
     # what the policy's observation normaliser is fitted to (learning.normaliser; None: the
     # config's default)
@@ -285,6 +288,7 @@ def _async_config(request: RunRequest, task_ref: str):
                 "confirm_episodes": request.confirm_episodes,
                 "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer,
                 "collection_batch": request.collection_batch,
+                "deploy_average_steps": request.deploy_average,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
     values.update({k: v for k, v in optional.items() if v is not None})
     values.update(_from_the_task(request, task_ref))

@@ -79,19 +79,28 @@ class PolicyPayload:
     theta (P,) float64: the policy's flat parameters (GaussianMLPPolicy.get_flat_params).
     model_version: the model it was improved on; model_steps: policy steps taken on that model
     (in_order waits on it). adapted (K, P) float64: every member's adaptation, for an adapting
-    improver (MB-MPO; steps.member_params), else None.
+    improver (MB-MPO; steps.member_params), else None. averaged (P,) float64: with
+    deploy_average_steps, the Polyak average of the deployed parameters over the policy steps
+    (polyak_average), which is then what is deployed; else None.
     """
 
     theta: np.ndarray
     model_version: int
     model_steps: int = 0
     adapted: np.ndarray | None = None
+    averaged: np.ndarray | None = None
+
+    @property
+    def latest(self) -> np.ndarray:
+        """This step's own deployable parameters (steps.deploy): the mean of the members'
+        adaptations for MB-MPO, the policy itself otherwise."""
+        return self.adapted.mean(0) if self.adapted is not None else self.theta
 
     @property
     def deployed(self) -> np.ndarray:
-        """The flat parameters to act with outside training (steps.deploy): the mean of the
-        members' adaptations for MB-MPO, the policy itself otherwise."""
-        return self.adapted.mean(0) if self.adapted is not None else self.theta
+        """The flat parameters to act with outside training, which the evaluator measures and
+        a run delivers: the Polyak average where the run keeps one, else `latest`."""
+        return self.averaged if self.averaged is not None else self.latest
 
     def to_params(self) -> Params:
         params = {"theta": np.asarray(self.theta, np.float64),
@@ -99,22 +108,44 @@ class PolicyPayload:
                   "model_steps": np.array([self.model_steps], np.int64)}
         if self.adapted is not None:
             params["adapted"] = np.asarray(self.adapted, np.float64)
+        if self.averaged is not None:
+            params["averaged"] = np.asarray(self.averaged, np.float64)
         return params
 
     @classmethod
     def from_params(cls, params: Params) -> PolicyPayload:
         return cls(theta=params["theta"], model_version=int(params["model_version"][0]),
-                   model_steps=int(params["model_steps"][0]), adapted=params.get("adapted"))
+                   model_steps=int(params["model_steps"][0]), adapted=params.get("adapted"),
+                   averaged=params.get("averaged"))
 
     @classmethod
     def template(cls, config) -> Params:
         """Zeros in the layout of config's policy server (adapted rows only for an adapting
-        improver)."""
+        improver; the average only with deploy_average_steps)."""
         size = GaussianMLPPolicy(OBS_DIM, N_JOINTS).num_flat_params
         adapts = IMPROVERS[config.algo][1].adapts
+        averages = getattr(config, "deploy_average_steps", None) is not None
         return cls(theta=np.zeros(size), model_version=0,
                    adapted=np.zeros((config.dynamics.ensemble_size, size)) if adapts else None,
-                   ).to_params()
+                   averaged=np.zeros(size) if averages else None).to_params()
+
+
+def polyak_average(average: np.ndarray | None, latest: np.ndarray, steps: int) -> np.ndarray:
+    """The exponential moving average of the deployed parameters, one update per policy step:
+    average + (latest - average) / steps, so a step's weight decays with a time constant of
+    `steps` policy steps; the first update (average None) starts it at `latest`.
+
+    Why: on the insertion tasks consecutive versions, a few policy steps apart, move in and out
+    of the seating more than their evaluations' binomial noise explains (docs/results.md 0.12);
+    inside MB-MPO's trust region the versions are close, so their average is a policy too, one
+    that does not carry the last step's swing. The data workers still explore with the latest
+    adaptations: only what is evaluated, delivered and checkpointed as deployed is averaged.
+    """
+    if steps < 1:
+        raise ValueError(f"the Polyak average needs steps >= 1, not {steps}")
+    if average is None:
+        return np.array(latest, np.float64, copy=True)
+    return average + (np.asarray(latest, np.float64) - average) / steps
 
 
 def model_payload_template(config) -> Params:

@@ -24,6 +24,7 @@ checkpoint in the run folder.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import time
 
@@ -42,7 +43,7 @@ from robot_app.learning.dynamics import EnsembleTrainer
 from robot_app.learning.eval_worker import EvalWorker  # noqa: F401 (re-export)
 from robot_app.learning.improvers import make_improver
 from robot_app.learning.normaliser import policy_obs_stats
-from robot_app.learning.payloads import (ModelPayload, PolicyPayload,  # noqa: F401 (re-exports)
+from robot_app.learning.payloads import (ModelPayload, PolicyPayload, polyak_average,  # noqa: F401 (re-exports)
                                          deployed_theta, ensemble_of, model_payload_template,
                                          policy_payload_template)
 from robot_app.learning.policy import GaussianMLPPolicy
@@ -397,6 +398,9 @@ class PolicyWorker:
             model_steps += 1
             payload = PolicyPayload(theta=policy.get_flat_params(), model_version=model_version,
                                     model_steps=model_steps, adapted=adapted)
+            if config.deploy_average_steps is not None:  # what is deployed: the average
+                payload = dataclasses.replace(payload, averaged=polyak_average(
+                    self.deployed, payload.latest, config.deploy_average_steps))
             self.servers.policy.push(self.version, payload.to_params())  # push
             self.deployed = payload.deployed  # what the evaluator measures
             self.ctx.emit(*PolicyRecord(

@@ -86,6 +86,8 @@ def test_the_ray_runtime_is_built_for_runtime_ray_and_a_failed_build_leaves_no_f
     ({"obs_normalizer": "running"}, "obs_normalizer"),
     ({"confirm_episodes": 5}, "confirm_episodes"),
     ({"mode": "gym", "task": "Reacher-v5", "confirm_episodes": 50}, "confirm_episodes"),
+    ({"deploy_average": 1}, "deploy_average"),
+    ({"mode": "sequential", "deploy_average": 10}, "deploy_average"),
 ])
 def test_a_refused_request_raises_config_error_and_creates_no_folder(tmp_path, fields, message):
     runs = tmp_path / "runs"
@@ -153,6 +155,16 @@ def test_the_normaliser_and_trust_region_options_reach_the_saved_config(tmp_path
     assert saved["config"]["obs_normalizer"] == "first_data"
     assert saved["config"]["policy_max_kl"] == 0.06  # tasks/reach.toml's
     assert saved["config"]["confirm_episodes"] is None  # as many as eval_episodes
+
+
+def test_the_deploy_average_reaches_an_async_config_and_defaults_to_none(tmp_path):
+    args = build_parser().parse_args(["run", "reach", "--deploy-average", "10", "--runs-dir",
+                                      str(tmp_path)])
+    saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
+    assert saved["config"]["deploy_average_steps"] == 10
+    default = build_parser().parse_args(["run", "reach", "--runs-dir", str(tmp_path / "d")])
+    saved = json.loads((make_run(run_request(default)).run_dir / "config.json").read_text())
+    assert saved["config"]["deploy_average_steps"] is None  # the latest step's, as before
 
 
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):

@@ -17,7 +17,7 @@ from robot_app.learning.checkpoints import load_policy, save_policy
 from robot_app.learning.dynamics import DynamicsConfig
 from robot_app.learning.gym_learner import GymConfig
 from robot_app.learning.improvers import IMPROVERS, MBMPO, METRPO, make_improver
-from robot_app.learning.payloads import ModelPayload, PolicyPayload
+from robot_app.learning.payloads import ModelPayload, PolicyPayload, polyak_average
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.sequential import SequentialConfig
 from robot_app.learning.servers import ParamLayout, SharedParamServer, Trajectory
@@ -86,6 +86,32 @@ def test_the_policy_layout_carries_adaptations_only_for_an_adapting_improver():
     assert (payload.model_version, payload.model_steps) == (3, 2)
     np.testing.assert_array_equal(payload.deployed, [2.0, 2, 2, 2])  # the members' mean
     assert PolicyPayload(theta=theta, model_version=1).deployed is theta
+
+
+def test_with_an_average_the_deployed_parameters_are_the_average_and_survive_the_server():
+    config = AsyncConfig(algo="mbmpo", deploy_average_steps=4, **SMALL)
+    template = PolicyPayload.template(config)
+    assert template["averaged"].shape == template["theta"].shape
+    assert "averaged" not in PolicyPayload.template(AsyncConfig(algo="mbmpo", **SMALL))
+    theta, adapted = np.zeros(4), np.array([[1.0, 2, 3, 4], [3.0, 2, 1, 0]])
+    averaged = np.array([0.5, 0.5, 0.5, 0.5])
+    payload = PolicyPayload.from_params(PolicyPayload(
+        theta=theta, model_version=3, adapted=adapted, averaged=averaged).to_params())
+    np.testing.assert_array_equal(payload.deployed, averaged)  # evaluated and delivered
+    np.testing.assert_array_equal(payload.latest, [2.0, 2, 2, 2])  # the step's own
+
+
+def test_the_polyak_average_starts_at_the_first_version_and_decays_with_its_time_constant():
+    first = polyak_average(None, np.array([1.0, -1.0]), steps=4)
+    np.testing.assert_array_equal(first, [1.0, -1.0])
+    average = first
+    for _ in range(40):  # a step to a new constant version: 1 - (3/4)^n of the way there
+        average = polyak_average(average, np.array([5.0, 3.0]), steps=4)
+    np.testing.assert_allclose(average, [1.0, -1.0] + (1 - 0.75 ** 40) * np.array([4.0, 4.0]))
+    once = polyak_average(first, np.array([5.0, 3.0]), steps=4)
+    np.testing.assert_allclose(once, [2.0, 0.0])  # a quarter of the way
+    with pytest.raises(ValueError, match="steps >= 1"):
+        polyak_average(first, first, steps=0)
 
 
 def test_a_trajectory_is_built_with_keywords_only():
