@@ -43,9 +43,9 @@ from robot_app.learning.dynamics import EnsembleTrainer
 from robot_app.learning.eval_worker import EvalWorker  # noqa: F401 (re-export)
 from robot_app.learning.improvers import make_improver
 from robot_app.learning.normaliser import policy_obs_stats
-from robot_app.learning.payloads import (ModelPayload, PolicyPayload, polyak_average,  # noqa: F401 (re-exports)
+from robot_app.learning.payloads import (ModelPayload, PolicyPayload,  # noqa: F401 (re-exports)
                                          deployed_theta, ensemble_of, model_payload_template,
-                                         policy_payload_template)
+                                         policy_payload_template, polyak_average)
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.run_checks import quarantined
 from robot_app.learning.servers import Params, Trajectory, TrajectoryJournal
