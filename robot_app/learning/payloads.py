@@ -140,6 +140,8 @@ def polyak_average(average: np.ndarray | None, latest: np.ndarray, steps: int) -
     inside MB-MPO's trust region the versions are close, so their average is a policy too, one
     that does not carry the last step's swing. The data workers still explore with the latest
     adaptations: only what is evaluated, delivered and checkpointed as deployed is averaged.
+    Measured on lego (docs/results.md 0.13, 10 steps): it takes out the step-to-step swing but
+    not a slower drift over tens of seconds, and delivered no better; hence off by default.
     """
     if steps < 1:
         raise ValueError(f"the Polyak average needs steps >= 1, not {steps}")
