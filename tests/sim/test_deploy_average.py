@@ -31,6 +31,7 @@ def _start_states(n: int) -> np.ndarray:
 
 
 def test_the_deployed_parameters_are_the_polyak_average_of_the_versions(tmp_path):
+    torch.manual_seed(0)  # the ensemble's and the policy's initial weights: the same every run
     config = AsyncConfig(task="reach", algo="mbmpo", deploy_average_steps=STEPS,
                          start_states=8, checkpoint_interval_s=1e6,
                          dynamics=DynamicsConfig(ensemble_size=2, hidden_sizes=(16, 16)))
