@@ -1,6 +1,7 @@
 """Where a finished run's delivered policy stops, on the arm and in the run's own ensemble.
 
-    .venv/bin/python benchmarks/diag_policy_end.py RUN [RUN ...] [--episodes N] [--json FILE]
+    .venv/bin/python benchmarks/diag_policy_end.py RUN [RUN ...] [--episodes N] [--fk-points]
+        [--json FILE]
 
 For every run folder, `--episodes` deterministic episodes of the delivered policy on the MuJoCo
 arm (fast pacing, `robot-app eval`'s reset seeds), and the same policy closed-loop in each member
@@ -8,7 +9,11 @@ of the run's last ensemble (checkpoints/model.pt) from each episode's real first
 It prints, per episode: the final distance on the arm and in each member (mm), the distance at
 steps 10 and 20, the largest joint speed at the last step (rad/s), and the last three actions
 of the joint whose actions swing most (normalised; alternating signs mean the policy sits in a
-period-2 cycle of its own feedback). docs/results.md 0.10 has what it showed on reach.
+period-2 cycle of its own feedback). docs/results.md 0.10 has what it showed on reach, 0.14 on
+lego stacking. `--fk-points`: in the members, replace the 9 predicted point coordinates after
+every step with the Pinocchio forward kinematics of the 7 predicted joint angles (the state's
+points are that function of its joints on the arm), to see whether the members' error is in
+their points or in their joints.
 
 A diagnostic, not a speed benchmark: nothing in it depends on the CPU.
 """
@@ -27,18 +32,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from robot_app.env import PR2Env  # noqa: E402
 from robot_app.evaluation.run_policy import episode_seeds, load_policy  # noqa: E402
-from robot_app.kinematics import target_points  # noqa: E402
+from robot_app.kinematics import ArmKinematics, target_points  # noqa: E402
 from robot_app.learning.planner import run_ensemble  # noqa: E402
 from robot_app.learning.steps import evaluate_deterministic  # noqa: E402
 from robot_app.tasks import load_task  # noqa: E402
-from robot_app.types import POINTS_SLICE  # noqa: E402
+from robot_app.types import N_JOINTS, POINTS_SLICE  # noqa: E402
 
 
 @torch.no_grad()
 def imagined_final_mm(policy, ensemble, first_obs: np.ndarray, steps: int,
-                      target: np.ndarray) -> list[float]:
+                      target: np.ndarray, kinematics: ArmKinematics | None = None) -> list[float]:
     """The deterministic policy closed-loop for `steps` in each member from first_obs: the final
-    distance (mm) per member."""
+    distance (mm) per member. With `kinematics`, each step's points (m, base frame) are the
+    forward kinematics of the member's predicted joint angles (rad), not its predicted points."""
     k = ensemble.ensemble_size
     obs = torch.as_tensor(first_obs, dtype=torch.float32).expand(k, -1).clone()
     members = torch.arange(k)
@@ -46,10 +52,14 @@ def imagined_final_mm(policy, ensemble, first_obs: np.ndarray, steps: int,
         action = torch.as_tensor(np.clip(policy.act(obs.double().numpy(), deterministic=True),
                                          -1, 1), dtype=torch.float32)
         obs = ensemble.predict(obs, action, members)
+        if kinematics is not None:
+            joints = obs[:, :N_JOINTS].double().numpy()
+            obs[:, POINTS_SLICE] = torch.as_tensor(kinematics.fk_points(joints),
+                                                   dtype=torch.float32)
     return (np.linalg.norm(obs[:, POINTS_SLICE].double().numpy() - target, axis=1) * 1e3).tolist()
 
 
-def diagnose(run_dir: Path, episodes: int) -> dict:
+def diagnose(run_dir: Path, episodes: int, fk_points: bool = False) -> dict:
     policy, info = load_policy(run_dir)
     task = load_task(info["task"])
     target = target_points(task).reshape(-1)
@@ -59,6 +69,7 @@ def diagnose(run_dir: Path, episodes: int) -> dict:
     finally:
         env.close()
     ensemble = run_ensemble(run_dir)
+    kinematics = ArmKinematics.from_task(task) if fk_points else None
     rows = []
     for episode in played:
         d_mm = np.linalg.norm(episode.next_obs[:, POINTS_SLICE] - target, axis=1) * 1e3
@@ -67,11 +78,12 @@ def diagnose(run_dir: Path, episodes: int) -> dict:
         rows.append({
             "arm_final_mm": float(d_mm[-1]), "arm_mm_at_10_20": [float(d_mm[9]), float(d_mm[19])],
             "members_final_mm": imagined_final_mm(policy, ensemble, episode.obs[0],
-                                                  len(episode.obs), target),
+                                                  len(episode.obs), target, kinematics),
             "last_max_speed_rad_s": float(np.abs(episode.next_obs[-1, 7:14]).max()),
             "swinging_joint": task.joint_names[joint],
             "its_last_actions": [float(a) for a in last[:, joint]]})
     return {"run": str(run_dir), "task": task.name, "checkpoint": info["checkpoint"],
+            "members_points": "forward kinematics" if fk_points else "predicted",
             "episodes": rows}
 
 
@@ -79,6 +91,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--fk-points", action="store_true",
+                        help="the members' points from forward kinematics of their joints")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     if args.episodes < 1:
@@ -86,9 +100,10 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     results = []
     for run in args.runs:
-        result = diagnose(run, args.episodes)
+        result = diagnose(run, args.episodes, args.fk_points)
         results.append(result)
-        print(f"{result['task']} {run.name} ({Path(result['checkpoint']).name}):")
+        print(f"{result['task']} {run.name} ({Path(result['checkpoint']).name}; members' "
+              f"points {result['members_points']}):")
         for e in result["episodes"]:
             members = ", ".join(f"{m:.1f}" for m in e["members_final_mm"])
             actions = ", ".join(f"{a:+.2f}" for a in e["its_last_actions"])

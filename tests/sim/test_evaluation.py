@@ -372,3 +372,40 @@ def test_the_planner_benchmark_and_the_end_diagnostic_run_on_a_real_run_folder(
         assert len(result["policy+mppi"]["final_distances_m"]) == 1
     else:
         assert len(result["episodes"][0]["members_final_mm"]) == 2  # the fixture's 2 members
+
+
+def test_the_end_diagnostic_can_take_the_members_points_from_forward_kinematics(planner_run):
+    """diag_policy_end.py --fk-points: after each imagined step the 9 point coordinates are the
+    Pinocchio forward kinematics of the member's predicted joint angles, not its own points."""
+    import importlib.util
+
+    from robot_app.env import PR2Env
+    from robot_app.evaluation.run_policy import load_policy
+    from robot_app.kinematics import ArmKinematics, target_points
+    from robot_app.learning.planner import run_ensemble
+    from robot_app.types import POINTS_SLICE
+
+    spec = importlib.util.spec_from_file_location("diag_policy_end",
+                                                  REPO / "benchmarks" / "diag_policy_end.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    policy, _ = load_policy(planner_run)
+    ensemble, kinematics = run_ensemble(planner_run), ArmKinematics.from_task(TASK)
+    target = target_points(TASK).reshape(-1)
+    env = PR2Env(TASK, pacing="fast", reset_mode="teleport")
+    try:
+        obs0, _ = env.reset(seed=0)  # a real start state (rad, rad/s, m)
+    finally:
+        env.close()
+    with torch.no_grad():  # one step by hand: the members' prediction, then FK of its joints
+        obs = torch.as_tensor(obs0, dtype=torch.float32).expand(2, -1).clone()
+        action = torch.as_tensor(np.clip(policy.act(obs.double().numpy(), deterministic=True),
+                                         -1, 1), dtype=torch.float32)
+        predicted = ensemble.predict(obs, action, torch.arange(2)).double().numpy()
+    own = np.linalg.norm(predicted[:, POINTS_SLICE] - target, axis=1) * 1e3
+    from_fk = np.linalg.norm(kinematics.fk_points(predicted[:, :7]) - target, axis=1) * 1e3
+    assert not np.allclose(own, from_fk, atol=0.1)  # the two differ, so the check can fail
+    assert diag.imagined_final_mm(policy, ensemble, obs0, 1, target) == pytest.approx(
+        own.tolist(), abs=1e-3)
+    assert diag.imagined_final_mm(policy, ensemble, obs0, 1, target, kinematics) == \
+        pytest.approx(from_fk.tolist(), abs=1e-3)
