@@ -146,9 +146,11 @@ class EvalRecord(_Record):
     training robot time, trajectories and env steps that policy had. success_rate in [0, 1]:
     the fraction of episodes that ended below the task's threshold; pass_rate: below the pass
     distance (the threshold less the run's pass margin; see evaluation_passes); final_distance_m:
-    the median; episode_return: the mean; episodes: how many (twice eval_episodes when a pass
-    was confirmed on a second set: then pass_rate is the lower of the two sets' rates, so each
-    set passes on its own; confirm_evaluation). saved: the checkpoints these exact
+    the median; episode_return: the mean; episodes: how many (eval_episodes plus the
+    confirmation set's confirmation_episodes when the first set passed and a second, fresh set
+    was run: then success_rate, final_distance_m and episode_return cover both sets, and
+    pass_rate is the lower of the two sets' rates, so each set passes on its own;
+    confirm_evaluation). saved: the checkpoints these exact
     parameters were saved as ("success.pt", "best.pt", both joined by "+", or "";
     robot_app.learning.delivery)."""
 
