@@ -1,7 +1,7 @@
 """The servers: the only channel between the asynchronous workers.
 
     data   = LocalDataServer(ctx, journal)     # DataWorkers push trajectories, a ModelWorker pulls
-    data.push(trajectory)                      # journaled to disk first, then queued
+    data.push(trajectory)                      # journaled to disk first, then a notice queued
     new = data.pull_all()                      # every pending trajectory, oldest first ([] if none)
 
     models = SharedParamServer(ctx, layout, path)  # versioned; latest wins; fixed memory
@@ -11,8 +11,9 @@
 Parameters cross processes through one fixed-size memory-mapped block per server (a file in the
 run folder, so a killed run leaves no shared-memory segment behind): a push copies the arrays in
 under a lock, a pull copies them out only when the version is newer than the puller's. Nothing
-is pickled per pull. Trajectories are data, not models: they travel through a queue, after the
-journal has written them to the run folder, so a collected trajectory is never lost to a crash.
+is pickled per pull. Trajectories are data, not models: the journal writes each one to the run
+folder, so a collected trajectory is never lost to a crash, and a queue carries only its notice
+(worker, seq), from which the puller reads the journal file.
 
 The Ray runtime (robot_app.learning.runtime.ray_runtime) serves the same interfaces from actors.
 """
@@ -121,6 +122,17 @@ class TrajectoryJournal:
             os.close(folder)
         return path
 
+    def read(self, worker: int, seq: int) -> Trajectory:
+        """The trajectory (worker, seq) from its file (ServerError naming the file if it is
+        missing or unreadable)."""
+        path = self.path_for(worker, seq)
+        try:
+            with np.load(path) as arrays:
+                return Trajectory.from_arrays(arrays)
+        except Exception as exc:  # a complete file never fails; say which one did
+            raise ServerError(f"journal file {path} is missing or unreadable ({exc}); the run "
+                              f"folder's data/ must not be changed while the run is going") from exc
+
     def load_all(self) -> list[Trajectory]:
         """Every complete trajectory, in collection order (by end time, then worker, seq)."""
         found = []
@@ -174,7 +186,15 @@ class DataCounts:
 
 
 class LocalDataServer:
-    """Trajectories through a multiprocessing queue, journaled before they are queued.
+    """Trajectories journaled to disk, their notices (worker, seq) through a multiprocessing
+    queue; the puller reads each noticed trajectory from the journal.
+
+    Why notices and not the trajectories: a pusher exits without waiting for its queue's feeder
+    thread (`release`: the puller may be gone), and a feeder stopped part-way through a message
+    larger than the pipe's free space (a 50-step trajectory is about 22 kB, the pipe holds 64
+    kB) leaves half a message that blocks the puller's next read forever. That hung the model
+    worker of a fast-paced run whose collection outran its start. A notice is a few dozen bytes,
+    under PIPE_BUF (4 kB), so the pipe takes it whole or not at all.
 
     ctx: the workers' multiprocessing context (runtime.local.worker_context); journal: where
     pushes are written. Counters live in shared values so every process sees the same totals.
@@ -205,17 +225,21 @@ class LocalDataServer:
             self._pushed.value += 1
             self._t_pushed.value += trajectory.steps
             self._robot_time.value += trajectory.robot_time_s
-        self._queue.put(trajectory)
+        self._queue.put((int(trajectory.worker), int(trajectory.seq)))
 
     def pull_all(self, wait_s: float = 0.0) -> list[Trajectory]:
         """Everything pending, oldest first; waits up to wait_s for the first one."""
-        got: list[Trajectory] = []
+        notices: list[tuple[int, int]] = []
         try:
-            got.append(self._queue.get(timeout=wait_s) if wait_s > 0 else self._queue.get_nowait())
+            notices.append(self._queue.get(timeout=wait_s) if wait_s > 0
+                           else self._queue.get_nowait())
             while True:
-                got.append(self._queue.get_nowait())
+                notices.append(self._queue.get_nowait())
         except queue.Empty:
             pass
+        if self._journal is None:
+            self._journal = TrajectoryJournal(self._journal_folder)
+        got = [self._journal.read(worker, seq) for worker, seq in notices]
         if got:
             with self._lock:
                 self._pulled.value += len(got)
@@ -227,10 +251,22 @@ class LocalDataServer:
             return DataCounts(self._pushed.value, self._pulled.value, self._t_pushed.value,
                               self._t_pulled.value, self._robot_time.value)
 
+    RELEASE_FLUSH_S = 5.0  # how long a pusher's exit waits for its notices to reach the pipe
+
     def release(self) -> None:
-        """In a pushing process at exit: do not wait for unpulled trajectories to be read (they
-        are in the journal, which is what a resume reads)."""
-        self._queue.cancel_join_thread()
+        """In a pushing process at exit: hand the pending notices to the pipe, waiting at most
+        RELEASE_FLUSH_S, and never for them to be read. Notices are small, so the pipe takes
+        them at once unless its reader has stopped reading some thousand notices ago; then
+        they are dropped, and the trajectories stay in the journal (which the model worker's
+        final drain and a resume read)."""
+        import threading
+
+        self._queue.close()  # no more puts: the feeder thread writes what it holds, then ends
+        flusher = threading.Thread(target=self._queue.join_thread, daemon=True)
+        flusher.start()
+        flusher.join(self.RELEASE_FLUSH_S)
+        if flusher.is_alive():
+            self._queue.cancel_join_thread()  # exit without it; the journal has everything
 
     def close(self) -> None:
         self._queue.close()

@@ -125,6 +125,49 @@ def test_the_data_server_journals_every_push_and_moves_all_pending_to_the_puller
     data.close()
 
 
+def _push_and_leave(data, count: int, steps: int) -> None:
+    """A data worker's life in short: push, release the queue (as runtime.local does), exit."""
+    for seq in range(count):
+        data.push(trajectory(0, seq, steps=steps, end=float(seq)))
+    data.release()
+
+
+def test_a_pusher_that_exits_before_its_trajectories_are_read_never_blocks_the_puller(tmp_path):
+    # 12 lego-sized trajectories (50 steps, about 22 kB each) are far more than a pipe holds
+    # (64 kB): the pusher exits with its queue's feeder part-way through. When trajectories
+    # went through the queue, that left half a message in the pipe and the puller's next read
+    # blocked forever (a fast-paced run's model worker hung at its stop).
+    import threading
+
+    data = LocalDataServer(CTX, TrajectoryJournal(tmp_path / "data"))
+    pusher = CTX.Process(target=_push_and_leave, args=(data, 12, 50))
+    pusher.start()
+    pusher.join(60)
+    assert pusher.exitcode == 0
+    got: list = []
+
+    def pull() -> None:
+        while len(got) < 12:
+            got.extend(data.pull_all(wait_s=1.0))
+
+    puller = threading.Thread(target=pull, daemon=True)
+    puller.start()
+    puller.join(30)
+    assert not puller.is_alive(), f"the puller blocked after {len(got)} of 12 trajectories"
+    assert [t.seq for t in got] == list(range(12))
+    assert np.array_equal(got[5].obs, trajectory(0, 5, steps=50, end=5.0).obs)
+    assert data.counts().pulled == 12
+
+
+def test_a_noticed_trajectory_missing_from_the_journal_is_named_in_the_error(tmp_path):
+    data = LocalDataServer(CTX, TrajectoryJournal(tmp_path / "data"))
+    data.push(trajectory(0, 0))
+    (tmp_path / "data" / "traj-w00-000000.npz").unlink()
+    with pytest.raises(ServerError, match="traj-w00-000000.npz"):
+        data.pull_all(wait_s=5.0)
+    data.close()
+
+
 def test_the_journal_round_trips_trajectories_in_collection_order(tmp_path):
     journal = TrajectoryJournal(tmp_path)
     journal.append(trajectory(1, 0, end=2.0))
