@@ -117,6 +117,12 @@ def _add_run_command(commands) -> None:
                      help="MB-MPO and ME-TRPO (async or sequential): the trust region, the "
                           "mean KL a policy step may reach (default: the task file's "
                           "mbmpo_max_kl for MB-MPO, else MB-MPO 0.03, ME-TRPO 0.01)")
+    run.add_argument("--model-motion-scale", type=_positive_float, default=None, metavar="M",
+                     help="async: weigh each transition in the dynamics model's loss by 1 / "
+                          "(|dp|^2 + M^2), dp the object points' motion over the step (m), so "
+                          "the ensemble fits the small motions in contact (the insertion "
+                          "tasks) at the cost of the large ones (default: every transition "
+                          "weighs the same; docs/results.md 0.15)")
     run.add_argument("--collection-batch", type=_positive_int, default=None,
                      help="async: the arm takes a new policy at most every N trajectories "
                           "(default 1, the latest before each one)")

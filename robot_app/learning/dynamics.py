@@ -40,7 +40,7 @@ from robot_app import cpu
 from robot_app.config import FrozenModel, PositiveFloat
 from robot_app.errors import ConfigError, RobotAppError, ShapeError
 from robot_app.learning.buffer import TransitionBuffer
-from robot_app.types import N_JOINTS, OBS_DIM
+from robot_app.types import N_JOINTS, OBS_DIM, POINTS_SLICE
 
 
 class DynamicsError(RobotAppError, RuntimeError):
@@ -93,6 +93,15 @@ class DynamicsConfig(FrozenModel):
     emulated and far slower than float32. device: "auto" picks CUDA when present. compile:
     torch.compile the training step (tens of seconds the first time). seed: weights and
     shuffles.
+
+    motion_weight_scale_m (m, None: every transition weighs the same): weight each transition's
+    squared error, in training and in the early-stopping validation loss, by 1 / (|dp|^2 + m0^2)
+    with dp the 9-vector motion of the three object points over the step (m, base frame) and
+    m0 this scale; the weights of each split are rescaled to mean 1. On the insertion tasks a
+    step in contact moves the points about 1 mm and one out of it 25-40 mm, and with uniform
+    weights a fresh ensemble predicts the contact steps worse than "no motion" (held-out error
+    1.1-1.25x the motion on lego); with m0 = 2 mm, 0.77-0.80x, for twice the error out of
+    contact (docs/results.md 0.15). Needs the PR2 state layout (robot_app.types).
     """
 
     ensemble_size: PositiveInt = 5
@@ -108,6 +117,7 @@ class DynamicsConfig(FrozenModel):
     device: Literal["cpu", "cuda", "auto"] = "cpu"
     compile: bool = False
     seed: int = 0
+    motion_weight_scale_m: PositiveFloat | None = None
 
     @model_validator(mode="after")
     def _bf16_only_where_native(self):
@@ -282,6 +292,10 @@ class EnsembleTrainer:
         except (RuntimeError, ValueError):
             self.optimizer = torch.optim.Adam(params, config.learning_rate,
                                               weight_decay=config.weight_decay)
+        if config.motion_weight_scale_m is not None and obs_dim != OBS_DIM:
+            raise ConfigError(f"motion_weight_scale_m weighs transitions by the motion of the PR2 "
+                              f"state's object points; this model's state has {obs_dim} "
+                              f"features, not {OBS_DIM}: leave motion_weight_scale_m unset")
         self._loss = torch.compile(self._batch_loss) if config.compile else self._batch_loss
         k = config.ensemble_size
         self.ema = np.full(k, np.nan)
@@ -291,6 +305,9 @@ class EnsembleTrainer:
         self._epochs_on_data = 0
         self._train: tuple[torch.Tensor, torch.Tensor] | None = None
         self._val: tuple[torch.Tensor, torch.Tensor] | None = None
+        # per-transition loss weights (N,), mean 1, of each split; None: uniform
+        self._train_weights: torch.Tensor | None = None
+        self._val_weights: torch.Tensor | None = None
 
     @property
     def all_stopped(self) -> bool:
@@ -312,6 +329,7 @@ class EnsembleTrainer:
         self.model.delta_normalizer.fit(nxt - obs)
         self._train = self._normalised(obs, act, nxt)
         self._val = self._normalised(*(torch.as_tensor(a, device=self.device) for a in val))
+        self._train_weights, self._val_weights = self._weights(train), self._weights(val)
         self.ema[:] = np.nan
         self.stopped[:] = False
         self._epochs_on_data = 0
@@ -333,9 +351,11 @@ class EnsembleTrainer:
         mask = torch.as_tensor(~self.stopped, dtype=torch.float32, device=self.device)
         x_all, y_all = self._train
         self.model.train()
+        weights = self._train_weights
         for rows in self._epoch_rows(x_all.shape[0]):
             self.optimizer.zero_grad(set_to_none=True)
-            self._loss(x_all[rows], y_all[rows], mask).backward()
+            row_weights = None if weights is None else weights[rows]
+            self._loss(x_all[rows], y_all[rows], mask, row_weights).backward()
             self.optimizer.step()
         self._restore_stopped(frozen)
         losses = self.validation_losses()
@@ -349,14 +369,19 @@ class EnsembleTrainer:
     @torch.no_grad()
     def validation_losses(self, chunk: int = 8192) -> np.ndarray:
         """(K,) MSE of each member on the validation split, normalised delta space, computed at
-        the precision predict uses (bf16 autocast when configured)."""
+        the precision predict uses (bf16 autocast when configured); weighted as in training
+        when motion_weight_scale_m is set."""
         x_val, y_val = self._val
+        weights = self._val_weights
         self.model.eval()
         total = torch.zeros(self.config.ensemble_size, dtype=torch.float64, device=self.device)
         for start in range(0, x_val.shape[0], chunk):
             x, y = x_val[start:start + chunk], y_val[start:start + chunk]
             z = self.model._run(x.unsqueeze(0).expand(self.config.ensemble_size, -1, -1))
-            total += ((z - y) ** 2).sum(dim=(1, 2), dtype=torch.float64)
+            squared = ((z - y) ** 2).sum(dim=2, dtype=torch.float64)  # (K, rows)
+            if weights is not None:
+                squared = squared * weights[start:start + chunk].double()
+            total += squared.sum(dim=1)
         losses = (total / y_val.numel()).cpu().numpy()
         if not np.isfinite(losses).all():
             raise DynamicsError(f"validation loss is not finite for members "
@@ -401,12 +426,28 @@ class EnsembleTrainer:
         x = self.model.input_normalizer.normalize(torch.cat([obs, act], 1))
         return x.contiguous(), self.model.delta_normalizer.normalize(nxt - obs).contiguous()
 
-    def _batch_loss(self, x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """Sum over members of mask_k * MSE_k; members share no weights, so each one's gradient
-        comes from its own term only. x (K, B, in), y (K, B, out), mask (K,)."""
+    def _weights(self, arrays) -> torch.Tensor | None:
+        """The split's loss weights (N,), mean 1 (DynamicsConfig.motion_weight_scale_m), or None
+        for uniform weights."""
+        scale = self.config.motion_weight_scale_m
+        if scale is None:
+            return None
+        obs, _, nxt = arrays
+        motion = np.linalg.norm(nxt[:, POINTS_SLICE] - obs[:, POINTS_SLICE], axis=1)  # m
+        weights = 1.0 / (motion ** 2 + scale ** 2)
+        return torch.as_tensor(weights / weights.mean(), dtype=torch.float32, device=self.device)
+
+    def _batch_loss(self, x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor,
+                    weights: torch.Tensor | None = None) -> torch.Tensor:
+        """Sum over members of mask_k * MSE_k (each row's squared error times its weight when
+        weights (K, B) are given); members share no weights, so each one's gradient comes from
+        its own term only. x (K, B, in), y (K, B, out), mask (K,)."""
         with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.config.bf16):
             z = self.model(x)
-        return (((z.float() - y) ** 2).mean(dim=(1, 2)) * mask).sum()
+        squared = ((z.float() - y) ** 2).mean(dim=2)  # (K, B)
+        if weights is not None:
+            squared = squared * weights
+        return (squared.mean(dim=1) * mask).sum()
 
     def _epoch_rows(self, n: int):
         """Per step, the (K, B) training rows of every member: each member its own permutation

@@ -48,7 +48,8 @@ _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "sto
                        "obs_normalizer"}
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
-                         "learning_order", "collection_batch", "max_kl", "deploy_average"},
+                         "learning_order", "collection_batch", "max_kl", "deploy_average",
+                         "model_motion_scale"},
     "sequential": _LEARNING | {"iterations", "rollouts", "max_kl"},
     "gym": _COMMON | {"env_steps", "rollouts", "epochs", "policy_steps", "eval_episodes",
                       "reward", "out"},
@@ -98,6 +99,10 @@ class RunRequest(FrozenModel):
     # the trust region (mean KL per policy step) of MB-MPO and ME-TRPO (None: the task file's
     # mbmpo_max_kl for MB-MPO, else the improver's default, MB-MPO 0.03, ME-TRPO 0.01)
     max_kl: float | None = Field(None, gt=0, le=1)
+    # async: weigh each transition in the model's loss by 1 / (|dp|^2 + m0^2), dp the object
+    # points' motion over the step, m0 this (m; DynamicsConfig.motion_weight_scale_m; None:
+    # every transition weighs the same)
+    model_motion_scale: float | None = Field(None, gt=0, le=1)
     iterations: int | None = Field(None, gt=0)  # sequential: at most this many rounds
     rollouts: int | None = Field(None, gt=0)  # sequential, gym: N rollouts per round
     epochs: int | None = Field(None, gt=0)  # E: model epochs per fit (async: in_order only)
@@ -291,6 +296,8 @@ def _async_config(request: RunRequest, task_ref: str):
                 "deploy_average_steps": request.deploy_average,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
     values.update({k: v for k, v in optional.items() if v is not None})
+    if request.model_motion_scale is not None:
+        values["dynamics"] = {"motion_weight_scale_m": request.model_motion_scale}
     values.update(_from_the_task(request, task_ref))
     return validate_model(AsyncConfig, values, "run request")
 

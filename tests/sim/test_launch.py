@@ -88,6 +88,8 @@ def test_the_ray_runtime_is_built_for_runtime_ray_and_a_failed_build_leaves_no_f
     ({"mode": "gym", "task": "Reacher-v5", "confirm_episodes": 50}, "confirm_episodes"),
     ({"deploy_average": 1}, "deploy_average"),
     ({"mode": "sequential", "deploy_average": 10}, "deploy_average"),
+    ({"model_motion_scale": 0}, "model_motion_scale"),
+    ({"mode": "sequential", "model_motion_scale": 0.002}, "model_motion_scale"),
 ])
 def test_a_refused_request_raises_config_error_and_creates_no_folder(tmp_path, fields, message):
     runs = tmp_path / "runs"
@@ -165,6 +167,18 @@ def test_the_deploy_average_reaches_an_async_config_and_defaults_to_none(tmp_pat
     default = build_parser().parse_args(["run", "reach", "--runs-dir", str(tmp_path / "d")])
     saved = json.loads((make_run(run_request(default)).run_dir / "config.json").read_text())
     assert saved["config"]["deploy_average_steps"] is None  # the latest step's, as before
+
+
+def test_the_model_motion_scale_reaches_the_run_s_dynamics_config_and_defaults_to_none(tmp_path):
+    args = build_parser().parse_args(["run", "lego_stacking", "--model-motion-scale", "0.002",
+                                      "--seed", "3", "--runs-dir", str(tmp_path)])
+    saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
+    assert saved["config"]["dynamics"]["motion_weight_scale_m"] == 0.002
+    assert saved["config"]["dynamics"]["seed"] == 3  # the ensemble's seed still follows the run's
+    default = build_parser().parse_args(["run", "lego_stacking", "--runs-dir",
+                                         str(tmp_path / "d")])
+    saved = json.loads((make_run(run_request(default)).run_dir / "config.json").read_text())
+    assert saved["config"]["dynamics"]["motion_weight_scale_m"] is None  # uniform, as before
 
 
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):

@@ -19,7 +19,7 @@ from robot_app.learning.dynamics import (
     EnsembleTrainer,
     Normalizer,
 )
-from robot_app.types import N_JOINTS, OBS_DIM
+from robot_app.types import N_JOINTS, OBS_DIM, POINTS_SLICE
 
 SMALL = dict(hidden_sizes=(64, 64), batch_size=128)
 
@@ -364,3 +364,88 @@ def test_the_compiled_training_step_learns_like_the_eager_one(request):
         for _ in range(3):
             losses[compiled] = trainer.fit_one_epoch()
     np.testing.assert_allclose(losses[True], losses[False], rtol=1e-3)
+
+
+def moving_points(steps_m: np.ndarray, seed: int = 0):
+    """Transitions whose object points (the 9 point coordinates) move by steps_m[i] (m) in
+    transition i; joints and velocities random."""
+    rng = np.random.default_rng(seed)
+    n = len(steps_m)
+    obs = rng.normal(size=(n, OBS_DIM))
+    direction = rng.normal(size=(n, 9))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    nxt = obs + 0.01 * rng.normal(size=(n, OBS_DIM))
+    nxt[:, POINTS_SLICE] = obs[:, POINTS_SLICE] + steps_m[:, None] * direction
+    return obs, rng.uniform(-1, 1, (n, N_JOINTS)), nxt
+
+
+def test_motion_weights_favour_the_small_steps_and_average_one():
+    steps = np.array([0.001, 0.001, 0.030, 0.030])  # two steps in contact, two in free motion
+    buffer = TransitionBuffer(100, validation_fraction=0.5, seed=0)
+    for i in range(0, 100, 4):  # enough rows that both splits hold both kinds
+        buffer.add(*moving_points(steps, seed=i))
+    trainer = EnsembleTrainer(DynamicsConfig(**SMALL, motion_weight_scale_m=0.002))
+    trainer.set_data(buffer)
+    for weights, (obs, _, nxt) in ((trainer._train_weights, buffer.train_arrays()),
+                                   (trainer._val_weights, buffer.validation_arrays())):
+        motion = np.linalg.norm(nxt[:, POINTS_SLICE] - obs[:, POINTS_SLICE], axis=1)
+        weights = weights.numpy()
+        assert weights.mean() == pytest.approx(1.0, rel=1e-5)
+        small, large = weights[motion < 0.005], weights[motion > 0.02]
+        # 1 / (d^2 + m0^2): (0.030^2 + 0.002^2) / (0.001^2 + 0.002^2) = 180.8
+        assert small.min() / large.max() == pytest.approx(180.8, rel=1e-3)
+    uniform = EnsembleTrainer(DynamicsConfig(**SMALL))
+    uniform.set_data(buffer)
+    assert uniform._train_weights is None and uniform._val_weights is None
+
+
+def test_the_weighted_validation_loss_is_the_weighted_mean_squared_error():
+    buffer = TransitionBuffer(400, validation_fraction=0.5, seed=0)
+    buffer.add(*moving_points(np.random.default_rng(1).uniform(0.0005, 0.04, 400)))
+    trainer = EnsembleTrainer(DynamicsConfig(**SMALL, motion_weight_scale_m=0.002))
+    trainer.set_data(buffer)
+    x, y = trainer._val
+    with torch.no_grad():
+        z = trainer.model(x.unsqueeze(0).expand(5, -1, -1))
+    per_row = ((z - y) ** 2).mean(dim=2).double()  # (K, rows)
+    expected = (per_row * trainer._val_weights.double()).mean(dim=1).numpy()
+    np.testing.assert_allclose(trainer.validation_losses(), expected, rtol=1e-5)
+
+
+def test_motion_weighting_fits_the_small_steps_better_than_uniform_weights():
+    # Points that move 1 mm (contact-like: where the first feature is positive) or 30 mm (free)
+    # per step, the motion's direction a fixed function of the inputs: at equal epochs the
+    # weighted fit predicts the small steps more closely than the uniform one, as on lego's
+    # contact steps (docs/results.md 0.15).
+    rng = np.random.default_rng(0)
+    n = 3000
+    obs, act = rng.normal(size=(n, OBS_DIM)), rng.uniform(-1, 1, (n, N_JOINTS))
+    a = rng.normal(size=(OBS_DIM + N_JOINTS, 9)) / 5
+    direction = np.tanh(np.concatenate([obs, act], 1) @ a)
+    steps = np.where(obs[:, 0] > 0, 0.001, 0.030)
+    nxt = obs.copy()
+    nxt[:, POINTS_SLICE] += steps[:, None] * direction
+    buffer = TransitionBuffer(n, validation_fraction=0.2, seed=0)
+    buffer.add(obs, act, nxt)
+    errors = {}
+    for scale in (None, 0.002):
+        trainer = EnsembleTrainer(DynamicsConfig(**SMALL, motion_weight_scale_m=scale,
+                                                 max_epochs_per_data=100))
+        trainer.set_data(buffer)
+        for _ in range(30):
+            trainer.fit_one_epoch()
+        v_obs, v_act, v_nxt = buffer.validation_arrays()
+        small = np.linalg.norm(v_nxt[:, POINTS_SLICE] - v_obs[:, POINTS_SLICE], axis=1) < 0.005
+        with torch.no_grad():
+            guess = trainer.model.predict_all(v_obs, v_act).numpy()[:, :, POINTS_SLICE]
+        errors[scale] = float(np.median(np.linalg.norm(guess - v_nxt[:, POINTS_SLICE], axis=2)
+                                        .mean(0)[small]))
+    assert errors[0.002] < 0.7 * errors[None], errors
+
+
+def test_motion_weighting_needs_the_pr2_state_layout():
+    with pytest.raises(ConfigError, match="motion_weight_scale_m"):
+        EnsembleTrainer(DynamicsConfig(**SMALL, motion_weight_scale_m=0.002), obs_dim=11,
+                        act_dim=2)
+    with pytest.raises(ValidationError):
+        DynamicsConfig(motion_weight_scale_m=0.0)
