@@ -9,7 +9,9 @@ of the run's last ensemble (checkpoints/model.pt) from each episode's real first
 It prints, per episode: the final distance on the arm and in each member (mm), the distance at
 steps 10 and 20, the largest joint speed at the last step (rad/s), and the last three actions
 of the joint whose actions swing most (normalised; alternating signs mean the policy sits in a
-period-2 cycle of its own feedback). docs/results.md 0.10 has what it showed on reach, 0.14 on
+period-2 cycle of its own feedback); then, per run, how far the members' points are from the
+arm's at steps 5, 10, 20, 30, 40 and 50 of the same episodes (where the members' closed loop
+leaves the real one; docs/results.md 0.15). docs/results.md 0.10 has what it showed on reach, 0.14 on
 lego stacking. `--fk-points`: in the members, replace the 9 predicted point coordinates after
 every step with the Pinocchio forward kinematics of the 7 predicted joint angles (the state's
 points are that function of its joints on the arm), to see whether the members' error is in
@@ -40,14 +42,16 @@ from robot_app.types import N_JOINTS, POINTS_SLICE  # noqa: E402
 
 
 @torch.no_grad()
-def imagined_final_mm(policy, ensemble, first_obs: np.ndarray, steps: int,
-                      target: np.ndarray, kinematics: ArmKinematics | None = None) -> list[float]:
-    """The deterministic policy closed-loop for `steps` in each member from first_obs: the final
-    distance (mm) per member. With `kinematics`, each step's points (m, base frame) are the
-    forward kinematics of the member's predicted joint angles (rad), not its predicted points."""
+def imagined_points(policy, ensemble, first_obs: np.ndarray, steps: int,
+                    kinematics: ArmKinematics | None = None) -> np.ndarray:
+    """The deterministic policy closed-loop for `steps` in each member from first_obs: the
+    members' 9 point coordinates after each step (steps, K, 9) (m, base frame). With
+    `kinematics`, each step's points are the forward kinematics of the member's predicted joint
+    angles (rad), not its predicted points."""
     k = ensemble.ensemble_size
     obs = torch.as_tensor(first_obs, dtype=torch.float32).expand(k, -1).clone()
     members = torch.arange(k)
+    points = []
     for _ in range(steps):
         action = torch.as_tensor(np.clip(policy.act(obs.double().numpy(), deterministic=True),
                                          -1, 1), dtype=torch.float32)
@@ -56,7 +60,18 @@ def imagined_final_mm(policy, ensemble, first_obs: np.ndarray, steps: int,
             joints = obs[:, :N_JOINTS].double().numpy()
             obs[:, POINTS_SLICE] = torch.as_tensor(kinematics.fk_points(joints),
                                                    dtype=torch.float32)
-    return (np.linalg.norm(obs[:, POINTS_SLICE].double().numpy() - target, axis=1) * 1e3).tolist()
+        points.append(obs[:, POINTS_SLICE].double().numpy())
+    return np.stack(points)
+
+
+def imagined_final_mm(policy, ensemble, first_obs: np.ndarray, steps: int,
+                      target: np.ndarray, kinematics: ArmKinematics | None = None) -> list[float]:
+    """The final distance (mm) per member of imagined_points' closed loop."""
+    final = imagined_points(policy, ensemble, first_obs, steps, kinematics)[-1]
+    return (np.linalg.norm(final - target, axis=1) * 1e3).tolist()
+
+
+GAP_STEPS = (5, 10, 20, 30, 40, 50)  # steps at which the member-arm gap is printed
 
 
 def diagnose(run_dir: Path, episodes: int, fk_points: bool = False) -> dict:
@@ -75,10 +90,15 @@ def diagnose(run_dir: Path, episodes: int, fk_points: bool = False) -> dict:
         d_mm = np.linalg.norm(episode.next_obs[:, POINTS_SLICE] - target, axis=1) * 1e3
         last = episode.actions[-3:]
         joint = int(np.argmax(np.abs(np.diff(last, axis=0)).sum(0)))
+        imagined = imagined_points(policy, ensemble, episode.obs[0], len(episode.obs),
+                                   kinematics)  # (T, K, 9)
+        # how far each member's points are from the arm's at the same step (mm): where the
+        # members' closed loop leaves the real one
+        gap = np.linalg.norm(imagined - episode.next_obs[:, None, POINTS_SLICE], axis=2) * 1e3
         rows.append({
             "arm_final_mm": float(d_mm[-1]), "arm_mm_at_10_20": [float(d_mm[9]), float(d_mm[19])],
-            "members_final_mm": imagined_final_mm(policy, ensemble, episode.obs[0],
-                                                  len(episode.obs), target, kinematics),
+            "members_final_mm": (np.linalg.norm(imagined[-1] - target, axis=1) * 1e3).tolist(),
+            "member_arm_gap_mm": gap.tolist(),
             "last_max_speed_rad_s": float(np.abs(episode.next_obs[-1, 7:14]).max()),
             "swinging_joint": task.joint_names[joint],
             "its_last_actions": [float(a) for a in last[:, joint]]})
@@ -111,6 +131,12 @@ def main(argv=None) -> int:
                   f"20: {e['arm_mm_at_10_20'][1]:.1f}); members {members} mm; last speed "
                   f"<= {e['last_max_speed_rad_s']:.2f} rad/s; {e['swinging_joint']} last "
                   f"actions {actions}")
+        gaps = [np.asarray(e["member_arm_gap_mm"]) for e in result["episodes"]]
+        at = [(n, np.concatenate([g[n - 1] for g in gaps if len(g) >= n]))
+              for n in GAP_STEPS if all(len(g) >= n for g in gaps)]
+        print("  members' points from the arm's, median [range] over episodes and members: "
+              + "; ".join(f"step {n}: {np.median(v):.1f} [{v.min():.1f}-{v.max():.1f}] mm"
+                          for n, v in at))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0

@@ -177,26 +177,30 @@ def saved_model(run_dir: Path):
     return run_ensemble(run_dir)
 
 
-def refit_model(trajectories, hidden_sizes: tuple[int, ...], seconds: float, seed: int):
+def refit_model(trajectories, hidden_sizes: tuple[int, ...], seconds: float, seed: int, *,
+                max_epochs: int | None = None, motion_weight_scale_m: float | None = None):
     """A fresh ensemble of these widths (the product's trainer and early stopping, its other
-    defaults) fitted on `trajectories` until every member stops or `seconds` of wall time pass;
-    returns (model, epochs, wall s). No cap on epochs per data (the run's 50 would stop a
-    fresh model long before the run's own, which trained for all the run's epochs)."""
+    defaults) fitted on `trajectories` until every member stops, `seconds` of wall time pass or
+    (when given) `max_epochs` epochs ran; returns (model, epochs, wall s). No cap on epochs per
+    data (the run's 50 would stop a fresh model long before the run's own, which trained for
+    all the run's epochs). motion_weight_scale_m: the loss weighting of DynamicsConfig."""
     import time
 
     from robot_app.learning.buffer import TransitionBuffer
     from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
 
     trainer = EnsembleTrainer(DynamicsConfig(hidden_sizes=hidden_sizes, seed=seed,
-                                             max_epochs_per_data=10**9))
+                                             max_epochs_per_data=10**9,
+                                             motion_weight_scale_m=motion_weight_scale_m))
     buffer = TransitionBuffer(100_000, seed=seed)
     for t in trajectories:
         buffer.add(t.obs, t.actions, t.next_obs)
     trainer.set_data(buffer)
     started = time.monotonic()
-    while not trainer.all_stopped and time.monotonic() - started < seconds:
+    while (not trainer.all_stopped and time.monotonic() - started < seconds
+           and (max_epochs is None or trainer.epochs < max_epochs)):
         trainer.fit_one_epoch()
-    return trainer.model, trainer.epochs, time.monotonic() - started
+    return trainer.model.eval(), trainer.epochs, time.monotonic() - started
 
 
 def print_row(run: str, model: str, table: dict[str, dict[str, float]]) -> None:

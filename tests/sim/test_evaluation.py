@@ -372,6 +372,9 @@ def test_the_planner_benchmark_and_the_end_diagnostic_run_on_a_real_run_folder(
         assert len(result["policy+mppi"]["final_distances_m"]) == 1
     else:
         assert len(result["episodes"][0]["members_final_mm"]) == 2  # the fixture's 2 members
+        gap = np.asarray(result["episodes"][0]["member_arm_gap_mm"])  # (steps, members)
+        assert gap.shape == (HORIZON, 2) and (gap >= 0).all()
+        assert "members' points from the arm's" in done.stdout and "step 30:" in done.stdout
 
 
 def test_the_end_diagnostic_can_take_the_members_points_from_forward_kinematics(planner_run):
@@ -409,3 +412,52 @@ def test_the_end_diagnostic_can_take_the_members_points_from_forward_kinematics(
         own.tolist(), abs=1e-3)
     assert diag.imagined_final_mm(policy, ensemble, obs0, 1, target, kinematics) == \
         pytest.approx(from_fk.tolist(), abs=1e-3)
+
+
+def test_the_model_weighting_diagnostic_refits_on_a_run_s_journal_for_each_scale(planner_run,
+                                                                               tmp_path):
+    """diag_model_weighting.py: for each scale a fresh ensemble on the first 80 % of the run's
+    journaled trajectories, its error on the rest, and the members' closed loop."""
+    import shutil
+
+    from robot_app.env import PR2Env
+    from robot_app.learning.servers import Trajectory, TrajectoryJournal
+
+    run = tmp_path / planner_run.name
+    shutil.copytree(planner_run, run)
+    journal, rng = TrajectoryJournal(run / "data"), np.random.default_rng(1)
+    env = PR2Env(TASK, pacing="fast", reset_mode="teleport")
+    try:
+        for seq in range(5):  # 5 real episodes of random torques: 4 to fit, 1 held out
+            obs, _ = env.reset(seed=seq)
+            rows = []
+            for _ in range(HORIZON):
+                action = rng.uniform(-0.5, 0.5, 7)
+                nxt, reward, *_ = env.step(action * TASK.torque_limits)
+                rows.append((obs, action, nxt, reward))
+                obs = nxt
+            o, a, n, r = (np.array(c) for c in zip(*rows))
+            journal.append(Trajectory(obs=o, actions=a, next_obs=n, rewards=r,
+                                      final_distance_m=0.1, success=False, robot_time_s=3.0,
+                                      policy_version=0, member=-1, worker=0, seq=seq,
+                                      wall_start=float(seq), wall_end=seq + 0.5))
+    finally:
+        env.close()
+    out = tmp_path / "weighting.json"
+    done = subprocess.run([sys.executable, str(REPO / "benchmarks" / "diag_model_weighting.py"),
+                           str(run), "--scales", "none", "0.002", "--epochs", "2",
+                           "--episodes", "1", "--json", str(out)], capture_output=True,
+                          text=True, timeout=300, cwd=REPO)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "uniform (2 epochs)" in done.stdout and "scale 2 mm (2 epochs)" in done.stdout
+    result = json.loads(out.read_text())[0]
+    assert [fit["scale_m"] for fit in result["fits"]] == [None, 0.002]
+    for fit in result["fits"]:
+        assert fit["epochs"] == 2
+        assert fit["free"]["transitions"] == HORIZON  # the held-out episode; reach never touches
+        assert len(fit["members_final_mm"]) == 5  # the product's ensemble of 5, one episode
+    assert len(result["arm_final_mm"]) == 1
+    bad = subprocess.run([sys.executable, str(REPO / "benchmarks" / "diag_model_weighting.py"),
+                          str(run), "--scales", "-1"], capture_output=True, text=True,
+                         timeout=120, cwd=REPO)
+    assert bad.returncode == 2 and "positive scale" in bad.stderr
