@@ -123,6 +123,11 @@ def _add_run_command(commands) -> None:
                           "the ensemble fits the small motions in contact (the insertion "
                           "tasks) at the cost of the large ones (default: every transition "
                           "weighs the same; docs/results.md 0.15)")
+    run.add_argument("--visited-starts", type=float, default=None, metavar="FRACTION",
+                     help="async: the share of the imagined rollouts (MB-MPO's adaptation and "
+                          "deployment too) that start from states the arm visited after an "
+                          "episode's first step, the rest from episodes' first states (0-1, "
+                          "default 0: from the reset distribution only; docs/results.md 0.15)")
     run.add_argument("--collection-batch", type=_positive_int, default=None,
                      help="async: the arm takes a new policy at most every N trajectories "
                           "(default 1, the latest before each one)")

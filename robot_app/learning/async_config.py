@@ -76,6 +76,14 @@ class AsyncConfig(FrozenModel):
     device: Literal["cpu", "cuda", "auto"] = "cpu"
     torch_threads: int = Field(1, gt=0)  # per worker: three workers and the loop share 2 cores
     start_states: int = Field(256, gt=0)  # real start states published with each model
+    # The share of those start states (and so of MB-MPO's imagined rollouts, of its adaptation
+    # and of the deployed policy's) drawn from the states the arm visited after an episode's
+    # first step, every trajectory and then every step equally likely; the rest are episodes'
+    # first states. 0: imagination starts from the reset distribution only (the seed paper's).
+    # Why another share: on lego the members' closed loop is 5-13 mm off the arm's after the
+    # approach, before any contact (docs/results.md 0.15), so rollouts from the reset state
+    # reach the seat already wrong; from a real state near the seat they start right.
+    visited_start_fraction: float = Field(0.0, ge=0.0, lt=1.0)
     buffer_capacity: int = Field(100_000, gt=0)
     checkpoint_interval_s: float = Field(10.0, gt=0)
     # The policy worker takes at most this many steps per trajectory the latest model was

@@ -49,7 +49,7 @@ _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "sto
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
                          "learning_order", "collection_batch", "max_kl", "deploy_average",
-                         "model_motion_scale"},
+                         "model_motion_scale", "visited_starts"},
     "sequential": _LEARNING | {"iterations", "rollouts", "max_kl"},
     "gym": _COMMON | {"env_steps", "rollouts", "epochs", "policy_steps", "eval_episodes",
                       "reward", "out"},
@@ -103,6 +103,9 @@ class RunRequest(FrozenModel):
     # points' motion over the step, m0 this (m; DynamicsConfig.motion_weight_scale_m; None:
     # every transition weighs the same)
     model_motion_scale: float | None = Field(None, gt=0, le=1)
+    # async: the share of imagination's start states drawn from the states the arm visited
+    # after an episode's first step (AsyncConfig.visited_start_fraction; None: 0)
+    visited_starts: float | None = Field(None, ge=0, lt=1)
     iterations: int | None = Field(None, gt=0)  # sequential: at most this many rounds
     rollouts: int | None = Field(None, gt=0)  # sequential, gym: N rollouts per round
     epochs: int | None = Field(None, gt=0)  # E: model epochs per fit (async: in_order only)
@@ -294,6 +297,7 @@ def _async_config(request: RunRequest, task_ref: str):
                 "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer,
                 "collection_batch": request.collection_batch,
                 "deploy_average_steps": request.deploy_average,
+                "visited_start_fraction": request.visited_starts,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
     values.update({k: v for k, v in optional.items() if v is not None})
     if request.model_motion_scale is not None:

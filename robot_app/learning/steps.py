@@ -143,6 +143,48 @@ def sample_starts(start_states: Sequence[np.ndarray] | np.ndarray, rng: np.rando
     return torch.as_tensor(np.asarray(start_states, np.float32)[rows])
 
 
+class StartStates:
+    """The real states imagination starts from: every episode's first observation, and with
+    visited_fraction > 0 the states visited after it (AsyncConfig.visited_start_fraction).
+
+        starts = StartStates(visited_fraction=0.5, rng=rng)
+        starts.add(trajectory.obs)                # (T, D), an episode's observations in order
+        start_obs = starts.sample(256)            # (256, D) float32: 128 first states, 128 later
+    """
+
+    def __init__(self, visited_fraction: float = 0.0,
+                 rng: np.random.Generator | None = None) -> None:
+        if not 0.0 <= visited_fraction < 1.0:
+            raise ValueError(f"visited_fraction must be in [0, 1), got {visited_fraction}")
+        self.visited_fraction = visited_fraction
+        self.rng = rng if rng is not None else np.random.default_rng()
+        self.firsts: list[np.ndarray] = []
+        self.visited: list[np.ndarray] = []  # (T - 1, D) per episode
+
+    def __len__(self) -> int:
+        """Episodes added."""
+        return len(self.firsts)
+
+    def add(self, obs: np.ndarray) -> None:
+        obs = np.asarray(obs, np.float32)
+        self.firsts.append(obs[0])
+        if self.visited_fraction > 0 and len(obs) > 1:
+            self.visited.append(obs[1:])
+
+    def sample(self, size: int) -> np.ndarray:
+        """`size` states (size, D) float32: round(visited_fraction x size) of them drawn from the
+        visited states (every episode equally likely, then every one of its later steps), the
+        rest from the first states, with replacement. ValueError before the first episode."""
+        visited = int(round(self.visited_fraction * size)) if self.visited else 0
+        firsts = sample_starts(self.firsts, self.rng, size - visited).numpy()
+        if not visited:
+            return firsts
+        which = self.rng.integers(len(self.visited), size=visited)
+        later = np.stack([self.visited[i][self.rng.integers(len(self.visited[i]))]
+                          for i in which])
+        return np.concatenate([firsts, later])
+
+
 def collection_params(improver, policy: GaussianMLPPolicy, ensemble, start_obs: torch.Tensor,
                       reward_fn, action_scale,
                       rng: np.random.Generator) -> tuple[int, Params | None]:

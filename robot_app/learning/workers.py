@@ -49,8 +49,8 @@ from robot_app.learning.payloads import (ModelPayload, PolicyPayload,  # noqa: F
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.run_checks import quarantined
 from robot_app.learning.servers import Params, Trajectory, TrajectoryJournal
-from robot_app.learning.steps import (collect_episode, fit_until_stopped, improve, member_params,
-                                      sample_starts)
+from robot_app.learning.steps import (StartStates, collect_episode, fit_until_stopped, improve,
+                                      member_params)
 from robot_app.learning.telemetry import DataRecord, ModelRecord, PolicyRecord
 from robot_app.runs import load_checkpoint, save_checkpoint
 from robot_app.tasks import Task
@@ -195,8 +195,8 @@ class ModelWorker:
         self.trainer = EnsembleTrainer(config.dynamics.model_copy(update={"device": config.device}))
         self.task = config.load_task()  # the start and the target, for the policy's normaliser
         self.buffer = TransitionBuffer(config.buffer_capacity, seed=config.seed)
-        self.starts: list[np.ndarray] = []
-        self.rng = np.random.default_rng([config.seed, 1000])
+        self.starts = StartStates(config.visited_start_fraction,
+                                  np.random.default_rng([config.seed, 1000]))
         self.version, self.obs_stats = 0, None
         # (worker, seq): a resumed run reads the journal and the queue, which can both hold a
         # trajectory pushed just after the start
@@ -304,7 +304,7 @@ class ModelWorker:
         if quarantined(self.ctx, trajectory):  # a NaN, a wrong shape: set aside, not a crash
             return False
         self.buffer.add(trajectory.obs, trajectory.actions, trajectory.next_obs)
-        self.starts.append(trajectory.obs[0])
+        self.starts.add(trajectory.obs)
         return True
 
     def _drain(self) -> None:
@@ -339,7 +339,7 @@ class ModelWorker:
         mean, std = self.obs_stats
         return ModelPayload(
             ensemble=self.trainer.export_params(),
-            start_obs=sample_starts(self.starts, self.rng, self.config.start_states).numpy(),
+            start_obs=self.starts.sample(self.config.start_states),
             obs_mean=mean, obs_std=std, transitions=self.buffer.total_added).to_params()
 
     def _save(self) -> None:

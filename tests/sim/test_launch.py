@@ -90,6 +90,8 @@ def test_the_ray_runtime_is_built_for_runtime_ray_and_a_failed_build_leaves_no_f
     ({"mode": "sequential", "deploy_average": 10}, "deploy_average"),
     ({"model_motion_scale": 0}, "model_motion_scale"),
     ({"mode": "sequential", "model_motion_scale": 0.002}, "model_motion_scale"),
+    ({"visited_starts": 1.0}, "visited_starts"),
+    ({"mode": "sequential", "visited_starts": 0.5}, "visited_starts"),
 ])
 def test_a_refused_request_raises_config_error_and_creates_no_folder(tmp_path, fields, message):
     runs = tmp_path / "runs"
@@ -179,6 +181,11 @@ def test_the_model_motion_scale_reaches_the_run_s_dynamics_config_and_defaults_t
                                          str(tmp_path / "d")])
     saved = json.loads((make_run(run_request(default)).run_dir / "config.json").read_text())
     assert saved["config"]["dynamics"]["motion_weight_scale_m"] is None  # uniform, as before
+    assert saved["config"]["visited_start_fraction"] == 0.0  # first states only, as before
+    visited = build_parser().parse_args(["run", "lego_stacking", "--visited-starts", "0.5",
+                                         "--runs-dir", str(tmp_path / "v")])
+    saved = json.loads((make_run(run_request(visited)).run_dir / "config.json").read_text())
+    assert saved["config"]["visited_start_fraction"] == 0.5
 
 
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):

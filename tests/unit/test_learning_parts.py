@@ -21,7 +21,7 @@ from robot_app.learning.payloads import ModelPayload, PolicyPayload, polyak_aver
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.sequential import SequentialConfig
 from robot_app.learning.servers import ParamLayout, SharedParamServer, Trajectory
-from robot_app.learning.steps import deploy, member_params, sample_starts
+from robot_app.learning.steps import StartStates, deploy, member_params, sample_starts
 from robot_app.learning.telemetry import (PASS_MARGIN, STREAMS, DataRecord, EvalRecord,
                                           ModelRecord, PolicyRecord, confirm_evaluation,
                                           evaluation_passes, pass_distance)
@@ -294,6 +294,39 @@ def test_start_batches_are_drawn_from_the_collected_start_states():
     assert set(batch[:, 0].tolist()) <= {0.0, 1.0, 2.0}
     with pytest.raises(ValueError, match="no start states yet"):
         sample_starts([], np.random.default_rng(0))
+
+
+def test_start_states_draw_their_visited_share_from_the_states_after_each_first_one():
+    # two episodes whose states carry (episode, step) in every feature
+    episodes = [np.array([[e, t] * 4 for t in range(6)], np.float64) for e in (1, 2)]
+    starts = StartStates(0.25, np.random.default_rng(0))
+    for obs in episodes:
+        starts.add(obs)
+    assert len(starts) == 2
+    drawn = starts.sample(400)
+    assert drawn.shape == (400, 8) and drawn.dtype == np.float32
+    firsts, later = drawn[:300], drawn[300:]  # round(0.25 x 400) = 100 visited states, last
+    assert set(map(tuple, firsts[:, :2].tolist())) == {(1.0, 0.0), (2.0, 0.0)}
+    steps = later[:, 1]
+    assert steps.min() >= 1 and set(steps.tolist()) == {1.0, 2.0, 3.0, 4.0, 5.0}
+    assert set(later[:, 0].tolist()) == {1.0, 2.0}
+    # without a share, only first states, drawn exactly as sample_starts draws them
+    only_firsts = StartStates(0.0, np.random.default_rng(3))
+    for obs in episodes:
+        only_firsts.add(obs)
+    expected = sample_starts([e[0] for e in episodes], np.random.default_rng(3), 50).numpy()
+    np.testing.assert_array_equal(only_firsts.sample(50), expected)
+    with pytest.raises(ValueError, match="no start states yet"):
+        StartStates(0.5).sample(4)
+    with pytest.raises(ValueError, match="visited_fraction"):
+        StartStates(1.0)
+
+
+def test_the_visited_start_share_reaches_the_async_config_only():
+    assert AsyncConfig(visited_start_fraction=0.5).visited_start_fraction == 0.5
+    assert AsyncConfig().visited_start_fraction == 0.0
+    with pytest.raises(ValidationError):
+        AsyncConfig(visited_start_fraction=1.0)
 
 
 def test_deploy_acts_with_the_policy_itself_unless_the_improver_adapts():
