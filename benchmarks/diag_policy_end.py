@@ -1,7 +1,7 @@
 """Where a finished run's delivered policy stops, on the arm and in the run's own ensemble.
 
     .venv/bin/python benchmarks/diag_policy_end.py RUN [RUN ...] [--episodes N] [--fk-points]
-        [--json FILE]
+        [--gap-from STEP ...] [--json FILE]
 
 For every run folder, `--episodes` deterministic episodes of the delivered policy on the MuJoCo
 arm (fast pacing, `robot-app eval`'s reset seeds), and the same policy closed-loop in each member
@@ -11,8 +11,10 @@ steps 10 and 20, the largest joint speed at the last step (rad/s), and the last 
 of the joint whose actions swing most (normalised; alternating signs mean the policy sits in a
 period-2 cycle of its own feedback); then, per run, how far the members' points are from the
 arm's at steps 5, 10, 20, 30, 40 and 50 of the same episodes (where the members' closed loop
-leaves the real one; docs/results.md 0.15). docs/results.md 0.10 has what it showed on reach, 0.14 on
-lego stacking. `--fk-points`: in the members, replace the 9 predicted point coordinates after
+leaves the real one; docs/results.md 0.15). `--gap-from 0 10 20` repeats that gap with the
+members started from the arm's real state at each of those steps (the gap 5, 10, 20, ... steps
+later): how fast they drift from a state that starts right, e.g. a seated brick.
+docs/results.md 0.10 has what it showed on reach, 0.14 and 0.15 on lego stacking. `--fk-points`: in the members, replace the 9 predicted point coordinates after
 every step with the Pinocchio forward kinematics of the 7 predicted joint angles (the state's
 points are that function of its joints on the arm), to see whether the members' error is in
 their points or in their joints.
@@ -71,10 +73,11 @@ def imagined_final_mm(policy, ensemble, first_obs: np.ndarray, steps: int,
     return (np.linalg.norm(final - target, axis=1) * 1e3).tolist()
 
 
-GAP_STEPS = (5, 10, 20, 30, 40, 50)  # steps at which the member-arm gap is printed
+GAP_STEPS = (5, 10, 20, 30, 40, 50)  # steps after the members' start at which the gap is printed
 
 
-def diagnose(run_dir: Path, episodes: int, fk_points: bool = False) -> dict:
+def diagnose(run_dir: Path, episodes: int, fk_points: bool = False,
+             gap_from: tuple[int, ...] = (0,)) -> dict:
     policy, info = load_policy(run_dir)
     task = load_task(info["task"])
     target = target_points(task).reshape(-1)
@@ -92,13 +95,18 @@ def diagnose(run_dir: Path, episodes: int, fk_points: bool = False) -> dict:
         joint = int(np.argmax(np.abs(np.diff(last, axis=0)).sum(0)))
         imagined = imagined_points(policy, ensemble, episode.obs[0], len(episode.obs),
                                    kinematics)  # (T, K, 9)
-        # how far each member's points are from the arm's at the same step (mm): where the
-        # members' closed loop leaves the real one
-        gap = np.linalg.norm(imagined - episode.next_obs[:, None, POINTS_SLICE], axis=2) * 1e3
+        gaps = {}
+        for start in gap_from:  # the members from the arm's real state at step `start`
+            from_there = imagined if start == 0 else imagined_points(
+                policy, ensemble, episode.obs[start], len(episode.obs) - start, kinematics)
+            # how far each member's points are from the arm's at the same step (mm): where
+            # the members' closed loop leaves the real one
+            gaps[str(start)] = (np.linalg.norm(
+                from_there - episode.next_obs[start:, None, POINTS_SLICE], axis=2) * 1e3).tolist()
         rows.append({
             "arm_final_mm": float(d_mm[-1]), "arm_mm_at_10_20": [float(d_mm[9]), float(d_mm[19])],
             "members_final_mm": (np.linalg.norm(imagined[-1] - target, axis=1) * 1e3).tolist(),
-            "member_arm_gap_mm": gap.tolist(),
+            "member_arm_gap_mm": gaps,
             "last_max_speed_rad_s": float(np.abs(episode.next_obs[-1, 7:14]).max()),
             "swinging_joint": task.joint_names[joint],
             "its_last_actions": [float(a) for a in last[:, joint]]})
@@ -113,14 +121,18 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--fk-points", action="store_true",
                         help="the members' points from forward kinematics of their joints")
+    parser.add_argument("--gap-from", type=int, nargs="+", default=[0], metavar="STEP",
+                        help="also start the members from the arm's state at these steps")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
+    if min(args.gap_from) < 0:
+        parser.error("--gap-from steps must be >= 0")
     torch.set_num_threads(1)
     results = []
     for run in args.runs:
-        result = diagnose(run, args.episodes, args.fk_points)
+        result = diagnose(run, args.episodes, args.fk_points, tuple(args.gap_from))
         results.append(result)
         print(f"{result['task']} {run.name} ({Path(result['checkpoint']).name}; members' "
               f"points {result['members_points']}):")
@@ -131,12 +143,14 @@ def main(argv=None) -> int:
                   f"20: {e['arm_mm_at_10_20'][1]:.1f}); members {members} mm; last speed "
                   f"<= {e['last_max_speed_rad_s']:.2f} rad/s; {e['swinging_joint']} last "
                   f"actions {actions}")
-        gaps = [np.asarray(e["member_arm_gap_mm"]) for e in result["episodes"]]
-        at = [(n, np.concatenate([g[n - 1] for g in gaps if len(g) >= n]))
-              for n in GAP_STEPS if all(len(g) >= n for g in gaps)]
-        print("  members' points from the arm's, median [range] over episodes and members: "
-              + "; ".join(f"step {n}: {np.median(v):.1f} [{v.min():.1f}-{v.max():.1f}] mm"
-                          for n, v in at))
+        for start in args.gap_from:
+            gaps = [np.asarray(e["member_arm_gap_mm"][str(start)]) for e in result["episodes"]]
+            at = [(n, np.concatenate([g[n - 1] for g in gaps]))
+                  for n in GAP_STEPS if all(len(g) >= n for g in gaps)]
+            print(f"  members' points from the arm's, started at step {start}, median [range] "
+                  f"over episodes and members: " + "; ".join(
+                      f"step {start + n}: {np.median(v):.1f} [{v.min():.1f}-{v.max():.1f}] mm"
+                      for n, v in at))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0

@@ -372,9 +372,24 @@ def test_the_planner_benchmark_and_the_end_diagnostic_run_on_a_real_run_folder(
         assert len(result["policy+mppi"]["final_distances_m"]) == 1
     else:
         assert len(result["episodes"][0]["members_final_mm"]) == 2  # the fixture's 2 members
-        gap = np.asarray(result["episodes"][0]["member_arm_gap_mm"])  # (steps, members)
+        gap = np.asarray(result["episodes"][0]["member_arm_gap_mm"]["0"])  # (steps, members)
         assert gap.shape == (HORIZON, 2) and (gap >= 0).all()
-        assert "members' points from the arm's" in done.stdout and "step 30:" in done.stdout
+        assert "started at step 0" in done.stdout and "step 30:" in done.stdout
+
+
+def test_the_end_diagnostic_starts_the_members_from_the_arm_s_state_at_later_steps(planner_run,
+                                                                                 tmp_path):
+    out = tmp_path / "out.json"
+    done = subprocess.run([sys.executable, str(REPO / "benchmarks" / "diag_policy_end.py"),
+                           str(planner_run), "--episodes", "1", "--gap-from", "0", "10",
+                           "--json", str(out)], capture_output=True, text=True, timeout=300,
+                          cwd=REPO)
+    assert done.returncode == 0, done.stdout + done.stderr
+    gaps = json.loads(out.read_text())[0]["episodes"][0]["member_arm_gap_mm"]
+    assert np.shape(gaps["0"]) == (HORIZON, 2) and np.shape(gaps["10"]) == (HORIZON - 10, 2)
+    # from step 10 of a 30-step episode: the gap 5, 10 and 20 steps later, not 30
+    assert "started at step 10" in done.stdout and "step 15:" in done.stdout
+    assert "step 40:" not in done.stdout.split("started at step 10")[1]  # past the horizon
 
 
 def test_the_end_diagnostic_can_take_the_members_points_from_forward_kinematics(planner_run):
