@@ -30,15 +30,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from diag_policy_end import imagined_final_mm  # noqa: E402
+from diag_policy_end import imagined_final_mm, played_on_the_arm  # noqa: E402
 
-from robot_app.env import PR2Env  # noqa: E402
-from robot_app.evaluation.run_policy import episode_seeds, load_policy  # noqa: E402
 from robot_app.experiments.contact import (error_table, load_run, refit_cut,  # noqa: E402
                                            refit_model)
-from robot_app.kinematics import target_points  # noqa: E402
 from robot_app.learning.dynamics import DynamicsConfig  # noqa: E402
-from robot_app.learning.steps import evaluate_deterministic  # noqa: E402
 from robot_app.types import POINTS_SLICE  # noqa: E402
 
 
@@ -56,13 +52,7 @@ def scale_arg(text: str) -> float | None:
 
 def diagnose(run_dir: Path, scales: list[float | None], epochs: int, episodes: int) -> dict:
     task, trajectories, contacts = load_run(run_dir)
-    policy, _ = load_policy(run_dir)
-    target = target_points(task).reshape(-1)
-    env = PR2Env(task, pacing="fast")
-    try:
-        played = evaluate_deterministic(env, policy, None, episode_seeds(0, episodes))
-    finally:
-        env.close()
+    policy, _, _, target, played = played_on_the_arm(run_dir, episodes)
     arm = [float(np.linalg.norm(e.next_obs[-1, POINTS_SLICE] - target) * 1e3) for e in played]
     cut = refit_cut(run_dir, trajectories)
     sizes = DynamicsConfig().hidden_sizes

@@ -76,16 +76,23 @@ def imagined_final_mm(policy, ensemble, first_obs: np.ndarray, steps: int,
 GAP_STEPS = (5, 10, 20, 30, 40, 50)  # steps after the members' start at which the gap is printed
 
 
-def diagnose(run_dir: Path, episodes: int, fk_points: bool = False,
-             gap_from: tuple[int, ...] = (0,)) -> dict:
+def played_on_the_arm(run_dir: Path, episodes: int):
+    """The run's delivered policy, deterministically, on the MuJoCo arm (fast pacing) for
+    `robot-app eval`'s first `episodes` reset seeds: (policy, info, task, target points (9,) m,
+    episodes)."""
     policy, info = load_policy(run_dir)
     task = load_task(info["task"])
-    target = target_points(task).reshape(-1)
     env = PR2Env(task, pacing="fast")
     try:
         played = evaluate_deterministic(env, policy, None, episode_seeds(0, episodes))
     finally:
         env.close()
+    return policy, info, task, target_points(task).reshape(-1), played
+
+
+def diagnose(run_dir: Path, episodes: int, fk_points: bool = False,
+             gap_from: tuple[int, ...] = (0,)) -> dict:
+    policy, info, task, target, played = played_on_the_arm(run_dir, episodes)
     ensemble = run_ensemble(run_dir)
     kinematics = ArmKinematics.from_task(task) if fk_points else None
     rows = []
