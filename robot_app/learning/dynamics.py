@@ -100,8 +100,9 @@ class DynamicsConfig(FrozenModel):
     m0 this scale; the weights of each split are rescaled to mean 1. On the insertion tasks a
     step in contact moves the points about 1 mm and one out of it 25-40 mm, and with uniform
     weights a fresh ensemble predicts the contact steps worse than "no motion" (held-out error
-    1.1-1.25x the motion on lego); with m0 = 2 mm, 0.77-0.80x, for twice the error out of
-    contact (docs/results.md 0.15). Needs the PR2 state layout (robot_app.types).
+    1.11-1.26x the motion on three lego runs); with m0 = 2 mm, 0.74-0.78x, for 30-100 % more
+    error out of contact, and lego learned no better with it (docs/results.md 0.15). Needs the
+    PR2 state layout (robot_app.types).
     """
 
     ensemble_size: PositiveInt = 5

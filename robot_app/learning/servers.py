@@ -122,27 +122,25 @@ class TrajectoryJournal:
             os.close(folder)
         return path
 
-    def read(self, worker: int, seq: int) -> Trajectory:
-        """The trajectory (worker, seq) from its file (ServerError naming the file if it is
-        missing or unreadable)."""
-        path = self.path_for(worker, seq)
+    @staticmethod
+    def _load(path: Path, what_to_do: str) -> Trajectory:
         try:
             with np.load(path) as arrays:
                 return Trajectory.from_arrays(arrays)
         except Exception as exc:  # a complete file never fails; say which one did
-            raise ServerError(f"journal file {path} is missing or unreadable ({exc}); the run "
-                              f"folder's data/ must not be changed while the run is going") from exc
+            raise ServerError(f"journal file {path} is missing or unreadable ({exc}); "
+                              f"{what_to_do}") from exc
+
+    def read(self, worker: int, seq: int) -> Trajectory:
+        """The trajectory (worker, seq) from its file (ServerError naming the file if it is
+        missing or unreadable)."""
+        return self._load(self.path_for(worker, seq), "the run folder's data/ must not be "
+                          "changed while the run is going")
 
     def load_all(self) -> list[Trajectory]:
         """Every complete trajectory, in collection order (by end time, then worker, seq)."""
-        found = []
-        for path in sorted(self.folder.glob("traj-w*-*.npz")):
-            try:
-                with np.load(path) as arrays:
-                    found.append(Trajectory.from_arrays(arrays))
-            except Exception as exc:  # a complete file never fails; say which one did
-                raise ServerError(f"journal file {path} is unreadable ({exc}); move it away to "
-                                  f"resume without it") from exc
+        found = [self._load(path, "move it away to resume without it")
+                 for path in sorted(self.folder.glob("traj-w*-*.npz"))]
         found.sort(key=lambda t: (t.wall_end, t.worker, t.seq))
         return found
 
@@ -217,10 +215,14 @@ class LocalDataServer:
         state["_journal"] = None  # rebuilt in the child from the folder name
         return state
 
-    def push(self, trajectory: Trajectory) -> None:
+    def _local_journal(self) -> TrajectoryJournal:
+        """This process's journal (rebuilt from the folder name after pickling)."""
         if self._journal is None:
             self._journal = TrajectoryJournal(self._journal_folder)
-        self._journal.append(trajectory)  # durable first: a crash after this loses nothing
+        return self._journal
+
+    def push(self, trajectory: Trajectory) -> None:
+        self._local_journal().append(trajectory)  # durable first: a crash after this loses nothing
         with self._lock:
             self._pushed.value += 1
             self._t_pushed.value += trajectory.steps
@@ -237,9 +239,8 @@ class LocalDataServer:
                 notices.append(self._queue.get_nowait())
         except queue.Empty:
             pass
-        if self._journal is None:
-            self._journal = TrajectoryJournal(self._journal_folder)
-        got = [self._journal.read(worker, seq) for worker, seq in notices]
+        journal = self._local_journal()
+        got = [journal.read(worker, seq) for worker, seq in notices]
         if got:
             with self._lock:
                 self._pulled.value += len(got)
