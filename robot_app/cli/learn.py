@@ -18,7 +18,7 @@ _RUN_FIELDS = ("task", "mode", "algo", "runtime", "address", "backend", "calibra
                "learning_order", "collection_batch", "epochs", "policy_steps", "seed", "device",
                "runs_dir", "reset", "pass_margin", "pass_rate", "obs_normalizer", "max_kl",
                "confirm_episodes", "deploy_average", "model_motion_scale",
-               "visited_starts")
+               "visited_starts", "policy_steps_per_trajectory")
 
 
 def run_request(args: argparse.Namespace):

@@ -128,6 +128,12 @@ def _add_run_command(commands) -> None:
                           "deployment too) that start from states the arm visited after an "
                           "episode's first step, the rest from episodes' first states (0-1, "
                           "default 0: from the reset distribution only; docs/results.md 0.15)")
+    run.add_argument("--policy-steps-per-trajectory", type=_positive_float, default=None,
+                     metavar="STEPS",
+                     help="async, interleaved: the policy worker takes at most STEPS policy "
+                          "steps per trajectory its latest model was trained on, so it cannot "
+                          "run ahead of the data (default: as many as the CPU allows, about "
+                          "2.4 per trajectory on lego on 2 cores; docs/results.md 0.16)")
     run.add_argument("--collection-batch", type=_positive_int, default=None,
                      help="async: the arm takes a new policy at most every N trajectories "
                           "(default 1, the latest before each one)")

@@ -49,7 +49,8 @@ _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "sto
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
                          "learning_order", "collection_batch", "max_kl", "deploy_average",
-                         "model_motion_scale", "visited_starts"},
+                         "model_motion_scale", "visited_starts",
+                         "policy_steps_per_trajectory"},
     "sequential": _LEARNING | {"iterations", "rollouts", "max_kl"},
     "gym": _COMMON | {"env_steps", "rollouts", "epochs", "policy_steps", "eval_episodes",
                       "reward", "out"},
@@ -106,6 +107,9 @@ class RunRequest(FrozenModel):
     # async: the share of imagination's start states drawn from the states the arm visited
     # after an episode's first step (AsyncConfig.visited_start_fraction; None: 0)
     visited_starts: float | None = Field(None, ge=0, lt=1)
+    # async, interleaved: at most this many policy steps per trajectory the latest model was
+    # trained on (AsyncConfig.policy_steps_per_trajectory; None: as many as the CPU allows)
+    policy_steps_per_trajectory: float | None = Field(None, gt=0)
     iterations: int | None = Field(None, gt=0)  # sequential: at most this many rounds
     rollouts: int | None = Field(None, gt=0)  # sequential, gym: N rollouts per round
     epochs: int | None = Field(None, gt=0)  # E: model epochs per fit (async: in_order only)
@@ -298,6 +302,7 @@ def _async_config(request: RunRequest, task_ref: str):
                 "collection_batch": request.collection_batch,
                 "deploy_average_steps": request.deploy_average,
                 "visited_start_fraction": request.visited_starts,
+                "policy_steps_per_trajectory": request.policy_steps_per_trajectory,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
     values.update({k: v for k, v in optional.items() if v is not None})
     if request.model_motion_scale is not None:

@@ -92,6 +92,9 @@ def test_the_ray_runtime_is_built_for_runtime_ray_and_a_failed_build_leaves_no_f
     ({"mode": "sequential", "model_motion_scale": 0.002}, "model_motion_scale"),
     ({"visited_starts": 1.0}, "visited_starts"),
     ({"mode": "sequential", "visited_starts": 0.5}, "visited_starts"),
+    ({"policy_steps_per_trajectory": 0}, "policy_steps_per_trajectory"),
+    ({"mode": "sequential", "policy_steps_per_trajectory": 1.0}, "policy_steps_per_trajectory"),
+    ({"learning_order": "in_order", "policy_steps_per_trajectory": 1.0}, "caps the interleaved"),
 ])
 def test_a_refused_request_raises_config_error_and_creates_no_folder(tmp_path, fields, message):
     runs = tmp_path / "runs"
@@ -186,6 +189,11 @@ def test_the_model_motion_scale_reaches_the_run_s_dynamics_config_and_defaults_t
                                          "--runs-dir", str(tmp_path / "v")])
     saved = json.loads((make_run(run_request(visited)).run_dir / "config.json").read_text())
     assert saved["config"]["visited_start_fraction"] == 0.5
+    assert saved["config"]["policy_steps_per_trajectory"] is None  # uncapped, as before
+    capped = build_parser().parse_args(["run", "lego_stacking", "--policy-steps-per-trajectory",
+                                        "1.5", "--runs-dir", str(tmp_path / "c")])
+    saved = json.loads((make_run(run_request(capped)).run_dir / "config.json").read_text())
+    assert saved["config"]["policy_steps_per_trajectory"] == 1.5
 
 
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):
