@@ -144,6 +144,35 @@ class ArmKinematics:
         out = points.reshape(-1, 3 * N_POINTS)
         return out[0] if q.ndim == 1 else out
 
+    def serial_chain(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The arm as plain arrays, for forward kinematics outside Pinocchio (a batched torch
+        version in robot_app.learning.joint_points): (placements (7, 4, 4), the homogeneous pose
+        of each joint in its parent's frame at zero angle, m; axes (7, 3), each joint's unit
+        rotation axis in its own frame; points (3, 3) m, the object points in the last joint's
+        frame). Point i in the base frame is T_1 R_1(q_1) ... T_7 R_7(q_7) points[i].
+
+        Raises KinematicsError when the arm is not a serial chain of revolute joints."""
+        model, axes, placements = self.model, [], []
+        for joint_id in range(1, model.njoints):
+            joint, name = model.joints[joint_id], model.names[joint_id]
+            if model.parents[joint_id] != joint_id - 1:
+                raise KinematicsError(f"{name}: the arm is not a serial chain")
+            kind = joint.shortname()
+            if kind in ("JointModelRX", "JointModelRUBX"):
+                axes.append((1.0, 0.0, 0.0))
+            elif kind in ("JointModelRY", "JointModelRUBY"):
+                axes.append((0.0, 1.0, 0.0))
+            elif kind in ("JointModelRZ", "JointModelRUBZ"):
+                axes.append((0.0, 0.0, 1.0))
+            elif kind in ("JointModelRevoluteUnaligned", "JointModelRevoluteUnboundedUnaligned"):
+                axes.append(tuple(np.asarray(joint.axis, float)))
+            else:
+                raise KinematicsError(f"{name} is a {kind}; serial_chain takes revolute joints")
+            placements.append(model.jointPlacements[joint_id].homogeneous)
+        if self._joint_id != model.njoints - 1:
+            raise KinematicsError("the object is not held by the arm's last joint")
+        return np.array(placements), np.array(axes), self._points_in_joint.copy()
+
     def jacobian(self, q) -> np.ndarray:
         """d fk_points / d q at one configuration q (7,) rad -> (9, 7) m/rad."""
         q = self._check_q(q)

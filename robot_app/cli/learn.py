@@ -33,6 +33,8 @@ def run_request(args: argparse.Namespace):
         values["stop_on_success"] = False
     if getattr(args, "no_confirm_pass", False):
         values["confirm_pass"] = False
+    if getattr(args, "model_points_from_joints", False):
+        values["model_points_from_joints"] = True
     return validate_model(RunRequest, {k: v for k, v in values.items() if v is not None},
                           "command-line options")
 

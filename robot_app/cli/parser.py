@@ -123,6 +123,11 @@ def _add_run_command(commands) -> None:
                           "the ensemble fits the small motions in contact (the insertion "
                           "tasks) at the cost of the large ones (default: every transition "
                           "weighs the same; docs/results.md 0.15)")
+    run.add_argument("--model-points-from-joints", action="store_true",
+                     help="async: the dynamics model predicts the 14 joint features only and "
+                          "takes the object points from the forward kinematics of its predicted "
+                          "angles, as they are on the arm (default: it predicts all 23; "
+                          "docs/results.md 0.16)")
     run.add_argument("--visited-starts", type=float, default=None, metavar="FRACTION",
                      help="async: the share of the imagined rollouts (MB-MPO's adaptation and "
                           "deployment too) that start from states the arm visited after an "

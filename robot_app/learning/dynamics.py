@@ -40,7 +40,8 @@ from robot_app import cpu
 from robot_app.config import FrozenModel, PositiveFloat
 from robot_app.errors import ConfigError, RobotAppError, ShapeError
 from robot_app.learning.buffer import TransitionBuffer
-from robot_app.types import N_JOINTS, OBS_DIM, POINTS_SLICE
+from robot_app.learning.joint_points import points_from_angles
+from robot_app.types import N_JOINTS, N_POINTS, OBS_DIM, POINTS_SLICE, Q_SLICE
 
 
 class DynamicsError(RobotAppError, RuntimeError):
@@ -103,6 +104,14 @@ class DynamicsConfig(FrozenModel):
     1.11-1.26x the motion on three lego runs); with m0 = 2 mm, 0.74-0.78x, for 30-100 % more
     error out of contact, and lego learned no better with it (docs/results.md 0.15). Needs the
     PR2 state layout (robot_app.types).
+
+    points_from_joints: the members predict only the 14 joint features (angles, velocities) and
+    the 9 point coordinates of the next state are the forward kinematics of its predicted angles
+    (robot_app.learning.joint_points, the arm's Pinocchio model), as they are on the arm; the
+    loss covers the 14 joint features only. Needs the PR2 state layout and the task's kinematics
+    (EnsembleTrainer's `kinematics`). On lego the run's ensembles predicted a seated brick's
+    points 7-48 mm off, against 4.5-105 mm with its points replaced by the FK of its own joints
+    (docs/results.md 0.14); this trains the members for it (0.16).
     """
 
     ensemble_size: PositiveInt = 5
@@ -119,6 +128,7 @@ class DynamicsConfig(FrozenModel):
     compile: bool = False
     seed: int = 0
     motion_weight_scale_m: PositiveFloat | None = None
+    points_from_joints: bool = False
 
     @model_validator(mode="after")
     def _bf16_only_where_native(self):
@@ -139,17 +149,31 @@ class DynamicsEnsemble(nn.Module):
     obs in robot_app.types' layout (rad, rad/s, m), actions normalised (see robot_app.learning);
     predictions are float32 on the model's device. `bf16` (set by the trainer from the config)
     runs predict's matmuls in bfloat16.
+
+    points_from_joints (DynamicsConfig's): the members output the delta of the 14 joint
+    features only (delta_normalizer (14,)), and the next points are the forward kinematics of
+    the next angles, through the chain in the buffers fk_placements (7, 4, 4), fk_axes (7, 3)
+    and fk_points (3, 3) (ArmKinematics.serial_chain; set_kinematics, or import_params and
+    load_state_dict, which carry them). Until they are set, predict raises DynamicsError.
     """
 
     def __init__(self, ensemble_size: int = 5, hidden_sizes=(200, 200, 200),
                  activation: str = "relu", obs_dim: int = OBS_DIM, act_dim: int = N_JOINTS,
-                 generator: torch.Generator | None = None) -> None:
+                 generator: torch.Generator | None = None,
+                 points_from_joints: bool = False) -> None:
         super().__init__()
+        if points_from_joints and obs_dim != OBS_DIM:
+            raise ConfigError(f"points_from_joints takes the PR2 state's points from its joints; "
+                              f"this model's state has {obs_dim} features, not {OBS_DIM}: leave "
+                              f"points_from_joints unset")
         self.ensemble_size, self.obs_dim, self.act_dim = ensemble_size, obs_dim, act_dim
+        self.points_from_joints = bool(points_from_joints)
+        # what the members output: the whole state's delta, or the joints' only
+        self.out_dim = 2 * N_JOINTS if points_from_joints else obs_dim
         self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
         self.activation = {"relu": nn.ReLU(), "swish": nn.SiLU()}[activation]
         self.bf16 = False
-        sizes = (obs_dim + act_dim, *self.hidden_sizes, obs_dim)
+        sizes = (obs_dim + act_dim, *self.hidden_sizes, self.out_dim)
         self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
         def uniform(*shape: int, bound: float) -> nn.Parameter:
             return nn.Parameter((torch.rand(*shape, generator=generator) * 2 - 1) * bound)
@@ -158,10 +182,27 @@ class DynamicsEnsemble(nn.Module):
             self.weights.append(uniform(ensemble_size, fan_in, fan_out, bound=fan_in ** -0.5))
             self.biases.append(uniform(ensemble_size, 1, fan_out, bound=fan_in ** -0.5))
         self.input_normalizer = Normalizer(obs_dim + act_dim)
-        self.delta_normalizer = Normalizer(obs_dim)
+        self.delta_normalizer = Normalizer(self.out_dim)
+        if points_from_joints:  # zeros until set: predict refuses an unset chain
+            self.register_buffer("fk_placements", torch.zeros(N_JOINTS, 4, 4))
+            self.register_buffer("fk_axes", torch.zeros(N_JOINTS, 3))
+            self.register_buffer("fk_points", torch.zeros(N_POINTS, 3))
+
+    def set_kinematics(self, placements, axes, points) -> None:
+        """The arm's chain for points_from_joints (ArmKinematics.serial_chain's arrays)."""
+        if not self.points_from_joints:
+            raise DynamicsError("set_kinematics on a model that predicts its points itself: "
+                                "build it with points_from_joints=True")
+        for buffer, value in ((self.fk_placements, placements), (self.fk_axes, axes),
+                              (self.fk_points, points)):
+            value = torch.as_tensor(np.asarray(value), dtype=buffer.dtype)
+            if value.shape != buffer.shape:
+                raise ShapeError(f"kinematic chain array of shape {tuple(value.shape)}, this "
+                                 f"model needs {tuple(buffer.shape)}")
+            buffer.copy_(value)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x (K, B, obs_dim + act_dim) normalised inputs -> (K, B, obs_dim) normalised deltas."""
+        """x (K, B, obs_dim + act_dim) normalised inputs -> (K, B, out_dim) normalised deltas."""
         width = self.weights[0].shape[1]
         if x.ndim != 3 or x.shape[0] != self.ensemble_size or x.shape[2] != width:
             raise ShapeError(f"forward needs (K={self.ensemble_size}, B, {width}), got "
@@ -180,7 +221,7 @@ class DynamicsEnsemble(nn.Module):
         """
         obs, x = self._inputs(obs, actions)
         z = self._run(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
-        return obs + self.delta_normalizer.denormalize(z)
+        return self._next_obs(obs, z)
 
     def predict(self, obs: torch.Tensor, actions: torch.Tensor,
                 members: torch.Tensor) -> torch.Tensor:
@@ -204,7 +245,7 @@ class DynamicsEnsemble(nn.Module):
         packed = x.new_zeros(self.ensemble_size, int(counts.max()), x.shape[1])
         packed = packed.index_put((members, slot), x)
         z = self._run(packed)[members, slot]
-        return obs + self.delta_normalizer.denormalize(z)
+        return self._next_obs(obs, z)
 
     def frozen_copy(self) -> DynamicsEnsemble:
         """A deep copy in eval mode with every parameter's requires_grad off (for the policy's
@@ -221,13 +262,33 @@ class DynamicsEnsemble(nn.Module):
         """Load export_params() output; raises ShapeError on a missing, extra or mis-shaped key."""
         own = self.state_dict()
         if set(params) != set(own):
+            chain = any(key.startswith("fk_") for key in set(params) ^ set(own))
+            why = ("; the fk_* keys are the chain of a model built with points_from_joints: "
+                   "build both with the same DynamicsConfig") if chain else ""
             raise ShapeError(f"params keys differ: missing {sorted(set(own) - set(params))}, "
-                             f"unexpected {sorted(set(params) - set(own))}")
+                             f"unexpected {sorted(set(params) - set(own))}{why}")
         for name, tensor in own.items():
             if tuple(np.shape(params[name])) != tuple(tensor.shape):
                 raise ShapeError(f"param {name} has shape {np.shape(params[name])}, this model "
-                                 f"needs {tuple(tensor.shape)} (another hidden_sizes?)")
+                                 f"needs {tuple(tensor.shape)} (another hidden_sizes or "
+                                 f"points_from_joints?)")
         self.load_state_dict({n: torch.as_tensor(np.asarray(v)) for n, v in params.items()})
+
+    def _next_obs(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """obs (M, obs_dim) and normalised deltas z (..., M, out_dim) -> next_obs (..., M,
+        obs_dim): obs + delta, or (points_from_joints) the joints' and their points."""
+        delta = self.delta_normalizer.denormalize(z)
+        if not self.points_from_joints:
+            return obs + delta
+        if not bool(self.fk_axes.any()):
+            raise DynamicsError("this model takes its points from the joints but has no "
+                                "kinematic chain: set_kinematics(*ArmKinematics.serial_chain()) "
+                                "or import a trained model's params")
+        joints = obs[:, :self.out_dim] + delta
+        flat = joints.reshape(-1, self.out_dim)
+        points = points_from_angles(flat[:, Q_SLICE], self.fk_placements, self.fk_axes,
+                                    self.fk_points).reshape(*joints.shape[:-1], 3 * N_POINTS)
+        return torch.cat([joints, points], dim=-1)
 
     def _inputs(self, obs, actions) -> tuple[torch.Tensor, torch.Tensor]:
         dtype, device = self.weights[0].dtype, self.weights[0].device
@@ -278,13 +339,17 @@ class EnsembleTrainer:
     """
 
     def __init__(self, config: DynamicsConfig | None = None, obs_dim: int = OBS_DIM,
-                 act_dim: int = N_JOINTS) -> None:
+                 act_dim: int = N_JOINTS, kinematics=None) -> None:
+        """kinematics: the task's robot_app.kinematics.ArmKinematics, for points_from_joints
+        (without it, only a saved state's chain: load_state_dict or import_params)."""
         self.config = config = config or DynamicsConfig()
         self.device = _resolve_device(config.device)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.model = DynamicsEnsemble(config.ensemble_size, config.hidden_sizes,
-                                      config.activation, obs_dim, act_dim,
-                                      self.generator).to(self.device)
+                                      config.activation, obs_dim, act_dim, self.generator,
+                                      config.points_from_joints).to(self.device)
+        if kinematics is not None and config.points_from_joints:
+            self.model.set_kinematics(*kinematics.serial_chain())
         self.model.bf16 = config.bf16
         params = list(self.model.parameters())
         try:  # one fused kernel for the whole update: Adam is memory-bound at these sizes
@@ -325,9 +390,12 @@ class EnsembleTrainer:
             raise DynamicsError(f"the buffer has {len(train[0])} training and {len(val[0])} "
                                 f"validation transitions; both must be non-empty: add more data "
                                 f"or raise validation_fraction")
+        if self.model.points_from_joints and not bool(self.model.fk_axes.any()):
+            raise DynamicsError("points_from_joints needs the arm's kinematic chain: build the "
+                                "trainer with kinematics=ArmKinematics.from_task(task)")
         obs, act, nxt = (torch.as_tensor(a, device=self.device) for a in train)
         self.model.input_normalizer.fit(torch.cat([obs, act], 1))
-        self.model.delta_normalizer.fit(nxt - obs)
+        self.model.delta_normalizer.fit((nxt - obs)[:, :self.model.out_dim])
         self._train = self._normalised(obs, act, nxt)
         self._val = self._normalised(*(torch.as_tensor(a, device=self.device) for a in val))
         self._train_weights, self._val_weights = self._weights(train), self._weights(val)
@@ -403,11 +471,14 @@ class EnsembleTrainer:
     def load_state_dict(self, state: dict) -> None:
         """Restore state_dict(); training data is not saved: call set_data before training."""
         saved = DynamicsConfig(**state["config"])
-        if (saved.ensemble_size, saved.hidden_sizes) != (self.config.ensemble_size,
-                                                         self.config.hidden_sizes):
-            raise ConfigError(f"checkpoint has ensemble_size={saved.ensemble_size}, hidden_sizes="
-                              f"{saved.hidden_sizes}; this trainer has {self.config.ensemble_size}"
-                              f", {self.config.hidden_sizes}: build it with the saved config")
+        shape = ("ensemble_size", "hidden_sizes", "points_from_joints")  # what the weights fit
+
+        def sizes(config: DynamicsConfig) -> str:
+            return ", ".join(f"{name}={getattr(config, name)}" for name in shape)
+
+        if sizes(saved) != sizes(self.config):
+            raise ConfigError(f"checkpoint has {sizes(saved)}; this trainer has "
+                              f"{sizes(self.config)}: build it with the saved config")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.ema, self.stopped = state["ema"].numpy().copy(), state["stopped"].numpy().copy()
@@ -425,7 +496,8 @@ class EnsembleTrainer:
 
     def _normalised(self, obs, act, nxt) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.model.input_normalizer.normalize(torch.cat([obs, act], 1))
-        return x.contiguous(), self.model.delta_normalizer.normalize(nxt - obs).contiguous()
+        delta = (nxt - obs)[:, :self.model.out_dim]  # points_from_joints: the joints' only
+        return x.contiguous(), self.model.delta_normalizer.normalize(delta).contiguous()
 
     def _weights(self, arrays) -> torch.Tensor | None:
         """The split's loss weights (N,), mean 1 (DynamicsConfig.motion_weight_scale_m), or None

@@ -50,7 +50,7 @@ MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
                          "learning_order", "collection_batch", "max_kl", "deploy_average",
                          "model_motion_scale", "visited_starts",
-                         "policy_steps_per_trajectory"},
+                         "policy_steps_per_trajectory", "model_points_from_joints"},
     "sequential": _LEARNING | {"iterations", "rollouts", "max_kl"},
     "gym": _COMMON | {"env_steps", "rollouts", "epochs", "policy_steps", "eval_episodes",
                       "reward", "out"},
@@ -107,6 +107,9 @@ class RunRequest(FrozenModel):
     # async: the share of imagination's start states drawn from the states the arm visited
     # after an episode's first step (AsyncConfig.visited_start_fraction; None: 0)
     visited_starts: float | None = Field(None, ge=0, lt=1)
+    # async: the model predicts the joints and takes the points from their forward kinematics
+    # (DynamicsConfig.points_from_joints)
+    model_points_from_joints: bool = False
     # async, interleaved: at most this many policy steps per trajectory the latest model was
     # trained on (AsyncConfig.policy_steps_per_trajectory; None: as many as the CPU allows)
     policy_steps_per_trajectory: float | None = Field(None, gt=0)
@@ -305,8 +308,10 @@ def _async_config(request: RunRequest, task_ref: str):
                 "policy_steps_per_trajectory": request.policy_steps_per_trajectory,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
     values.update({k: v for k, v in optional.items() if v is not None})
-    if request.model_motion_scale is not None:
-        values["dynamics"] = {"motion_weight_scale_m": request.model_motion_scale}
+    dynamics = {"motion_weight_scale_m": request.model_motion_scale,
+                "points_from_joints": request.model_points_from_joints or None}
+    if any(v is not None for v in dynamics.values()):
+        values["dynamics"] = {k: v for k, v in dynamics.items() if v is not None}
     values.update(_from_the_task(request, task_ref))
     return validate_model(AsyncConfig, values, "run request")
 

@@ -27,7 +27,8 @@ from robot_app.types import N_JOINTS, OBS_DIM
 def ensemble_of(config) -> DynamicsEnsemble:
     """An (untrained) ensemble of the config's dynamics sizes (config: an AsyncConfig)."""
     d = config.dynamics
-    return DynamicsEnsemble(d.ensemble_size, d.hidden_sizes, d.activation)
+    return DynamicsEnsemble(d.ensemble_size, d.hidden_sizes, d.activation,
+                            points_from_joints=d.points_from_joints)
 
 
 @dataclass(frozen=True, kw_only=True)

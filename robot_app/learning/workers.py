@@ -33,7 +33,7 @@ import torch
 
 from robot_app import rewards
 from robot_app.control.operator import ArmSignals, ArmWatch  # noqa: F401 (ArmSignals: re-export)
-from robot_app.kinematics import target_points, task_reward
+from robot_app.kinematics import ArmKinematics, target_points, task_reward
 from robot_app.learning.async_config import (AsyncConfig, Servers, WorkerContext,  # noqa: F401
                                              checkpoint_due)
 from robot_app.learning.buffer import TransitionBuffer
@@ -192,8 +192,9 @@ class ModelWorker:
 
     def run(self) -> None:
         config = self.config
-        self.trainer = EnsembleTrainer(config.dynamics.model_copy(update={"device": config.device}))
         self.task = config.load_task()  # the start and the target, for the policy's normaliser
+        self.trainer = EnsembleTrainer(config.dynamics.model_copy(update={"device": config.device}),
+                                       kinematics=ArmKinematics.from_task(self.task))
         self.buffer = TransitionBuffer(config.buffer_capacity, seed=config.seed)
         self.starts = StartStates(config.visited_start_fraction,
                                   np.random.default_rng([config.seed, 1000]))

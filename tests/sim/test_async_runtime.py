@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from robot_app.kinematics import target_points
 from robot_app.learning.normaliser import policy_obs_stats
@@ -128,14 +129,16 @@ def policy_changes(versions: list[int]) -> list[int]:
 def capped_batch_run(tmp_path_factory) -> Path:
     """One run for two ablations that do not interact (one run's start-up saved): the data
     worker takes a new policy at most every COLLECTION_BATCH trajectories, the policy worker
-    takes at most 0.5 steps per trajectory the model has seen; and the policy's normaliser
-    is fitted to the start-to-target path as well (it does not interact either). It runs until the data worker
+    takes at most 0.5 steps per trajectory the model has seen; the policy's normaliser
+    is fitted to the start-to-target path as well, and the model takes its points from the
+    forward kinematics of its joints (neither interacts either). It runs until the data worker
     took a new policy twice (so the policy worker stepped twice), however fast the CPU."""
     folder = tmp_path_factory.mktemp("capped_batch_run")
     config = AsyncConfig(task="reach", pacing="realtime", time_scale=4.0, total_trajectories=500,
                          eval_episodes=0, stop_on_success=False, reset="teleport",
                          collection_batch=COLLECTION_BATCH, policy_steps_per_trajectory=0.5,
-                         obs_normalizer="start_to_target")
+                         obs_normalizer="start_to_target",
+                         dynamics={"points_from_joints": True})
 
     def took_a_new_policy_twice() -> bool:
         return len(policy_changes([r["policy_version"] for r in read_metrics(folder, "data")])) >= 2
@@ -171,6 +174,26 @@ def test_the_policy_normaliser_is_fitted_once_to_the_first_data_and_the_path_to_
     assert any(np.allclose(m, mean) and np.allclose(s, std) for m, s in fits)
     goal = np.concatenate([task.target_q, np.zeros(7), target_points(task).reshape(-1)])
     assert np.abs((goal - mean) / std)[:7].max() < 3  # the target inside the policy's inputs
+
+
+def test_the_model_of_a_run_with_points_from_joints_predicts_points_the_arm_can_be_at(
+        capped_batch_run):
+    """The model worker gave its trainer the task's kinematics; the saved ensemble predicts only
+    the joints and its points are the Pinocchio FK of its predicted angles; the policy worker,
+    whose template ensemble starts without the chain, took its steps on the published ones."""
+    from robot_app.kinematics import ArmKinematics
+    from robot_app.learning.planner import run_ensemble
+
+    model = run_ensemble(capped_batch_run)
+    assert model.points_from_joints and model.out_dim == 14
+    journal = TrajectoryJournal(capped_batch_run / "data").load_all()
+    obs = np.concatenate([t.obs for t in journal])[:200]
+    actions = np.concatenate([t.actions for t in journal])[:200]
+    with torch.no_grad():
+        predicted = model.predict_all(obs, actions).double().numpy().reshape(-1, OBS_DIM)
+    kin = ArmKinematics.from_task(AsyncConfig(task="reach").load_task())
+    assert np.abs(predicted[:, 14:] - kin.fk_points(predicted[:, :7])).max() < 2e-6  # m
+    assert len(read_metrics(capped_batch_run, "policy")) >= 2  # steps on the published models
 
 
 def test_in_order_learning_takes_turns_fit_then_policy_steps(tmp_path):

@@ -93,6 +93,7 @@ def test_the_ray_runtime_is_built_for_runtime_ray_and_a_failed_build_leaves_no_f
     ({"visited_starts": 1.0}, "visited_starts"),
     ({"mode": "sequential", "visited_starts": 0.5}, "visited_starts"),
     ({"policy_steps_per_trajectory": 0}, "policy_steps_per_trajectory"),
+    ({"mode": "sequential", "model_points_from_joints": True}, "model_points_from_joints"),
     ({"mode": "sequential", "policy_steps_per_trajectory": 1.0}, "policy_steps_per_trajectory"),
     ({"learning_order": "in_order", "policy_steps_per_trajectory": 1.0}, "caps the interleaved"),
 ])
@@ -184,6 +185,7 @@ def test_the_model_motion_scale_reaches_the_run_s_dynamics_config_and_defaults_t
                                          str(tmp_path / "d")])
     saved = json.loads((make_run(run_request(default)).run_dir / "config.json").read_text())
     assert saved["config"]["dynamics"]["motion_weight_scale_m"] is None  # uniform, as before
+    assert saved["config"]["dynamics"]["points_from_joints"] is False  # all 23 learned, as before
     assert saved["config"]["visited_start_fraction"] == 0.0  # first states only, as before
     visited = build_parser().parse_args(["run", "lego_stacking", "--visited-starts", "0.5",
                                          "--runs-dir", str(tmp_path / "v")])
@@ -194,6 +196,13 @@ def test_the_model_motion_scale_reaches_the_run_s_dynamics_config_and_defaults_t
                                         "1.5", "--runs-dir", str(tmp_path / "c")])
     saved = json.loads((make_run(run_request(capped)).run_dir / "config.json").read_text())
     assert saved["config"]["policy_steps_per_trajectory"] == 1.5
+    both = build_parser().parse_args(["run", "lego_stacking", "--model-points-from-joints",
+                                      "--model-motion-scale", "0.002", "--seed", "4",
+                                      "--runs-dir", str(tmp_path / "j")])
+    saved = json.loads((make_run(run_request(both)).run_dir / "config.json").read_text())
+    assert saved["config"]["dynamics"]["points_from_joints"] is True
+    assert saved["config"]["dynamics"]["motion_weight_scale_m"] == 0.002
+    assert saved["config"]["dynamics"]["seed"] == 4
 
 
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):
