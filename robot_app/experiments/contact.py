@@ -178,12 +178,14 @@ def saved_model(run_dir: Path):
 
 
 def refit_model(trajectories, hidden_sizes: tuple[int, ...], seconds: float, seed: int, *,
-                max_epochs: int | None = None, motion_weight_scale_m: float | None = None):
+                max_epochs: int | None = None, motion_weight_scale_m: float | None = None,
+                points_from_joints: bool = False, kinematics=None):
     """A fresh ensemble of these widths (the product's trainer and early stopping, its other
     defaults) fitted on `trajectories` until every member stops, `seconds` of wall time pass or
     (when given) `max_epochs` epochs ran; returns (model, epochs, wall s). No cap on epochs per
     data (the run's 50 would stop a fresh model long before the run's own, which trained for
-    all the run's epochs). motion_weight_scale_m: the loss weighting of DynamicsConfig."""
+    all the run's epochs). motion_weight_scale_m, points_from_joints: DynamicsConfig's (the
+    latter needs the task's ArmKinematics as `kinematics`)."""
     import time
 
     from robot_app.learning.buffer import TransitionBuffer
@@ -191,7 +193,9 @@ def refit_model(trajectories, hidden_sizes: tuple[int, ...], seconds: float, see
 
     trainer = EnsembleTrainer(DynamicsConfig(hidden_sizes=hidden_sizes, seed=seed,
                                              max_epochs_per_data=10**9,
-                                             motion_weight_scale_m=motion_weight_scale_m))
+                                             motion_weight_scale_m=motion_weight_scale_m,
+                                             points_from_joints=points_from_joints),
+                             kinematics=kinematics)
     buffer = TransitionBuffer(100_000, seed=seed)
     for t in trajectories:
         buffer.add(t.obs, t.actions, t.next_obs)

@@ -460,13 +460,16 @@ def test_the_model_weighting_diagnostic_refits_on_a_run_s_journal_for_each_scale
         env.close()
     out = tmp_path / "weighting.json"
     done = subprocess.run([sys.executable, str(REPO / "benchmarks" / "diag_model_weighting.py"),
-                           str(run), "--scales", "none", "0.002", "--epochs", "2",
-                           "--episodes", "1", "--json", str(out)], capture_output=True,
+                           str(run), "--scales", "none", "0.002", "--points-from-joints",
+                           "--epochs", "2", "--episodes", "1", "--json", str(out)],
+                          capture_output=True,
                           text=True, timeout=300, cwd=REPO)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "uniform (2 epochs)" in done.stdout and "scale 2 mm (2 epochs)" in done.stdout
+    assert "uniform, FK points (2 epochs)" in done.stdout
     result = json.loads(out.read_text())[0]
-    assert [fit["scale_m"] for fit in result["fits"]] == [None, 0.002]
+    assert [(fit["scale_m"], fit["points_from_joints"]) for fit in result["fits"]] == [
+        (None, False), (None, True), (0.002, False), (0.002, True)]
     for fit in result["fits"]:
         assert fit["epochs"] == 2
         assert fit["free"]["transitions"] == HORIZON  # the held-out episode; reach never touches
