@@ -272,6 +272,43 @@ def bench_imagination(trainer: EnsembleTrainer, buffer: TransitionBuffer, counts
     return out
 
 
+def bench_points_from_joints(trainer: EnsembleTrainer, buffer: TransitionBuffer, counts: Counts,
+                             seed: int) -> dict:
+    """The imagined steps of predict() grouped, float32, with the points learned (the default)
+    against the same sizes with the points from the FK of the predicted joints
+    (DynamicsConfig.points_from_joints: the batched torch FK on every step), interleaved. Only
+    the cost: the FK model's weights are untrained (its normalisers are fitted), which changes
+    no arithmetic."""
+    from robot_app.kinematics import ArmKinematics
+    from robot_app.learning.dynamics import DynamicsEnsemble
+
+    learned = trainer.model.frozen_copy()
+    fk = DynamicsEnsemble(K, learned.hidden_sizes, points_from_joints=True)
+    obs_all, act_all, next_all = (torch.as_tensor(a) for a in buffer.all_arrays())
+    fk.input_normalizer.fit(torch.cat([obs_all, act_all], 1))
+    fk.delta_normalizer.fit((next_all - obs_all)[:, :fk.out_dim])
+    fk.set_kinematics(*ArmKinematics.from_task(load_task("reach")).serial_chain())
+    fk = fk.frozen_copy()
+    generator = torch.Generator().manual_seed(seed)
+    start_obs = obs_all[torch.randint(len(obs_all), (TRAJECTORIES,), generator=generator)].float()
+    actions = torch.rand(counts.imagine_steps, TRAJECTORIES, 7, generator=generator) * 2 - 1
+    members = torch.arange(TRAJECTORIES) % K
+
+    def rollout(model):
+        def run():
+            obs = start_obs
+            for a in actions:
+                obs = model.predict(obs, a, members)
+        return run
+
+    with torch.no_grad():
+        learned_s, fk_s = time_interleaved([rollout(learned), rollout(fk)], counts.imagine_repeats)
+    steps = TRAJECTORIES * counts.imagine_steps
+    lrn, fkp = summary([steps / s for s in learned_s]), summary([steps / s for s in fk_s])
+    return {"learned_points_steps_per_s": lrn, "fk_points_steps_per_s": fkp,
+            "fk_over_learned": fkp["median"] / lrn["median"]}
+
+
 # --- learning per wall-second ---------------------------------------------------------------------
 
 def bench_equal_time(results: dict, small: EnsembleTrainer, counts: Counts) -> dict:
@@ -365,6 +402,12 @@ def print_report(console: Console, results: dict) -> None:
                 console.print(f"WARNING {size} {precision}: predict and predict_all disagree by "
                               f"{v['first_step_max_abs_diff']:.2e}")
     console.print(imag)
+    pj = results["points_from_joints"]
+    console.print(f"Points from the joints ({SIZES[1]}, float32, predict() grouped): "
+                  f"{pj['fk_points_steps_per_s']['median'] / 1e3:.0f}k steps/s "
+                  f"{_spread(pj['fk_points_steps_per_s'])} against "
+                  f"{pj['learned_points_steps_per_s']['median'] / 1e3:.0f}k with the points "
+                  f"learned ({pj['fk_over_learned']:.2f}x)")
     eq = results["equal_time"]
     console.print(f"Equal wall time, float32: (500,500,500) after {eq['epochs_500']} epochs: loss "
                   f"{eq['loss_500']:.4f}; (200,200,200) after {eq['epochs_200']} epochs (the same "
@@ -414,6 +457,8 @@ def main(argv: list[str] | None = None) -> int:
             "imagination": bench_imagination(float32_trainers[hidden], buffer, counts, args.seed,
                                              native)}
     results["equal_time"] = bench_equal_time(results, float32_trainers[SIZES[1]], counts)
+    results["points_from_joints"] = bench_points_from_joints(float32_trainers[SIZES[1]], buffer,
+                                                             counts, args.seed)
     results["meta"] = {
         "quick": args.quick, "seed": args.seed, "counts": asdict(counts), "goals": {},
         "threads": THREADS, "cpu": {**asdict(cpu.detect()), "native_bf16": native,

@@ -93,6 +93,9 @@ def test_bench_dynamics_quick_without_native_bf16_skips_every_bf16_row_and_says_
         ratio = figures["training"]["variants"]["batched float32"]["over_baseline"]
         assert math.isfinite(ratio) and ratio > 0  # still against the loop of the same run
     assert len(report["meta"]["goals"]) == 3
+    fk = report["points_from_joints"]  # the FK head's cost, against the same run's default
+    assert fk["fk_points_steps_per_s"]["median"] > 0 and math.isfinite(fk["fk_over_learned"])
+    assert "Points from the joints" in result.stdout
 
 
 def test_bench_dynamics_compiles_only_a_bf16_graph_on_native_bf16_and_never_when_quick():
