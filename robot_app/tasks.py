@@ -292,6 +292,12 @@ class Task(FrozenModel):
     # not; `robot-app run --max-kl` overrides it. Reach sets 0.06, measured on seeds 0-9
     # (docs/results.md 0.11); the insertion tasks keep the default.
     mbmpo_max_kl: Annotated[float, Strict(), Field(gt=0.0, le=1.0)] | None = None
+    # Where the learner's dynamics model gets the next state's object points on this task:
+    # "learned", predicted with the joints (23 outputs), or "joints", the forward kinematics
+    # of its predicted joint angles, as on the arm (DynamicsConfig.points_from_joints). Async
+    # and sequential runs use it; `robot-app run --model-points` overrides it. Lego stacking
+    # sets "joints", measured on seeds 0-9 (docs/results.md 0.16); the others are not measured.
+    model_points: Literal["learned", "joints"] = "learned"
 
     source: Path | None = Field(default=None, exclude=True)  # set by load_task
 

@@ -18,7 +18,7 @@ _RUN_FIELDS = ("task", "mode", "algo", "runtime", "address", "backend", "calibra
                "learning_order", "collection_batch", "epochs", "policy_steps", "seed", "device",
                "runs_dir", "reset", "pass_margin", "pass_rate", "obs_normalizer", "max_kl",
                "confirm_episodes", "deploy_average", "model_motion_scale",
-               "visited_starts", "policy_steps_per_trajectory")
+               "visited_starts", "policy_steps_per_trajectory", "model_points")
 
 
 def run_request(args: argparse.Namespace):
@@ -33,8 +33,6 @@ def run_request(args: argparse.Namespace):
         values["stop_on_success"] = False
     if getattr(args, "no_confirm_pass", False):
         values["confirm_pass"] = False
-    if getattr(args, "model_points_from_joints", False):
-        values["model_points_from_joints"] = True
     return validate_model(RunRequest, {k: v for k, v in values.items() if v is not None},
                           "command-line options")
 

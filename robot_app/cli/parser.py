@@ -123,10 +123,12 @@ def _add_run_command(commands) -> None:
                           "the ensemble fits the small motions in contact (the insertion "
                           "tasks) at the cost of the large ones (default: every transition "
                           "weighs the same; docs/results.md 0.15)")
-    run.add_argument("--model-points-from-joints", action="store_true",
-                     help="async: the dynamics model predicts the 14 joint features only and "
-                          "takes the object points from the forward kinematics of its predicted "
-                          "angles, as they are on the arm (default: it predicts all 23; "
+    run.add_argument("--model-points", choices=("learned", "joints"), default=None,
+                     help="async and sequential: where the dynamics model gets the object "
+                          "points of the next state. joints: it predicts the 14 joint features "
+                          "and takes the points from the forward kinematics of its predicted "
+                          "angles, as they are on the arm; learned: it predicts all 23 "
+                          "(default: the task file's model_points; lego stacking: joints, "
                           "docs/results.md 0.16)")
     run.add_argument("--visited-starts", type=float, default=None, metavar="FRACTION",
                      help="async: the share of the imagined rollouts (MB-MPO's adaptation and "

@@ -43,6 +43,14 @@ def cell_max_kl(task: str, algo: str, max_kl: float | None = None) -> float | No
     return trust_region(algo, load_task(task), max_kl)
 
 
+def cell_points_from_joints(task: str) -> bool:
+    """A cell's dynamics model, as `robot-app run` has it: the points from the forward
+    kinematics of the predicted joints where the task file's model_points says "joints"."""
+    from robot_app.tasks import load_task
+
+    return load_task(task).model_points == "joints"
+
+
 def task_for(cell: Cell, overrides: dict[str, dict[str, float]] | None) -> str:
     """The cell's task name, or, for a variant, the path of a copy of the task's TOML in the
     cell folder with the values of `overrides` ({section: {key: value}}) changed, so that the
@@ -73,9 +81,9 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
 
     s = cell.settings
     # The ensemble's seed follows the cell's: AsyncConfig.dynamics.seed is 0 unless set.
-    dynamics = DynamicsConfig(seed=cell.seed, **({} if ema_weight is None
-                                                 else {"ema_weight": ema_weight}))
     task = task_for(cell, task_overrides)
+    dynamics = DynamicsConfig(seed=cell.seed, points_from_joints=cell_points_from_joints(task),
+                              **({} if ema_weight is None else {"ema_weight": ema_weight}))
     config = AsyncConfig(task=task, algo=algo, seed=cell.seed,
                          pacing="realtime",
                          time_scale=s.time_scale, total_trajectories=1_000_000,
@@ -106,6 +114,7 @@ def run_sequential(cell: Cell, algo: str) -> dict:
                               robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
                               success_rate=cell_pass_rate(cell.task),
                               policy_max_kl=cell_max_kl(cell.task, algo),
+                              model_points_from_joints=cell_points_from_joints(cell.task),
                               eval_episodes=s.eval_episodes)
     write_run_config(cell.folder, "sequential", config)
     # SequentialRun writes the same metrics/eval.csv and status.json as an async run.

@@ -50,8 +50,8 @@ MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
                          "learning_order", "collection_batch", "max_kl", "deploy_average",
                          "model_motion_scale", "visited_starts",
-                         "policy_steps_per_trajectory", "model_points_from_joints"},
-    "sequential": _LEARNING | {"iterations", "rollouts", "max_kl"},
+                         "policy_steps_per_trajectory", "model_points"},
+    "sequential": _LEARNING | {"iterations", "rollouts", "max_kl", "model_points"},
     "gym": _COMMON | {"env_steps", "rollouts", "epochs", "policy_steps", "eval_episodes",
                       "reward", "out"},
     "replay": {"mode", "source", "pacing", "time_scale", "seed"},
@@ -107,9 +107,10 @@ class RunRequest(FrozenModel):
     # async: the share of imagination's start states drawn from the states the arm visited
     # after an episode's first step (AsyncConfig.visited_start_fraction; None: 0)
     visited_starts: float | None = Field(None, ge=0, lt=1)
-    # async: the model predicts the joints and takes the points from their forward kinematics
-    # (DynamicsConfig.points_from_joints)
-    model_points_from_joints: bool = False
+    # where the dynamics model gets the object points: "learned" with the joints, or "joints",
+    # the forward kinematics of its predicted angles (DynamicsConfig.points_from_joints; None:
+    # the task file's model_points)
+    model_points: Literal["learned", "joints"] | None = None
     # async, interleaved: at most this many policy steps per trajectory the latest model was
     # trained on (AsyncConfig.policy_steps_per_trajectory; None: as many as the CPU allows)
     policy_steps_per_trajectory: float | None = Field(None, gt=0)
@@ -308,11 +309,12 @@ def _async_config(request: RunRequest, task_ref: str):
                 "policy_steps_per_trajectory": request.policy_steps_per_trajectory,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}
     values.update({k: v for k, v in optional.items() if v is not None})
+    from_task = _from_the_task(request, task_ref)
     dynamics = {"motion_weight_scale_m": request.model_motion_scale,
-                "points_from_joints": request.model_points_from_joints or None}
+                "points_from_joints": from_task.pop("points_from_joints") or None}
     if any(v is not None for v in dynamics.values()):
         values["dynamics"] = {k: v for k, v in dynamics.items() if v is not None}
-    values.update(_from_the_task(request, task_ref))
+    values.update(from_task)
     return validate_model(AsyncConfig, values, "run request")
 
 
@@ -329,15 +331,18 @@ def _sequential_config(request: RunRequest, task_ref: str):
                 "confirm_episodes": request.confirm_episodes,
                 "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer}
     values.update({k: v for k, v in optional.items() if v is not None})
-    values.update(_from_the_task(request, task_ref))
+    from_task = _from_the_task(request, task_ref)
+    values["model_points_from_joints"] = from_task.pop("points_from_joints")
+    values.update(from_task)
     return validate_model(SequentialConfig, values, "run request")
 
 
 def _from_the_task(request: RunRequest, task_ref: str) -> dict:
     """What the task file sets unless the request overrides it: the criterion (success_rate:
-    --pass-rate, else the task's pass_rate, 0.9 unless it asks for more) and, for MB-MPO, the
+    --pass-rate, else the task's pass_rate, 0.9 unless it asks for more), for MB-MPO the
     trust region (policy_max_kl: --max-kl, else the task's mbmpo_max_kl; absent: the improver's
-    default)."""
+    default), and where the model's points come from (points_from_joints: --model-points,
+    else the task's model_points; the caller puts it where its config keeps it)."""
     from robot_app.learning.improvers import trust_region
     from robot_app.tasks import load_task
 
@@ -347,6 +352,7 @@ def _from_the_task(request: RunRequest, task_ref: str) -> dict:
     max_kl = trust_region(request.algo, task, request.max_kl)
     if max_kl is not None:
         values["policy_max_kl"] = max_kl
+    values["points_from_joints"] = (request.model_points or task.model_points) == "joints"
     return values
 
 

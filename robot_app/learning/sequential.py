@@ -30,7 +30,7 @@ from pydantic import Field, model_validator
 from robot_app.config import FrozenModel
 from robot_app.control.operator import ArmSignals, ArmWatch
 from robot_app.env import PR2Env
-from robot_app.kinematics import target_points
+from robot_app.kinematics import ArmKinematics, target_points
 from robot_app.learning.algorithms import ALGORITHMS, Algorithm  # noqa: F401 (re-export)
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.checkpoints import POLICY_CHECKPOINT, save_policy
@@ -71,6 +71,9 @@ class SequentialConfig(FrozenModel):
     obs_normalizer: ObsNormalizer = "first_data"  # as AsyncConfig's
     # as AsyncConfig's: the trust region of MB-MPO and ME-TRPO (None: the improver's default)
     policy_max_kl: float | None = Field(None, gt=0)
+    # the model's points from the forward kinematics of its joints (DynamicsConfig's
+    # points_from_joints; the launcher sets it from the task file's model_points)
+    model_points_from_joints: bool = False
     seed: int = 0  # the policy, the ensemble, the buffer's split, the improver, the resets
     device: str = "cpu"
     buffer_capacity: int = Field(100_000, gt=0)
@@ -135,7 +138,10 @@ class SequentialLearner:
         torch.manual_seed(config.seed)  # the policy's initial weights and its action noise
         self.rng = np.random.default_rng(config.seed)  # members, start batches, reset seeds
         self.buffer = TransitionBuffer(config.buffer_capacity, seed=config.seed)
-        self.trainer = EnsembleTrainer(DynamicsConfig(seed=config.seed, device=config.device))
+        self.trainer = EnsembleTrainer(
+            DynamicsConfig(seed=config.seed, device=config.device,
+                           points_from_joints=config.model_points_from_joints),
+            kinematics=ArmKinematics.from_task(task))
         self.policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
         max_kl = {} if config.policy_max_kl is None else {"max_kl": config.policy_max_kl}
         self.improver = make_improver(config.algo, task.control.horizon_steps, seed=config.seed,

@@ -334,3 +334,13 @@ def test_a_grid_cell_uses_the_tasks_pass_rate_as_robot_app_run_does(tmp_path):
     rows = [{"pass_rate": 0.9, "robot_time_s": 10.0}, {"pass_rate": 0.95, "robot_time_s": 20.0}]
     assert first_success(rows, 0.95)["robot_time_s"] == 20.0
     assert first_success(rows)["robot_time_s"] == 10.0
+
+
+def test_a_grid_cell_takes_the_model_s_points_from_the_task_file_as_robot_app_run_does(tmp_path):
+    from robot_app.experiments.model_based import cell_points_from_joints
+
+    assert cell_points_from_joints("lego_stacking")  # tasks/lego_stacking.toml: "joints"
+    assert not cell_points_from_joints("reach") and not cell_points_from_joints("shape_matching")
+    variant = task_for(Cell("lego_stacking", "async-mbmpo", 0, tmp_path, None),
+                       {"initial": {"noise_rad": 0.005}})
+    assert cell_points_from_joints(variant)  # a variant keeps its task's model

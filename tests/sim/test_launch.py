@@ -93,7 +93,8 @@ def test_the_ray_runtime_is_built_for_runtime_ray_and_a_failed_build_leaves_no_f
     ({"visited_starts": 1.0}, "visited_starts"),
     ({"mode": "sequential", "visited_starts": 0.5}, "visited_starts"),
     ({"policy_steps_per_trajectory": 0}, "policy_steps_per_trajectory"),
-    ({"mode": "sequential", "model_points_from_joints": True}, "model_points_from_joints"),
+    ({"model_points": "both"}, "model_points"),
+    ({"mode": "gym", "task": "Reacher-v5", "model_points": "joints"}, "model_points"),
     ({"mode": "sequential", "policy_steps_per_trajectory": 1.0}, "policy_steps_per_trajectory"),
     ({"learning_order": "in_order", "policy_steps_per_trajectory": 1.0}, "caps the interleaved"),
 ])
@@ -185,7 +186,7 @@ def test_the_model_motion_scale_reaches_the_run_s_dynamics_config_and_defaults_t
                                          str(tmp_path / "d")])
     saved = json.loads((make_run(run_request(default)).run_dir / "config.json").read_text())
     assert saved["config"]["dynamics"]["motion_weight_scale_m"] is None  # uniform, as before
-    assert saved["config"]["dynamics"]["points_from_joints"] is False  # all 23 learned, as before
+    assert saved["config"]["dynamics"]["points_from_joints"] is True  # lego's task file: joints
     assert saved["config"]["visited_start_fraction"] == 0.0  # first states only, as before
     visited = build_parser().parse_args(["run", "lego_stacking", "--visited-starts", "0.5",
                                          "--runs-dir", str(tmp_path / "v")])
@@ -196,13 +197,29 @@ def test_the_model_motion_scale_reaches_the_run_s_dynamics_config_and_defaults_t
                                         "1.5", "--runs-dir", str(tmp_path / "c")])
     saved = json.loads((make_run(run_request(capped)).run_dir / "config.json").read_text())
     assert saved["config"]["policy_steps_per_trajectory"] == 1.5
-    both = build_parser().parse_args(["run", "lego_stacking", "--model-points-from-joints",
-                                      "--model-motion-scale", "0.002", "--seed", "4",
-                                      "--runs-dir", str(tmp_path / "j")])
-    saved = json.loads((make_run(run_request(both)).run_dir / "config.json").read_text())
-    assert saved["config"]["dynamics"]["points_from_joints"] is True
-    assert saved["config"]["dynamics"]["motion_weight_scale_m"] == 0.002
-    assert saved["config"]["dynamics"]["seed"] == 4
+
+
+
+@pytest.mark.parametrize("task, option, from_joints", [
+    ("lego_stacking", [], True),  # the task file's model_points = "joints"
+    ("lego_stacking", ["--model-points", "learned"], False),  # the ablation
+    ("reach", [], False),  # no model_points in the file: learned
+    ("reach", ["--model-points", "joints"], True),
+])
+@pytest.mark.parametrize("mode", ["async", "sequential"])
+def test_the_model_s_points_come_from_the_task_file_unless_the_command_says(tmp_path, task,
+                                                                            option, from_joints,
+                                                                            mode):
+    weighting = ["--model-motion-scale", "0.002"] if mode == "async" else []  # async only
+    args = build_parser().parse_args(["run", task, "--mode", mode, *option, *weighting,
+                                      "--seed", "4", "--runs-dir", str(tmp_path)])
+    saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
+    if mode == "sequential":
+        assert saved["config"]["model_points_from_joints"] is from_joints
+        return
+    dynamics = saved["config"]["dynamics"]
+    assert dynamics["points_from_joints"] is from_joints
+    assert dynamics["motion_weight_scale_m"] == 0.002 and dynamics["seed"] == 4
 
 
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):

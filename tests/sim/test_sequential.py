@@ -57,6 +57,27 @@ def test_the_run_seed_seeds_the_improver_the_ensemble_and_the_buffer():
     assert learner.trainer.config.seed == 7 and learner.buffer.seed == 7
 
 
+def test_a_sequential_round_with_the_points_from_the_joints():
+    """The baseline takes the task's model_points too: its trainer has the task's chain, and
+    the round's fitted ensemble predicts points that are the FK of its predicted angles."""
+    from robot_app.kinematics import ArmKinematics
+
+    task = load_task("reach")
+    learner = SequentialLearner(SequentialConfig(**{**TINY, "algo": "mbmpo"},
+                                                 model_points_from_joints=True), task)
+    try:
+        learner.iterate(0, should_stop=lambda: False)
+        obs, actions, _ = learner.buffer.all_arrays()
+        with torch.no_grad():
+            predicted = learner.trainer.model.predict_all(obs[:50], actions[:50]).double()
+    finally:
+        learner.close()
+    predicted = predicted.numpy().reshape(-1, 23)
+    fk = ArmKinematics.from_task(task).fk_points(predicted[:, :7])
+    assert learner.trainer.model.points_from_joints
+    assert np.abs(predicted[:, 14:] - fk).max() < 2e-6  # m
+
+
 def test_the_same_seed_gives_the_same_run_and_another_seed_another():
     first, first_history, first_records = learn(seed=3)
     again, again_history, again_records = learn(seed=3)

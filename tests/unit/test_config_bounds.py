@@ -128,3 +128,20 @@ def test_the_cli_exits_2_and_names_the_field_of_a_bad_task_file(tmp_path: Path) 
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stderr
     assert "control.rate_hz" in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("value", ["fk", "Joints", True, 1, ""])
+def test_a_task_s_model_points_other_than_learned_or_joints_is_refused(tmp_path: Path,
+                                                                      value: Any) -> None:
+    path = _task(tmp_path, "model_points", value)
+    with pytest.raises(ConfigError) as info:
+        load_task(path)
+    message = str(info.value)
+    assert "model_points" in message and "'learned'" in message and "'joints'" in message, message
+
+
+def test_only_lego_takes_the_model_s_points_from_the_joints(tmp_path: Path) -> None:
+    assert load_task("lego_stacking").model_points == "joints"  # docs/results.md 0.16
+    for name in ("reach", "shape_matching"):  # not measured there
+        assert load_task(name).model_points == "learned"
+    assert load_task(_task(tmp_path, "model_points", "joints")).model_points == "joints"
