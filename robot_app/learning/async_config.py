@@ -87,8 +87,9 @@ class AsyncConfig(FrozenModel):
     buffer_capacity: int = Field(100_000, gt=0)
     checkpoint_interval_s: float = Field(10.0, gt=0)
     # The policy worker takes at most this many steps per trajectory the latest model was
-    # trained on (None: as many as the CPU allows, the seed paper's). Not measured yet:
-    # docs/results.md, "Tuning".
+    # trained on (None: as many as the CPU allows, the seed paper's; on lego on 2 cores 2.4-3.1).
+    # At 1 on lego's seeds 0-5, 5 passed (the uncapped shipped settings: 4), seed 4 still not,
+    # and the swing between versions stayed (docs/results.md 0.16): an option.
     policy_steps_per_trajectory: float | None = Field(None, gt=0)
     # Trust region (mean KL per policy step) of MB-MPO and ME-TRPO; None: the improver's
     # default (MB-MPO 0.03, ME-TRPO 0.01).
