@@ -22,6 +22,20 @@ settings.load_profile("robot_app")
 TASK_NAMES = ("reach", "shape_matching", "lego_stacking")  # tests/unit/test_tasks.py checks them
 
 
+@pytest.fixture
+def one_torch_thread():
+    """One intra-op torch thread for the test (then the previous count again). Small nets on a
+    shared 2-core machine: with a second OpenMP thread every op waits on the busy core, which
+    made the learning tests ~10x slower under load; one thread does not. Modules with small
+    nets take it with `pytestmark = pytest.mark.usefixtures("one_torch_thread")`."""
+    import torch  # here, not at the top: most test modules never touch torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 @pytest.fixture(scope="session", params=TASK_NAMES)
 def task(request):
     return load_task(request.param)

@@ -24,14 +24,7 @@ from robot_app.types import N_JOINTS, OBS_DIM, POINTS_SLICE
 SMALL = dict(hidden_sizes=(64, 64), batch_size=128)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # These nets are tiny: on a shared 2-core machine a second OpenMP thread waits on the busy
-    # core at every op, which made the suite ~10x slower under load; one thread does not.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py: tiny nets
 
 
 def numbered(start: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

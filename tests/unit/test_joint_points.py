@@ -10,21 +10,20 @@ import torch
 from robot_app.errors import ConfigError, ShapeError
 from robot_app.kinematics import ArmKinematics
 from robot_app.learning.buffer import TransitionBuffer
-from robot_app.learning.dynamics import (DynamicsConfig, DynamicsEnsemble, DynamicsError,
-                                         EnsembleTrainer)
+from robot_app.learning.dynamics import (
+    DynamicsConfig,
+    DynamicsEnsemble,
+    DynamicsError,
+    EnsembleTrainer,
+)
 from robot_app.learning.joint_points import points_from_angles
 from robot_app.tasks import load_task
 from robot_app.types import N_JOINTS, OBS_DIM, POINTS_SLICE, Q_SLICE, QD_SLICE
 
-SMALL = dict(hidden_sizes=(64, 64), batch_size=128)
+SMALL = {"hidden_sizes": (64, 64), "batch_size": 128}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py: tiny nets
 
 
 @pytest.fixture(scope="module")

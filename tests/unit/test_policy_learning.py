@@ -60,14 +60,7 @@ class PointMassEnsemble:
         return torch.stack([x, v], dim=-1)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """These batches are tiny: with 2 intra-op threads on 2 shared cores, OpenMP's spin-waits
-    made the learning tests ~10x slower whenever another process held a core."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py: tiny nets
 
 
 def point_mass_reward(obs: torch.Tensor, torque: torch.Tensor,
