@@ -139,8 +139,8 @@ def _add_run_command(commands) -> None:
                      metavar="STEPS",
                      help="async, interleaved: the policy worker takes at most STEPS policy "
                           "steps per trajectory its latest model was trained on, so it cannot "
-                          "run ahead of the data (default: as many as the CPU allows, about "
-                          "2.4 per trajectory on lego on 2 cores; docs/results.md 0.16)")
+                          "run ahead of the data (default: as many as the CPU allows, 2.4-3.1 "
+                          "per trajectory on lego on 2 cores; docs/results.md 0.16)")
     run.add_argument("--collection-batch", type=_positive_int, default=None,
                      help="async: the arm takes a new policy at most every N trajectories "
                           "(default 1, the latest before each one)")

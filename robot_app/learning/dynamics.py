@@ -109,9 +109,10 @@ class DynamicsConfig(FrozenModel):
     the 9 point coordinates of the next state are the forward kinematics of its predicted angles
     (robot_app.learning.joint_points, the arm's Pinocchio model), as they are on the arm; the
     loss covers the 14 joint features only. Needs the PR2 state layout and the task's kinematics
-    (EnsembleTrainer's `kinematics`). The task file's model_points picks it (lego stacking:
-    on. Its seeds 0-9 passed 7 of 10 at a median of 232 s of robot time and delivered 92-98 %
-    on every pass, against 5 of 10 above 590 s with the points learned: docs/results.md 0.16).
+    (EnsembleTrainer's `kinematics`). The task file's model_points picks it; lego stacking's
+    says "joints": its seeds 0-9 then passed 7 of 10 at a median of 232 s of robot time and
+    delivered 92-98 % on every pass, against 5 of 10 above 590 s with the points learned
+    (docs/results.md 0.16).
     """
 
     ensemble_size: PositiveInt = 5
