@@ -61,6 +61,17 @@ def test_the_chain_is_seven_revolute_joints_with_unit_axes(lego):
                            *[torch.as_tensor(a) for a in lego.serial_chain()])
 
 
+def test_the_torch_points_gradient_is_pinocchio_s_jacobian(lego):
+    """autograd through the chain (the factored products, the sines) gives d points / d q as
+    Pinocchio's frame Jacobians do, per configuration."""
+    chain = [torch.as_tensor(a) for a in lego.serial_chain()]
+    q = torch.as_tensor(random_angles(lego, 3, seed=1), dtype=torch.float64)
+    for row in q:
+        jac = torch.autograd.functional.jacobian(
+            lambda angles: points_from_angles(angles[None], *chain)[0], row)
+        np.testing.assert_allclose(jac.numpy(), lego.jacobian(row.numpy()), atol=1e-10, rtol=0)
+
+
 def arm_transitions(kin: ArmKinematics, n: int, seed: int = 0):
     """Transitions of the PR2 state whose points are the FK of their angles (as on the arm):
     the angles move by a fixed linear function of the state and the action."""
