@@ -134,7 +134,7 @@ def test_an_operator_learns_reach_watches_it_and_stops_it_with_estop(browser, tm
         arm = session.snapshot()["arms"][0]
         assert arm["torque_sent"] == [0.0] * 7
         # The panel's callback reached the arm, which latched after it. That it latches within
-        # one control period is counted in ticks, not seconds, by tests/sim/test_async_runtime
+        # one control period is counted in ticks, not seconds, by tests/sim/test_async_stops
         # (the same runtime.estop the panel calls).
         requested = next(e["t"] for e in session.log if e["action"] == "E-STOP")
         latched = next(r["wall_time"] for r in read_metrics(run_dir, "safety")

@@ -5,9 +5,10 @@ supervisor process, imports torch, MuJoCo, Pinocchio and the workers' modules (W
 and each worker is forked from it. A worker thus never inherits the supervisor's torch, MuJoCo
 or thread state (the server has run nothing but imports), as with `spawn`, but it does not
 import them again: with `spawn` every worker did, four at once on 2 cores, at every run's start
-(tests/sim/test_async_runtime.py, 14 runs: 107 s with spawn, 83 s with the fork server). The
-server keeps the environment and working directory of the moment it started; workers
-get everything they need as arguments (config, run folder), not from either. Each worker sets its
+(tests/sim/test_async_runtime.py and test_async_stops.py, one file then, 14 runs: 107 s with
+spawn, 83 s with the fork server). The server keeps the environment and working directory of
+the moment it started; workers get everything they need as arguments (config, run folder), not
+from either. Each worker sets its
 own torch threads (AsyncConfig.torch_threads, 1 by default: a data worker that mostly sleeps in
 realtime pacing, a model worker and a policy worker fit two cores). Workers ignore SIGINT: a
 Ctrl-C reaches the supervisor, which asks every worker to stop; they finish their step, save
