@@ -296,7 +296,8 @@ class Task(FrozenModel):
     # "learned", predicted with the joints (23 outputs), or "joints", the forward kinematics
     # of its predicted joint angles, as on the arm (DynamicsConfig.points_from_joints). Async
     # and sequential runs use it; `robot-app run --model-points` overrides it. Lego stacking
-    # sets "joints", measured on seeds 0-9 (docs/results.md 0.16); the others are not measured.
+    # and reach set "joints", measured on seeds 0-9 (docs/results.md 0.16, 0.17); shape matching
+    # keeps "learned" (0.17: fewer passes with "joints").
     model_points: Literal["learned", "joints"] = "learned"
 
     source: Path | None = Field(default=None, exclude=True)  # set by load_task

@@ -128,8 +128,8 @@ def _add_run_command(commands) -> None:
                           "points of the next state. joints: it predicts the 14 joint features "
                           "and takes the points from the forward kinematics of its predicted "
                           "angles, as they are on the arm; learned: it predicts all 23 "
-                          "(default: the task file's model_points; lego stacking: joints, "
-                          "docs/results.md 0.16)")
+                          "(default: the task file's model_points; reach and lego stacking: "
+                          "joints, shape matching: learned; docs/results.md 0.16, 0.17)")
     run.add_argument("--visited-starts", type=float, default=None, metavar="FRACTION",
                      help="async: the share of the imagined rollouts (MB-MPO's adaptation and "
                           "deployment too) that start from states the arm visited after an "

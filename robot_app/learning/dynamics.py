@@ -112,7 +112,8 @@ class DynamicsConfig(FrozenModel):
     (EnsembleTrainer's `kinematics`). The task file's model_points picks it; lego stacking's
     says "joints": its seeds 0-9 then passed 7 of 10 at a median of 232 s of robot time and
     delivered 92-98 % on every pass, against 5 of 10 above 590 s with the points learned
-    (docs/results.md 0.16).
+    (docs/results.md 0.16). Reach's says so too (0.17: seeds 0-9 passed at a median of 99 s,
+    against 200 s); shape matching keeps the points learned (0.17: 3 of 10 passed, against 5).
     """
 
     ensemble_size: PositiveInt = 5

@@ -340,7 +340,8 @@ def test_a_grid_cell_takes_the_model_s_points_from_the_task_file_as_robot_app_ru
     from robot_app.experiments.model_based import cell_points_from_joints
 
     assert cell_points_from_joints("lego_stacking")  # tasks/lego_stacking.toml: "joints"
-    assert not cell_points_from_joints("reach") and not cell_points_from_joints("shape_matching")
+    assert cell_points_from_joints("reach")  # and tasks/reach.toml
+    assert not cell_points_from_joints("shape_matching")
     variant = task_for(Cell("lego_stacking", "async-mbmpo", 0, tmp_path, None),
                        {"initial": {"noise_rad": 0.005}})
     assert cell_points_from_joints(variant)  # a variant keeps its task's model

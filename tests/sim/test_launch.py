@@ -203,8 +203,8 @@ def test_the_model_motion_scale_reaches_the_run_s_dynamics_config_and_defaults_t
 @pytest.mark.parametrize("task, option, from_joints", [
     ("lego_stacking", [], True),  # the task file's model_points = "joints"
     ("lego_stacking", ["--model-points", "learned"], False),  # the ablation
-    ("reach", [], False),  # no model_points in the file: learned
-    ("reach", ["--model-points", "joints"], True),
+    ("shape_matching", [], False),  # no model_points in the file: learned
+    ("shape_matching", ["--model-points", "joints"], True),
 ])
 @pytest.mark.parametrize("mode", ["async", "sequential"])
 def test_the_model_s_points_come_from_the_task_file_unless_the_command_says(tmp_path, task,

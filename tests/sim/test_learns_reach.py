@@ -2,7 +2,8 @@
 criterion and delivers a policy that does it on fresh episodes (issue 16). Slow (about 5 min of
 real time, the arm in real time as the main job runs it): `.venv/bin/pytest -m slow`.
 
-Seed 2 passed on both measured sets of seeds 0-9 (docs/results.md, section 0); the grid
+Seed 2 passed on every measured set of seeds 0-9 (docs/results.md, section 0; at 98.6 s of
+robot time with the task file's points from the joints, 0.17); the grid
 (`robot-app experiments grid`) and benchmarks report the times, this test only the outcome."""
 
 from __future__ import annotations

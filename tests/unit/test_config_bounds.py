@@ -140,8 +140,8 @@ def test_a_task_s_model_points_other_than_learned_or_joints_is_refused(tmp_path:
     assert "model_points" in message and "'learned'" in message and "'joints'" in message, message
 
 
-def test_only_lego_takes_the_model_s_points_from_the_joints(tmp_path: Path) -> None:
+def test_reach_and_lego_take_the_model_s_points_from_the_joints(tmp_path: Path) -> None:
     assert load_task("lego_stacking").model_points == "joints"  # docs/results.md 0.16
-    for name in ("reach", "shape_matching"):  # not measured there
-        assert load_task(name).model_points == "learned"
-    assert load_task(_task(tmp_path, "model_points", "joints")).model_points == "joints"
+    assert load_task("reach").model_points == "joints"  # 0.17
+    assert load_task("shape_matching").model_points == "learned"  # 0.17: fewer passes there
+    assert load_task(_task(tmp_path, "model_points", "learned")).model_points == "learned"
