@@ -42,8 +42,8 @@ def points_from_angles(q: torch.Tensor, placements: torch.Tensor, axes: torch.Te
     The rows run along the last axis: the running rotation is held transposed as (3, 3, M)
     (column, row, sample), so each joint is one (10, 3) x (3, 3M) matrix product with
     chain_factors' block and a few contiguous sums scaled by (M,) sines. Holding it as (M, 3, 3)
-    and multiplying M 3x3 rotations per joint ran several times slower (benchmarks/
-    bench_dynamics.py, "Points from the joints")."""
+    and multiplying M 3x3 rotations per joint ran 2.4x slower at 1,000 rows and 5.5x at 8,000
+    (docs/results.md 0.17 item 3)."""
     if q.ndim != 2 or q.shape[1] != N_JOINTS:
         raise ShapeError(f"q must be (M, {N_JOINTS}) rad, got {tuple(q.shape)}")
     rows = q.shape[0]
