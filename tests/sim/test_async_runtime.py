@@ -1,10 +1,10 @@
-"""The asynchronous runtime end to end: workers in their own processes, talking only through
-the servers; a crashed or killed worker stops the run with everything saved; SIGKILL then
-resume loses no collected transition; Ctrl-C stops cleanly."""
+"""The asynchronous runtime end to end, its learning side: workers in their own processes,
+talking only through the servers; the policy-step cap, batch collection, the in-order mode, the
+policy normaliser and the joints' model in a real run. Stopping, killing and signalling a run:
+tests/sim/test_async_stops.py."""
 
 from __future__ import annotations
 
-import hashlib
 import threading
 import time
 from pathlib import Path
@@ -31,11 +31,6 @@ def wait_until(predicate, timeout_s: float, what: str) -> None:
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
         time.sleep(0.1)
-
-
-def journal_files(run_dir: Path) -> dict[str, str]:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in (run_dir / "data").glob("*.npz")}
 
 
 def run_until(runtime: LocalRuntime, condition, timeout_s: float, what: str):

@@ -8,11 +8,10 @@ import them again: with `spawn` every worker did, four at once on 2 cores, at ev
 (tests/sim/test_async_runtime.py and test_async_stops.py, one file then, 14 runs: 107 s with
 spawn, 83 s with the fork server). The server keeps the environment and working directory of
 the moment it started; workers get everything they need as arguments (config, run folder), not
-from either. Each worker sets its
-own torch threads (AsyncConfig.torch_threads, 1 by default: a data worker that mostly sleeps in
-realtime pacing, a model worker and a policy worker fit two cores). Workers ignore SIGINT: a
-Ctrl-C reaches the supervisor, which asks every worker to stop; they finish their step, save
-their checkpoints and exit.
+from either. Each worker sets its own torch threads (AsyncConfig.torch_threads, 1 by default: a
+data worker that mostly sleeps in realtime pacing, a model worker and a policy worker fit two
+cores). Workers ignore SIGINT: a Ctrl-C reaches the supervisor, which asks every worker to stop;
+they finish their step, save their checkpoints and exit.
 """
 
 from __future__ import annotations
