@@ -17,7 +17,7 @@ _RUN_FIELDS = ("task", "mode", "algo", "runtime", "address", "backend", "calibra
                "time_scale", "budget_s", "trajectories", "data_workers", "eval_episodes",
                "learning_order", "collection_batch", "epochs", "policy_steps", "seed", "device",
                "runs_dir", "reset", "pass_margin", "pass_rate", "obs_normalizer", "max_kl",
-               "confirm_episodes", "deploy_average", "model_motion_scale",
+               "confirm_episodes", "deploy_average", "restart_from_best", "model_motion_scale",
                "visited_starts", "policy_steps_per_trajectory", "model_points")
 
 

@@ -98,6 +98,12 @@ def _add_run_command(commands) -> None:
                           "of the policy's versions, with a time constant of STEPS policy steps "
                           "(at least 2), instead of the latest version; the arm still explores "
                           "with the latest")
+    run.add_argument("--restart-from-best", type=float, default=None, metavar="DROP",
+                     help="async: when an evaluation's success rate falls DROP (0-1, e.g. 0.3) "
+                          "or more below the best evaluation's, and that best was at least "
+                          "50%%, the next policy step starts from the best evaluated policy "
+                          "(checkpoints/best.pt) instead of the latest; eval.csv's "
+                          "restarted_to names it")
     run.add_argument("--no-confirm-pass", action="store_true",
                      help="count an evaluation that passes at once, without the second, fresh "
                           "set of episodes that must pass too (for ablations)")

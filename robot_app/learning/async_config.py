@@ -2,7 +2,7 @@
 
     config = AsyncConfig(task="reach", algo="mbmpo", total_trajectories=100)
     ctx = WorkerContext(run_dir, should_stop, emit, resume=False, arm=None)
-    servers = Servers(data=..., model=..., policy=...)      # robot_app.learning.servers
+    servers = Servers(data=..., model=..., policy=..., restart=None)  # learning.servers
 
 robot_app.learning.workers re-exports all of it (its workers take them).
 """
@@ -66,6 +66,14 @@ class AsyncConfig(FrozenModel):
     # latest adaptations either way. An option for the insertion tasks' swing between versions
     # (docs/results.md 0.12, 0.13); not the default until it is measured to help.
     deploy_average_steps: int | None = Field(None, ge=2)
+    # Evaluation-driven restarts: when an evaluation's success rate falls at least this far
+    # below the best evaluation's (a fraction, 0.3: 30 points), and that best was at least
+    # eval_worker.RESTART_MIN_BEST, the evaluator sends the policy worker back to the best
+    # version's parameters (checkpoints/best.pt's), and the next policy step starts from them.
+    # None: no restarts (the seed paper's; best.pt only picks what is delivered). Why: on
+    # shape matching runs had a policy inserting in 80-90 % of 20 episodes and lost it within
+    # 10-20 policy steps, down to 0-15 % (docs/results.md 0.17); an option until measured.
+    restart_drop: float | None = Field(None, gt=0, le=1)
     # How the arm gets to each episode's start (MuJoCo; the CAN arm always moves): "physical", a
     # move (control.pd.JointMove) through the control loop and the safety layer, its robot
     # time counted as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick
@@ -137,6 +145,10 @@ class AsyncConfig(FrozenModel):
             raise ValueError("policy_steps_per_trajectory caps the interleaved mode; in_order "
                              "takes policy_steps_per_model steps per model instead (leave the "
                              "cap unset)")
+        if self.restart_drop is not None and self.eval_episodes == 0:
+            raise ValueError("restart_drop restarts from the best evaluated policy, and "
+                             "eval_episodes = 0 evaluates none: give eval_episodes or leave "
+                             "restart_drop unset")
         return self
 
     def load_task(self) -> Task:
@@ -159,6 +171,9 @@ class Servers:
     data: DataServer
     model: ParamServer
     policy: ParamServer
+    # the evaluator -> policy worker channel of AsyncConfig.restart_drop (payloads.
+    # RestartPayload); None when the run makes no restarts
+    restart: ParamServer | None = None
 
 
 def checkpoint_due(last: float, config: AsyncConfig) -> bool:

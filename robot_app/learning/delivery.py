@@ -22,6 +22,7 @@ episodes, policy version).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +42,16 @@ def _score(evaluation: dict) -> tuple[float, float]:
     return float(evaluation["success_rate"]), -distance
 
 
+@dataclass(frozen=True)
+class BestPolicy:
+    """best.pt's parameters: theta (P,) the training ones, deployed (P,) what acted in its
+    evaluation, version the policy version they were."""
+
+    theta: np.ndarray
+    deployed: np.ndarray
+    version: int
+
+
 class DeliveredPolicy:
     """Keeps success.pt and best.pt of one run folder's checkpoints/ (see the module doc).
 
@@ -51,8 +62,14 @@ class DeliveredPolicy:
         self.folder, self.criterion, self.task = Path(checkpoint_dir), success_rate, task
         self.passed = (self.folder / SUCCESS_CHECKPOINT).exists()
         best = self.folder / BEST_CHECKPOINT
-        self.best_score = (_score(load_policy(best)[1]["evaluation"] or {"success_rate": -1.0})
-                           if best.exists() else (-1.0, -np.inf))
+        # best.pt's parameters, in memory: what a restart (AsyncConfig.restart_drop) goes back to
+        self.best: BestPolicy | None = None
+        self.best_score = (-1.0, -np.inf)
+        if best.exists():
+            info = load_policy(best)[1]
+            self.best_score = _score(info["evaluation"] or {"success_rate": -1.0})
+            self.best = BestPolicy(theta=info["theta"], deployed=info["deployed_theta"],
+                                   version=info["version"])
 
     def offer(self, policy: GaussianMLPPolicy, deployed: np.ndarray, *, version: int,
               steps: int, evaluation: dict) -> tuple[str, ...]:
@@ -75,6 +92,8 @@ class DeliveredPolicy:
         if score > self.best_score:
             self._save(BEST_CHECKPOINT, policy, deployed, version, steps, evaluation)
             self.best_score = score
+            self.best = BestPolicy(theta=policy.get_flat_params(),
+                                   deployed=np.array(deployed, np.float64), version=version)
             saved.append(BEST_CHECKPOINT)
         return tuple(saved)
 

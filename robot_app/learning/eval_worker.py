@@ -10,6 +10,9 @@ where they earn it (checkpoints/success.pt, best.pt: robot_app.learning.delivery
 run delivers is the one that passed, not whatever the policy worker held when the run stopped.
 Its reset seeds are drawn from [2**31, 2**32), training's from [0, 2**31): an evaluation never
 starts where a training episode did.
+
+With AsyncConfig.restart_drop it also sends the policy worker back to best.pt's parameters when
+an evaluation falls that far below the best (restart_due), through the restart server.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import numpy as np
 
 from robot_app.learning.async_config import AsyncConfig, Servers, WorkerContext
 from robot_app.learning.delivery import DeliveredPolicy
-from robot_app.learning.payloads import PolicyPayload
+from robot_app.learning.payloads import PolicyPayload, RestartPayload
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import evaluate_deterministic
 from robot_app.learning.telemetry import (EvalRecord, confirm_evaluation, confirmation_episodes,
@@ -30,11 +33,52 @@ from robot_app.types import N_JOINTS, OBS_DIM
 
 POLL_S = 0.05  # how often it looks for a new policy version
 EVAL_SEED_OFFSET = 2**31  # evaluation reset seeds are >= this; training's are below it
+# A restart goes back only to a best evaluation at least this good (success rate): below it
+# there is no skill to lose, and going back would only undo the learning that is still to come.
+RESTART_MIN_BEST = 0.5
+
+
+def restart_due(best_rate: float, rate: float, drop: float | None) -> bool:
+    """Should an evaluation at success rate `rate` send the policy worker back to the best
+    evaluation's parameters (success rate `best_rate`)? With restart_drop `drop` (None: never):
+    when the best is at least RESTART_MIN_BEST and `rate` is at least `drop` below it. Rates in
+    [0, 1]; a tolerance of 1e-9 so that 0.9 - 0.3 counts 0.6 as a drop of 0.3."""
+    return (drop is not None and best_rate >= RESTART_MIN_BEST
+            and rate <= best_rate - drop + 1e-9)
 
 
 def evaluation_seeds(rng: np.random.Generator, episodes: int) -> list[int]:
     """Fresh reset seeds for one evaluation, disjoint from every training episode's."""
     return [EVAL_SEED_OFFSET + int(s) for s in rng.integers(2**31, size=episodes)]
+
+
+class Restarts:
+    """The evaluator's side of AsyncConfig.restart_drop: after each evaluation, send the policy
+    worker back to the best evaluated parameters when restart_due says so.
+
+        restarts = Restarts(servers.restart, config.restart_drop)   # server None: never
+        to = restarts.after(keeper, version=v, descends_from=payload.restarts, success_rate=r)
+
+    `sent` counts the restarts sent, and is the restart server's version."""
+
+    def __init__(self, server, drop: float | None) -> None:
+        self.server, self.drop, self.sent = server, drop, 0
+
+    def after(self, keeper: DeliveredPolicy, *, version: int, descends_from: int,
+              success_rate: float) -> int:
+        """The version sent back to (0: none) after the evaluation of `version` at
+        `success_rate`, offered to `keeper` already. descends_from: the restarts the policy
+        worker had taken when it published `version`; a version published before the latest
+        restart was taken is no news about what came of it, and sends nothing."""
+        best = keeper.best
+        if (self.server is None or descends_from != self.sent or best is None
+                or best.version == version
+                or not restart_due(keeper.best_score[0], success_rate, self.drop)):
+            return 0
+        self.sent += 1
+        self.server.push(self.sent, RestartPayload(theta=best.theta, deployed=best.deployed,
+                                                   source_version=best.version).to_params())
+        return best.version
 
 
 class EvalWorker:
@@ -51,6 +95,7 @@ class EvalWorker:
         policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
         rng = np.random.default_rng([config.seed, 2000])
         version, last = 0, -np.inf
+        restarts = Restarts(self.servers.restart, config.restart_drop)
         env = PR2Env(task, pacing="fast")
         bar = pass_distance(task.success_threshold_m, config.pass_margin)  # m
         keeper = DeliveredPolicy(self.ctx.run_dir / "checkpoints",
@@ -88,6 +133,10 @@ class EvalWorker:
                 policy.set_flat_params(payload.theta)  # saved beside what acted (deployed)
                 saved = keeper.offer(policy, payload.deployed, version=version, steps=version,
                                      evaluation=record.to_record())
-                self.ctx.emit(*dataclasses.replace(record, saved="+".join(saved)).item())
+                restarted_to = restarts.after(keeper, version=version,
+                                              descends_from=payload.restarts,
+                                              success_rate=record.success_rate)
+                self.ctx.emit(*dataclasses.replace(record, saved="+".join(saved),
+                                                   restarted_to=restarted_to).item())
         finally:
             env.close()

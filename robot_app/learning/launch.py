@@ -49,6 +49,7 @@ _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "sto
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
                          "learning_order", "collection_batch", "max_kl", "deploy_average",
+                         "restart_from_best",
                          "model_motion_scale", "visited_starts",
                          "policy_steps_per_trajectory", "model_points"},
     "sequential": _LEARNING | {"iterations", "rollouts", "max_kl", "model_points"},
@@ -91,6 +92,9 @@ class RunRequest(FrozenModel):
     # async: deploy the Polyak average of the policy steps' adaptations, this many steps' time
     # constant (AsyncConfig.deploy_average_steps; None: the latest step's)
     deploy_average: int | None = Field(None, ge=2)
+    # async: send the policy worker back to the best evaluated policy when an evaluation's
+    # success rate falls this far below the best's (AsyncConfig.restart_drop; None: never)
+    restart_from_best: float | None = Field(None, gt=0, le=1)
     reset: Literal["physical", "teleport"] = "physical"  # MuJoCo: how episodes start
     # what the policy's observation normaliser is fitted to (learning.normaliser; None: the
     # config's default)
@@ -305,6 +309,7 @@ def _async_config(request: RunRequest, task_ref: str):
                 "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer,
                 "collection_batch": request.collection_batch,
                 "deploy_average_steps": request.deploy_average,
+                "restart_drop": request.restart_from_best,
                 "visited_start_fraction": request.visited_starts,
                 "policy_steps_per_trajectory": request.policy_steps_per_trajectory,
                 "model_max_epochs": request.epochs, "policy_steps_per_model": request.policy_steps}

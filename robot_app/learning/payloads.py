@@ -82,7 +82,9 @@ class PolicyPayload:
     (in_order waits on it). adapted (K, P) float64: every member's adaptation, for an adapting
     improver (MB-MPO; steps.member_params), else None. averaged (P,) float64: with
     deploy_average_steps, the Polyak average of the deployed parameters over the policy steps
-    (polyak_average), which is then what is deployed; else None.
+    (polyak_average), which is then what is deployed; else None. restarts: how many of the
+    evaluator's restarts (RestartPayload) the policy worker had taken when it published this,
+    so the evaluator knows whether a version descends from its latest restart.
     """
 
     theta: np.ndarray
@@ -90,6 +92,7 @@ class PolicyPayload:
     model_steps: int = 0
     adapted: np.ndarray | None = None
     averaged: np.ndarray | None = None
+    restarts: int = 0
 
     @property
     def latest(self) -> np.ndarray:
@@ -106,7 +109,8 @@ class PolicyPayload:
     def to_params(self) -> Params:
         params = {"theta": np.asarray(self.theta, np.float64),
                   "model_version": np.array([self.model_version], np.int64),
-                  "model_steps": np.array([self.model_steps], np.int64)}
+                  "model_steps": np.array([self.model_steps], np.int64),
+                "restarts": np.array([self.restarts], np.int64)}
         if self.adapted is not None:
             params["adapted"] = np.asarray(self.adapted, np.float64)
         if self.averaged is not None:
@@ -117,7 +121,7 @@ class PolicyPayload:
     def from_params(cls, params: Params) -> PolicyPayload:
         return cls(theta=params["theta"], model_version=int(params["model_version"][0]),
                    model_steps=int(params["model_steps"][0]), adapted=params.get("adapted"),
-                   averaged=params.get("averaged"))
+                   averaged=params.get("averaged"), restarts=int(params["restarts"][0]))
 
     @classmethod
     def template(cls, config) -> Params:
@@ -129,6 +133,37 @@ class PolicyPayload:
         return cls(theta=np.zeros(size), model_version=0,
                    adapted=np.zeros((config.dynamics.ensemble_size, size)) if adapts else None,
                    averaged=np.zeros(size) if averages else None).to_params()
+
+
+@dataclass(frozen=True, kw_only=True)
+class RestartPayload:
+    """What the evaluator sends the policy worker back to (AsyncConfig.restart_drop): the best
+    evaluated version's parameters, as checkpoints/best.pt holds them.
+
+    theta (P,) float64: its training parameters, which the next policy step starts from;
+    deployed (P,) float64: what acted in its evaluation (a Polyak average restarts from it);
+    source_version: the policy version they were (for the record). The server's version counts
+    the restarts sent.
+    """
+
+    theta: np.ndarray
+    deployed: np.ndarray
+    source_version: int
+
+    def to_params(self) -> Params:
+        return {"theta": np.asarray(self.theta, np.float64),
+                "deployed": np.asarray(self.deployed, np.float64),
+                "source_version": np.array([self.source_version], np.int64)}
+
+    @classmethod
+    def from_params(cls, params: Params) -> RestartPayload:
+        return cls(theta=params["theta"], deployed=params["deployed"],
+                   source_version=int(params["source_version"][0]))
+
+    @classmethod
+    def template(cls) -> Params:
+        size = GaussianMLPPolicy(OBS_DIM, N_JOINTS).num_flat_params
+        return cls(theta=np.zeros(size), deployed=np.zeros(size), source_version=0).to_params()
 
 
 def polyak_average(average: np.ndarray | None, latest: np.ndarray, steps: int) -> np.ndarray:

@@ -152,7 +152,8 @@ class EvalRecord(_Record):
     pass_rate is the lower of the two sets' rates, so each set passes on its own;
     confirm_evaluation). saved: the checkpoints these exact
     parameters were saved as ("success.pt", "best.pt", both joined by "+", or "";
-    robot_app.learning.delivery)."""
+    robot_app.learning.delivery). restarted_to: the best version this evaluation sent the policy
+    worker back to (AsyncConfig.restart_drop; 0: none)."""
 
     stream: ClassVar[str] = "eval"
     policy_version: int
@@ -165,6 +166,7 @@ class EvalRecord(_Record):
     episodes: int = 0
     pass_rate: float = float("nan")
     saved: str = ""
+    restarted_to: int = 0
 
     @classmethod
     def of(cls, episodes, *, policy_version: int, robot_time_s: float, trajectories: int,

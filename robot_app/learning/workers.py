@@ -44,8 +44,9 @@ from robot_app.learning.eval_worker import EvalWorker  # noqa: F401 (re-export)
 from robot_app.learning.improvers import make_improver
 from robot_app.learning.normaliser import policy_obs_stats
 from robot_app.learning.payloads import (ModelPayload, PolicyPayload,  # noqa: F401 (re-exports)
-                                         deployed_theta, ensemble_of, model_payload_template,
-                                         policy_payload_template, polyak_average)
+                                         RestartPayload, deployed_theta, ensemble_of,
+                                         model_payload_template, policy_payload_template,
+                                         polyak_average)
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.run_checks import quarantined
 from robot_app.learning.servers import Params, Trajectory, TrajectoryJournal
@@ -374,6 +375,7 @@ class PolicyWorker:
             return rewards.reward(obs, action, next_obs, reward_task)
 
         self.version = self.steps = 0
+        self.restarts = 0  # the evaluator's restarts taken (the restart server's version)
         self.deployed: np.ndarray | None = None  # the checkpoint's deployed_theta; None: theta
         self.normalised = self._restore()
         model_version, model_steps, start_obs = 0, 0, None  # model_steps: steps on that model
@@ -386,6 +388,8 @@ class PolicyWorker:
                 payload = ModelPayload.from_params(got[1])
                 start_obs = self._take(payload, ensemble)
                 model_trajectories = payload.transitions / task.control.horizon_steps
+            if self.servers.restart is not None:
+                self._take_restart()
             if self._waits(start_obs, model_trajectories, model_steps):
                 time.sleep(self.IDLE_WAIT_S)
                 continue
@@ -398,7 +402,8 @@ class PolicyWorker:
             self.version, self.steps = self.version + 1, self.steps + 1
             model_steps += 1
             payload = PolicyPayload(theta=policy.get_flat_params(), model_version=model_version,
-                                    model_steps=model_steps, adapted=adapted)
+                                    model_steps=model_steps, adapted=adapted,
+                                    restarts=self.restarts)
             if config.deploy_average_steps is not None:  # what is deployed: the average
                 payload = dataclasses.replace(payload, averaged=polyak_average(
                     self.deployed, payload.latest, config.deploy_average_steps))
@@ -424,6 +429,19 @@ class PolicyWorker:
         self.version, self.steps = restart["version"], restart["steps"]
         self.deployed = restart["deployed_theta"]
         return True
+
+    def _take_restart(self) -> None:
+        """The evaluator's newest restart, if there is one (AsyncConfig.restart_drop): the next
+        policy step starts from the best evaluated version's parameters, and a Polyak average
+        goes on from what that version deployed. The observation normaliser stays: it is fixed
+        once per run, so the best version was trained with it too."""
+        got = self.servers.restart.pull(newer_than=self.restarts)
+        if got is None:
+            return
+        self.restarts, restart = got[0], RestartPayload.from_params(got[1])
+        self.policy.set_flat_params(restart.theta)
+        if self.config.deploy_average_steps is not None:
+            self.deployed = np.array(restart.deployed, np.float64)
 
     def _take(self, payload: ModelPayload, ensemble) -> torch.Tensor:
         """A new model: its weights into `ensemble`, the normaliser once; its start states."""

@@ -88,6 +88,10 @@ def test_the_ray_runtime_is_built_for_runtime_ray_and_a_failed_build_leaves_no_f
     ({"mode": "gym", "task": "Reacher-v5", "confirm_episodes": 50}, "confirm_episodes"),
     ({"deploy_average": 1}, "deploy_average"),
     ({"mode": "sequential", "deploy_average": 10}, "deploy_average"),
+    ({"restart_from_best": 0}, "restart_from_best"),
+    ({"restart_from_best": 1.5}, "restart_from_best"),
+    ({"mode": "sequential", "restart_from_best": 0.3}, "restart_from_best"),
+    ({"restart_from_best": 0.3, "eval_episodes": 0}, "evaluates none"),
     ({"model_motion_scale": 0}, "model_motion_scale"),
     ({"mode": "sequential", "model_motion_scale": 0.002}, "model_motion_scale"),
     ({"visited_starts": 1.0}, "visited_starts"),
@@ -174,6 +178,16 @@ def test_the_deploy_average_reaches_an_async_config_and_defaults_to_none(tmp_pat
     default = build_parser().parse_args(["run", "reach", "--runs-dir", str(tmp_path / "d")])
     saved = json.loads((make_run(run_request(default)).run_dir / "config.json").read_text())
     assert saved["config"]["deploy_average_steps"] is None  # the latest step's, as before
+
+
+def test_restart_from_best_reaches_an_async_config_and_defaults_to_none(tmp_path):
+    args = build_parser().parse_args(["run", "shape_matching", "--restart-from-best", "0.3",
+                                      "--runs-dir", str(tmp_path)])
+    saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
+    assert saved["config"]["restart_drop"] == 0.3
+    default = build_parser().parse_args(["run", "reach", "--runs-dir", str(tmp_path / "d")])
+    saved = json.loads((make_run(run_request(default)).run_dir / "config.json").read_text())
+    assert saved["config"]["restart_drop"] is None  # no restarts, as before
 
 
 def test_the_model_motion_scale_reaches_the_run_s_dynamics_config_and_defaults_to_none(tmp_path):

@@ -28,7 +28,7 @@ from robot_app.learning.runtime.base import Runtime, guarded, label, run_worker,
 from robot_app.learning.servers import (LocalDataServer, ParamLayout, SharedParamServer,
                                         TrajectoryJournal)
 from robot_app.learning.async_config import AsyncConfig, Servers, WorkerContext
-from robot_app.learning.payloads import ModelPayload, PolicyPayload
+from robot_app.learning.payloads import ModelPayload, PolicyPayload, RestartPayload
 
 
 def _process_main(kind: str, index: int, config_json: str, servers: Servers, stop_event,
@@ -85,7 +85,9 @@ class LocalRuntime(Runtime):
             model=SharedParamServer(ctx, ParamLayout.of(ModelPayload.template(self.config)),
                                     params_dir / "model.bin"),
             policy=SharedParamServer(ctx, ParamLayout.of(PolicyPayload.template(self.config)),
-                                     params_dir / "policy.bin"))
+                                     params_dir / "policy.bin"),
+            restart=None if self.config.restart_drop is None else SharedParamServer(
+                ctx, ParamLayout.of(RestartPayload.template()), params_dir / "restart.bin"))
         self._processes: dict[str, mp.Process] = {}
         for kind, index in worker_names(self.config):
             process = ctx.Process(

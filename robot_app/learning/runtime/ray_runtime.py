@@ -38,7 +38,7 @@ from robot_app.learning.runtime.base import Runtime, guarded, label, run_worker,
 from robot_app.learning.servers import (DataCounts, ParamLayout, Params, ServerError, Trajectory,
                                         TrajectoryJournal)
 from robot_app.learning.async_config import AsyncConfig, Servers, WorkerContext
-from robot_app.learning.payloads import ModelPayload, PolicyPayload
+from robot_app.learning.payloads import ModelPayload, PolicyPayload, RestartPayload
 
 STOP_POLL_S = 0.1  # a worker's should_stop() asks the flag actor at most this often
 PULL_POLL_S = 0.02  # pull_all(wait_s) polls the data server this often while it waits
@@ -156,8 +156,13 @@ def make_servers(config: AsyncConfig, run_dir: Path,
     param = ray.remote(_ParamServerActor).options(num_cpus=0)
     model = param.remote(ParamLayout.of(ModelPayload.template(config)).spec)
     policy = param.remote(ParamLayout.of(PolicyPayload.template(config)).spec)
-    return Servers(RayDataServer(data), RayParamServer(model), RayParamServer(policy)), [
-        data, model, policy]
+    actors = [data, model, policy]
+    restart = None
+    if config.restart_drop is not None:  # the evaluator -> policy worker channel
+        actors.append(param.remote(ParamLayout.of(RestartPayload.template()).spec))
+        restart = RayParamServer(actors[-1])
+    return Servers(RayDataServer(data), RayParamServer(model), RayParamServer(policy),
+                   restart), actors
 
 
 class _StopFlag:
