@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from robot_app.errors import ConfigError, ShapeError
+from robot_app.learning.payloads import RestartPayload
 from robot_app.learning.runtime.ray_runtime import RayRuntime, make_servers
 from robot_app.learning.servers import DataCounts, ServerError, Trajectory, TrajectoryJournal
 from robot_app.learning.workers import AsyncConfig, model_payload_template
@@ -133,5 +134,17 @@ def test_the_server_actors_keep_the_contracts_of_the_local_servers(tmp_path):
         with pytest.raises(ShapeError):
             servers.model.push(2, {**params, "obs_std": np.ones(3)})
         assert servers.model.version == 1
+
+        assert servers.restart is None  # no restart_drop: no restart channel
+        restarting, actors = make_servers(config.model_copy(update={"restart_drop": 0.3}),
+                                          tmp_path / "restarting")
+        assert len(actors) == 4 and restarting.restart.pull() is None
+        size = RestartPayload.template()["theta"].size  # the policy's flat parameters
+        sent = RestartPayload(theta=np.full(size, 0.5), deployed=np.zeros(size),
+                              source_version=7)
+        restarting.restart.push(1, sent.to_params())
+        version, got = restarting.restart.pull(newer_than=0)
+        assert version == 1 and RestartPayload.from_params(got).source_version == 7
+        np.testing.assert_array_equal(RestartPayload.from_params(got).theta, sent.theta)
     finally:
         ray.shutdown()
