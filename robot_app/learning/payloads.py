@@ -110,7 +110,7 @@ class PolicyPayload:
         params = {"theta": np.asarray(self.theta, np.float64),
                   "model_version": np.array([self.model_version], np.int64),
                   "model_steps": np.array([self.model_steps], np.int64),
-                "restarts": np.array([self.restarts], np.int64)}
+                  "restarts": np.array([self.restarts], np.int64)}
         if self.adapted is not None:
             params["adapted"] = np.asarray(self.adapted, np.float64)
         if self.averaged is not None:
