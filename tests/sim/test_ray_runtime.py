@@ -97,10 +97,11 @@ def _trajectory(worker: int, seq: int, steps: int = 4) -> Trajectory:
 def test_the_server_actors_keep_the_contracts_of_the_local_servers(tmp_path):
     import ray
 
-    config = AsyncConfig(task="reach")
+    config = AsyncConfig(task="reach", restart_drop=0.3)  # all four servers
     ray.init(address="local", num_cpus=1, include_dashboard=False, log_to_driver=False)
     try:
-        servers, _ = make_servers(config, tmp_path, initial=DataCounts(2, 2, 8, 8, 0.8))
+        servers, actors = make_servers(config, tmp_path, initial=DataCounts(2, 2, 8, 8, 0.8))
+        assert len(actors) == 4  # without restart_drop three (the other tests' runs)
 
         @ray.remote(num_cpus=0)
         def push_from_another_process(servers, trajectory):  # the clients pickle
@@ -135,15 +136,12 @@ def test_the_server_actors_keep_the_contracts_of_the_local_servers(tmp_path):
             servers.model.push(2, {**params, "obs_std": np.ones(3)})
         assert servers.model.version == 1
 
-        assert servers.restart is None  # no restart_drop: no restart channel
-        restarting, actors = make_servers(config.model_copy(update={"restart_drop": 0.3}),
-                                          tmp_path / "restarting")
-        assert len(actors) == 4 and restarting.restart.pull() is None
+        assert servers.restart.pull() is None  # the restart channel: empty until a restart
         size = RestartPayload.template()["theta"].size  # the policy's flat parameters
         sent = RestartPayload(theta=np.full(size, 0.5), deployed=np.zeros(size),
                               source_version=7)
-        restarting.restart.push(1, sent.to_params())
-        version, got = restarting.restart.pull(newer_than=0)
+        servers.restart.push(1, sent.to_params())
+        version, got = servers.restart.pull(newer_than=0)
         assert version == 1 and RestartPayload.from_params(got).source_version == 7
         np.testing.assert_array_equal(RestartPayload.from_params(got).theta, sent.theta)
     finally:
