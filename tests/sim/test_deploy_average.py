@@ -8,26 +8,16 @@ import multiprocessing as mp
 
 import numpy as np
 import torch
+from support.policy_worker import publish_untrained_model, run_policy_worker
 
-from robot_app.env import PR2Env
-from robot_app.learning.async_config import AsyncConfig, Servers, WorkerContext
+from robot_app.learning.async_config import AsyncConfig, Servers
 from robot_app.learning.checkpoints import POLICY_CHECKPOINT, load_policy
 from robot_app.learning.dynamics import DynamicsConfig
-from robot_app.learning.payloads import ModelPayload, PolicyPayload, ensemble_of
+from robot_app.learning.payloads import ModelPayload, PolicyPayload
 from robot_app.learning.servers import ParamLayout, SharedParamServer
-from robot_app.learning.workers import PolicyWorker
-from robot_app.tasks import load_task
 
 STEPS = 3  # the average's time constant, policy steps
 VERSIONS = 4  # policy steps the test watches
-
-
-def _start_states(n: int) -> np.ndarray:
-    env = PR2Env(load_task("reach"), pacing="fast", reset_mode="teleport")
-    try:
-        return np.stack([env.reset(seed=seed)[0] for seed in range(n)]).astype(np.float32)
-    finally:
-        env.close()
 
 
 def test_the_deployed_parameters_are_the_polyak_average_of_the_versions(tmp_path):
@@ -42,11 +32,7 @@ def test_the_deployed_parameters_are_the_polyak_average_of_the_versions(tmp_path
                                 tmp_path / "model.bin"),
         policy=SharedParamServer(ctx, ParamLayout.of(PolicyPayload.template(config)),
                                  tmp_path / "policy.bin"))
-    starts = _start_states(config.start_states)
-    servers.model.push(1, ModelPayload(
-        ensemble=ensemble_of(config).export_params(), start_obs=starts,
-        obs_mean=starts.mean(0).astype(np.float64),
-        obs_std=starts.std(0).astype(np.float64) + 0.1, transitions=10_000).to_params())
+    publish_untrained_model(config, servers)
 
     published: dict[int, PolicyPayload] = {}
 
@@ -56,13 +42,7 @@ def test_the_deployed_parameters_are_the_polyak_average_of_the_versions(tmp_path
             published[got[0]] = PolicyPayload.from_params(got[1])
         return len(published) >= VERSIONS
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.torch_threads)  # as the runtime sets it in a worker process
-    try:
-        PolicyWorker(config, servers, WorkerContext(tmp_path, should_stop,
-                                                    lambda stream, record: None)).run()
-    finally:
-        torch.set_num_threads(threads)
+    run_policy_worker(config, servers, tmp_path, should_stop)
 
     assert sorted(published) == list(range(1, VERSIONS + 1))
     first = published[1]

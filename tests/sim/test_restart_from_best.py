@@ -10,19 +10,16 @@ import multiprocessing as mp
 import numpy as np
 import pytest
 import torch
+from support.policy_worker import publish_untrained_model, run_policy_worker
 
-from robot_app.env import PR2Env
-from robot_app.learning.async_config import AsyncConfig, Servers, WorkerContext
+from robot_app.learning.async_config import AsyncConfig, Servers
 from robot_app.learning.checkpoints import load_policy
 from robot_app.learning.delivery import BEST_CHECKPOINT, DeliveredPolicy
 from robot_app.learning.dynamics import DynamicsConfig
 from robot_app.learning.eval_worker import RESTART_MIN_BEST, Restarts, restart_due
-from robot_app.learning.payloads import (ModelPayload, PolicyPayload, RestartPayload,
-                                         ensemble_of)
+from robot_app.learning.payloads import ModelPayload, PolicyPayload, RestartPayload
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.servers import ParamLayout, SharedParamServer
-from robot_app.learning.workers import PolicyWorker
-from robot_app.tasks import load_task
 from robot_app.types import N_JOINTS, OBS_DIM
 
 
@@ -94,14 +91,6 @@ def test_a_fall_sends_best_pt_s_parameters_once_per_descent(tmp_path):
     assert off.after(again, version=13, descends_from=0, success_rate=0.0) == 0
 
 
-def _start_states(n: int) -> np.ndarray:
-    env = PR2Env(load_task("reach"), pacing="fast", reset_mode="teleport")
-    try:
-        return np.stack([env.reset(seed=seed)[0] for seed in range(n)]).astype(np.float32)
-    finally:
-        env.close()
-
-
 def test_the_policy_worker_steps_from_the_restart_it_is_sent(tmp_path):
     torch.manual_seed(0)
     config = AsyncConfig(task="reach", algo="mbmpo", restart_drop=0.3, start_states=8,
@@ -110,11 +99,7 @@ def test_the_policy_worker_steps_from_the_restart_it_is_sent(tmp_path):
     servers = Servers(data=None, model=_server(tmp_path, "model", ModelPayload.template(config)),
                       policy=_server(tmp_path, "policy", PolicyPayload.template(config)),
                       restart=_server(tmp_path, "restart", RestartPayload.template()))
-    starts = _start_states(config.start_states)
-    servers.model.push(1, ModelPayload(
-        ensemble=ensemble_of(config).export_params(), start_obs=starts,
-        obs_mean=starts.mean(0).astype(np.float64),
-        obs_std=starts.std(0).astype(np.float64) + 0.1, transitions=10_000).to_params())
+    starts = publish_untrained_model(config, servers)
 
     # the "best": another policy's weights, far from where the worker's own policy goes
     best = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
@@ -133,13 +118,7 @@ def test_the_policy_worker_steps_from_the_restart_it_is_sent(tmp_path):
                                                        source_version=1).to_params())
         return len(published) >= 4
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.torch_threads)
-    try:
-        PolicyWorker(config, servers, WorkerContext(tmp_path, should_stop,
-                                                    lambda stream, record: None)).run()
-    finally:
-        torch.set_num_threads(threads)
+    run_policy_worker(config, servers, tmp_path, should_stop)
 
     assert sorted(published) == [1, 2, 3, 4]  # versions go on increasing
     assert [published[v].restarts for v in (1, 2, 3, 4)] == [0, 0, 1, 1]
