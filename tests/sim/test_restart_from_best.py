@@ -107,6 +107,7 @@ def test_the_policy_worker_steps_from_the_restart_it_is_sent(tmp_path):
     best_theta = best.get_flat_params() + np.random.default_rng(7).normal(
         0.0, 0.3, best.num_flat_params)
     best.set_flat_params(best_theta)
+    best_theta = best.get_flat_params()  # as a policy holds it (float32), as best.pt would
     published: dict[int, PolicyPayload] = {}
 
     def should_stop() -> bool:  # the worker asks once per loop: collect what it pushed
@@ -131,4 +132,4 @@ def test_the_policy_worker_steps_from_the_restart_it_is_sent(tmp_path):
     # version 3 is one trust-region step from the best, version 2 was where the worker's own
     # policy had got to: far from it
     assert distance(published[3].theta) < 0.2 * own_path
-    assert distance(published[3].theta) > 0  # a step was taken, not just a copy published
+    assert distance(published[3].theta) > 1e-4  # a step was taken, not a copy published
