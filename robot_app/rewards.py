@@ -1,11 +1,13 @@
 """The reward of the seed paper, as pure batched functions for real, simulated and imagined data.
 
-    r = -w d^2 - v log(d^2 + alpha) - c_v |qd|^2 - c_u |u|^2
+    r = -w d_k^2 - v log(d_k^2 + alpha) - c_v |qd|^2 - c_u |u|^2
 
 d (m) is the Euclidean norm of the 9-vector difference between the three object points of the
 *next* observation and their targets (m, base frame), qd (rad/s) the next joint velocities and u
-(N·m) the 7 commanded joint torques. The log term pays for precision near the goal: at d = 0 the
-defaults give r = -log(1e-5) = +11.51.
+(N·m) the 7 commanded joint torques. d_k is d with each point's error across the base z axis (its
+x and y components) scaled by the lateral weight k; the default k = 1 gives d_k = d, the seed
+paper's reward. The log term pays for precision near the goal: at d = 0 the defaults give
+r = -log(1e-5) = +11.51. The reported distance and every success criterion use d, never d_k.
 
 One implementation serves numpy and torch. Torch tensors are computed with torch ops (dtype,
 device and autograd kept; never converted to numpy); anything else with numpy, in the inputs'
@@ -55,6 +57,11 @@ class RewardWeights(FrozenModel):
     """c_v, weight of |qd|^2 of the next observation (1/(rad/s)^2); 0 turns the term off."""
     torque_weight: NonNegativeFloat = 0.0
     """c_u, weight of |u|^2 of the commanded torques (1/(N·m)^2); 0 turns the term off."""
+    lateral_weight: PositiveFloat = 1.0
+    """k (dimensionless): the scale of each point's x and y error (across base z) inside the
+    distance cost. 1 is the plain distance. Above 1, for a task that inserts along base z, a
+    millimetre off the insertion axis costs k times a millimetre of height, so the policy is
+    paid to line up before it descends onto the face around the hole."""
 
 
 class RewardTask(Protocol):
@@ -77,7 +84,7 @@ class RewardTerms(NamedTuple):
     """The separate terms of the reward, each of shape (...,), for logging."""
 
     distance: Any  # d (m)
-    distance_cost: Any  # w d^2 + v log(d^2 + alpha); negative near the goal
+    distance_cost: Any  # w d_k^2 + v log(d_k^2 + alpha); negative near the goal
     velocity_cost: Any  # c_v |qd|^2
     torque_cost: Any  # c_u |u|^2
 
@@ -135,6 +142,14 @@ def _target_like(target_points: Any, like: Any, xp: Any) -> Any:
     return target.reshape(POINTS_DIM)
 
 
+def _lateral_scale(k: float, like: Any, xp: Any) -> Any:
+    """(9,) scales of the point coordinates, (k, k, 1) per point, in `like`'s dtype and device."""
+    scale = [k, k, 1.0] * N_POINTS
+    if xp is np:
+        return np.asarray(scale, dtype=like.dtype)
+    return xp.as_tensor(scale, dtype=like.dtype, device=like.device)
+
+
 def _squared_norm(x: Any) -> Any:
     return (x * x).sum(-1)
 
@@ -166,11 +181,14 @@ def _terms(
             f"{leading[2]} do not broadcast together"
         ) from None
     target = _target_like(target_points, next_obs, xp)
+    error = next_obs[..., POINTS_SLICE] - target
     # d^2, not d: the gradient of sqrt is infinite at d = 0, that of d^2 is 0.
-    d2 = _squared_norm(next_obs[..., POINTS_SLICE] - target)
+    d2 = _squared_norm(error)
+    dk2 = d2 if weights.lateral_weight == 1.0 else _squared_norm(
+        error * _lateral_scale(weights.lateral_weight, error, xp))
     terms = RewardTerms(
         distance=xp.sqrt(d2),
-        distance_cost=weights.w * d2 + weights.v * xp.log(d2 + weights.alpha),
+        distance_cost=weights.w * dk2 + weights.v * xp.log(dk2 + weights.alpha),
         velocity_cost=weights.velocity_weight * _squared_norm(next_obs[..., QD_SLICE]),
         torque_cost=weights.torque_weight * _squared_norm(action),
     )

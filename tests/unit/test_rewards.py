@@ -48,16 +48,18 @@ def test_default_weights_are_the_seed_papers():
     weights = RewardWeights()
     assert (weights.w, weights.v, weights.alpha) == (1.0, 1.0, 1e-5)
     assert (weights.velocity_weight, weights.torque_weight) == (0.0, 0.0)
+    assert weights.lateral_weight == 1.0
 
 
-@pytest.mark.parametrize("field", ["w", "v", "alpha", "velocity_weight", "torque_weight"])
+@pytest.mark.parametrize("field", ["w", "v", "alpha", "velocity_weight", "torque_weight",
+                                   "lateral_weight"])
 @pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
 def test_weights_reject_negative_and_non_finite_values(field, bad):
     with pytest.raises(ValidationError, match=field):
         RewardWeights(**{field: bad})
 
 
-@pytest.mark.parametrize("field", ["w", "v", "alpha"])
+@pytest.mark.parametrize("field", ["w", "v", "alpha", "lateral_weight"])
 def test_distance_weights_reject_zero(field):
     with pytest.raises(ValidationError, match="> 0"):
         RewardWeights(**{field: 0.0})
@@ -130,6 +132,35 @@ def test_task_reward_equals_reward_from_weights():
         reward(obs, action, next_obs, task),
         reward_from_weights(obs, action, next_obs, TARGET, task.reward),
     )
+
+
+def test_lateral_weight_scales_only_the_error_across_base_z_in_the_cost():
+    task, lateral = make_task(), make_task(lateral_weight=3.0)
+    across = np.zeros(9)
+    across[[0, 4, 6]] = [0.002, -0.001, 0.004]  # x of point 0, y of point 1, x of point 2 (m)
+    along = np.zeros(9)
+    along[[2, 5, 8]] = [0.04, 0.04, 0.04]  # z of each point (m): 4 cm above the target
+    zero_u = np.zeros(N_JOINTS)
+    for offset, same_as in ((across, 3.0 * across), (along, along), (across + along,
+                                                                    3.0 * across + along)):
+        obs = obs_at_target(offset)
+        assert reward(obs, zero_u, obs, lateral) == pytest.approx(
+            reward(obs_at_target(same_as), zero_u, obs_at_target(same_as), task), abs=1e-12)
+        # The distance reported (and judged against the threshold) stays the plain one.
+        assert reward_terms(obs, zero_u, obs, lateral).distance == pytest.approx(
+            np.linalg.norm(offset), abs=1e-15)
+
+
+def test_numpy_and_torch_agree_with_a_lateral_weight():
+    obs, action, next_obs = random_batch(np.random.default_rng(7), 64)
+    task = make_task(lateral_weight=2.5, torque_weight=0.05)
+    expected = reward(obs, action, next_obs, task)
+    got = reward(*(torch.from_numpy(a) for a in (obs, action, next_obs)), task)
+    assert got.dtype == torch.float64
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12, atol=1e-12)
+    np32 = reward(*(a.astype(np.float32) for a in (obs, action, next_obs)), task)
+    assert np32.dtype == np.float32
+    np.testing.assert_allclose(np32, expected, rtol=1e-4, atol=1e-4)
 
 
 def test_numpy_and_torch_agree_in_float64():

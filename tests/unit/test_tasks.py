@@ -29,7 +29,7 @@ POSE_TASKS = ("shape_matching", "lego_stacking")  # targets given as object_xyz 
 JOINT_TABLES = ("initial.joint_positions", "control.torque_limits_nm")
 LIMITED_JOINTS = tuple(n for n, lim in arm_joint_limits().items() if not lim.continuous)
 CONTINUOUS_JOINTS = tuple(n for n, lim in arm_joint_limits().items() if lim.continuous)
-REWARD_FIELDS = ("w", "v", "alpha", "velocity_weight", "torque_weight")
+REWARD_FIELDS = ("w", "v", "alpha", "velocity_weight", "torque_weight", "lateral_weight")
 _counter = itertools.count()
 
 
