@@ -190,14 +190,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     report = evaluate_run(Path(args.run), episodes=args.episodes, video=not args.no_video,
                           plot=not args.no_plot, checkpoint=args.checkpoint,
-                          planner=args.planner)
+                          planner=args.planner, seed=args.seed)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
     if args.episodes:
         print(f"{report['task']}: {report.get('checkpoint') or 'policy'} (version "
               f"{report['policy_version']}), {args.episodes} deterministic episodes on the "
-              f"simulated arm")
+              f"simulated arm" + (f", the starts of seed {args.seed}" if args.seed else ""))
         print(f"  median final distance {report['median_final_distance_m']:.4f} m (threshold "
               f"{report['success_threshold_m']:g} m), success {report['success_rate']:.0%}")
         if report.get("planner"):

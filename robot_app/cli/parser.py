@@ -188,6 +188,11 @@ def _add_run_folder_commands(commands) -> None:
                           help="act through the planner: MPPI over a torque offset around the "
                                "policy, on the run's last ensemble (checkpoints/model.pt), "
                                "within the 0.1 s period; default: the policy alone")
+    evaluate.add_argument("--seed", type=_nonnegative_int, default=0,
+                          help="the stream of reset seeds (default 0: the same starts for every "
+                               "run, the check `experiments seeds` reads, eval/eval.json); "
+                               "another N draws other starts and writes eval/eval_seedN.json, "
+                               "leaving the check as it is")
     evaluate.add_argument("--no-video", action="store_true", help="skip the episode video")
     evaluate.add_argument("--no-plot", action="store_true", help="skip the learning-curve plot")
     evaluate.add_argument("--json", action="store_true", help="print the report as JSON")

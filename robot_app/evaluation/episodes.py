@@ -21,16 +21,22 @@ EVAL_DIR = "eval"
 REPORT_NAME = "eval.json"
 
 
-def eval_file_names(planner: str | None) -> tuple[str, str]:
-    """(report, video) file names in RUN/eval/ for the policy alone or through a planner.
+def eval_file_names(planner: str | None, seed: int = 0) -> tuple[str, str]:
+    """(report, video) file names in RUN/eval/ for the policy alone or through a planner, on
+    the reset seeds of `seed` (episode_seeds).
 
-    A planner's evaluation gets its own files (eval_mppi.json, episode_mppi.gif), so that it
-    never replaces the plain check of the delivered policy, which `robot-app experiments
-    seeds` reads, nor the video the panel replays.
+    Only the policy alone on seed 0, the same starts for every run, writes the plain check
+    (eval.json, episode.gif), which `robot-app experiments seeds` reads and the panel replays.
+    A planner's evaluation (eval_mppi.json, episode_mppi.gif), one on other starts
+    (eval_seed3.json, episode_seed3.gif) or both (eval_mppi_seed3.json) get their own files,
+    so that they never replace it.
     """
-    if not planner:
+    if seed < 0:
+        raise ConfigError(f"seed must be >= 0, got {seed}")
+    suffix = (f"_{planner}" if planner else "") + (f"_seed{seed}" if seed else "")
+    if not suffix:
         return REPORT_NAME, VIDEO_NAME
-    return f"eval_{planner}.json", f"episode_{planner}.gif"
+    return f"eval{suffix}.json", f"episode{suffix}.gif"
 
 
 # --- 1. deterministic episodes -----------------------------------------------------------------
@@ -161,7 +167,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
     check_planner(planner)
     mode, config, status = read_run_config(run_dir)
     out = run_dir / EVAL_DIR
-    report_name, video_name = eval_file_names(planner)
+    report_name, video_name = eval_file_names(planner, seed)
     notes: list[str] = []
     result: dict = {"run_dir": str(run_dir), "mode": mode, "task": config.get("task"),
                     "state": status.get("state", "unknown")}

@@ -178,6 +178,33 @@ def test_evaluate_run_writes_the_eval_folder(run_dir):
     assert len(saved["final_distances_m"]) == 2 and saved["video_info"]["frames"] == HORIZON + 1
 
 
+def test_an_evaluation_on_other_starts_has_its_own_report_and_leaves_the_check_alone(
+        run_dir, tmp_path, capsys):
+    import shutil
+
+    from robot_app.cli import main
+    from robot_app.evaluation import eval_file_names
+
+    run = tmp_path / run_dir.name
+    shutil.copytree(run_dir, run)
+    shutil.rmtree(run / "eval", ignore_errors=True)
+    check = evaluate_run(run, episodes=2, video=False, plot=False)
+    # `robot-app eval RUN --seed 3`: other starts, in eval/eval_seed3.json; the check of the
+    # delivered policy on seed 0's starts (eval/eval.json, what `experiments seeds` reads) stays.
+    code = main(["eval", str(run), "--episodes", "2", "--seed", "3", "--no-video", "--no-plot"])
+    assert code == 0 and "the starts of seed 3" in capsys.readouterr().out
+    other = json.loads((run / "eval" / "eval_seed3.json").read_text())
+    assert other["seed"] == 3 and other["seeds"] == episode_seeds(3, 2) != check["seeds"]
+    assert other["final_distances_m"] != check["final_distances_m"]  # other starts, other ends
+    kept = json.loads((run / "eval" / "eval.json").read_text())
+    assert kept["seed"] == 0 and kept["final_distances_m"] == check["final_distances_m"]
+    assert eval_file_names(None, 0) == ("eval.json", "episode.gif")
+    assert eval_file_names("mppi", 3) == ("eval_mppi_seed3.json", "episode_mppi_seed3.gif")
+    with pytest.raises(SystemExit) as refused:  # argparse's usage error
+        main(["eval", str(run), "--episodes", "1", "--seed", "-1"])
+    assert refused.value.code == 2 and "--seed: must be >= 0, got '-1'" in capsys.readouterr().err
+
+
 def test_a_folder_without_a_policy_checkpoint_says_what_to_do(run_dir, tmp_path):
     run = tmp_path / "untrained"
     run.mkdir()
