@@ -207,7 +207,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                   f"{t['max']:.0f})")
     else:
         print(f"{report['task']}: learning curves only (--episodes 0)")
-    for key in ("video", "plot"):
+    for key in ("report", "video", "plot"):
         if report.get(key):
             print(f"  {key}: {report[key]}")
     return 0

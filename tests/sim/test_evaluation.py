@@ -192,7 +192,9 @@ def test_an_evaluation_on_other_starts_has_its_own_report_and_leaves_the_check_a
     # `robot-app eval RUN --seed 3`: other starts, in eval/eval_seed3.json; the check of the
     # delivered policy on seed 0's starts (eval/eval.json, what `experiments seeds` reads) stays.
     code = main(["eval", str(run), "--episodes", "2", "--seed", "3", "--no-video", "--no-plot"])
-    assert code == 0 and "the starts of seed 3" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert code == 0 and "the starts of seed 3" in out
+    assert f"report: {run / 'eval' / 'eval_seed3.json'}" in out  # where it went
     other = json.loads((run / "eval" / "eval_seed3.json").read_text())
     assert other["seed"] == 3 and other["seeds"] == episode_seeds(3, 2) != check["seeds"]
     assert other["final_distances_m"] != check["final_distances_m"]  # other starts, other ends
