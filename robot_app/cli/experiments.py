@@ -27,7 +27,9 @@ same command skips every cell that has a result.json; a cell folder without one 
 and is removed and run again from scratch. Model-based methods run at realtime pacing
 (--time-scale robot seconds per wall second) up to --budget-s of training robot time; model-free
 ones (stable-baselines3) run at fast pacing for --model-free-steps env steps, their robot time
-being env steps x control period. Success: the first evaluation with a success rate >= 80 %.
+being env steps x control period. Success: the first evaluation that passes, i.e. with at
+least 90 % of its episodes (or the task file's pass_rate, shape matching 95 %) below the task's
+threshold less the pass margin; a model-based cell also needs its fresh confirmation set to pass.
 After the grid (or with --aggregate-only) every result.json under OUT is summarised in
 OUT/aggregate.json, OUT/aggregate.md, OUT/curves_<task>.png and OUT/time_to_success.png.
 Exit status: 0; 2 for a bad command line (or a finished cell of OUT run with other settings);

@@ -7,6 +7,7 @@ import argparse
 from robot_app.cli.args import (_nonnegative_int, _positive_float, _positive_int,
                                 _positive_seconds, _seed)
 from robot_app.learning.algorithms import ALGORITHMS  # the improver registry's names (no torch)
+from robot_app.learning.telemetry import RESTART_MIN_BEST  # (no torch)
 from robot_app.cli.learn import _cmd_eval, _cmd_gym, _cmd_resume, _cmd_run
 from robot_app.cli.tools import (_cmd_demo, _cmd_hil, _cmd_models_build, _cmd_panel, _cmd_runs,
                                  _cmd_sim_node, _cmd_tasks_check, _cmd_tasks_list)
@@ -101,7 +102,7 @@ def _add_run_command(commands) -> None:
     run.add_argument("--restart-from-best", type=float, default=None, metavar="DROP",
                      help="async: when an evaluation's success rate falls DROP (0-1, e.g. 0.3) "
                           "or more below the best evaluation's, and that best was at least "
-                          "50%%, the next policy step starts from the best evaluated policy "
+                          f"{RESTART_MIN_BEST * 100:.0f}%%, the next policy step starts from the best evaluated policy "
                           "(checkpoints/best.pt) instead of the latest; eval.csv's "
                           "restarted_to names it")
     run.add_argument("--no-confirm-pass", action="store_true",

@@ -3,7 +3,8 @@ the final evaluation that every method gets.
 
 Every cell writes its run folder OUT/<task>/<method>/seed<N>/ (config.json, status.json,
 metrics/eval.csv, checkpoints/) and, once it has finished, result.json there (robot_app.
-experiments.grid). Success: the first evaluation with a success rate >= SUCCESS_RATE.
+experiments.grid). Success: the first evaluation that passes: at least SUCCESS_RATE (or the
+task file's pass_rate) of its episodes below the task's threshold less the pass margin.
 """
 
 from __future__ import annotations

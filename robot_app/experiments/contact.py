@@ -106,7 +106,10 @@ def load_run(run_dir: Path):
 
 
 def rotation_from_points(points: np.ndarray) -> np.ndarray:
-    """(3, 3) object points (origin, +x, +y of the object frame) -> the frame's rotation."""
+    """(3, 3) non-collinear object points (base frame) -> a rotation built from them: x along
+    p1 - p0, y the part of p2 - p0 across it. For the task files' layout (origin, +x, +y) it is
+    the object frame's rotation; for any other layout the rotation *between* two poses of the
+    same points, which is all the diagnostics report, is still the object's."""
     x = points[1] - points[0]
     x = x / np.linalg.norm(x)
     y = points[2] - points[0]

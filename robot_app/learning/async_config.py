@@ -68,7 +68,7 @@ class AsyncConfig(FrozenModel):
     deploy_average_steps: int | None = Field(None, ge=2)
     # Evaluation-driven restarts: when an evaluation's success rate falls at least this far
     # below the best evaluation's (a fraction, 0.3: 30 points), and that best was at least
-    # eval_worker.RESTART_MIN_BEST, the evaluator sends the policy worker back to the best
+    # telemetry.RESTART_MIN_BEST, the evaluator sends the policy worker back to the best
     # version's parameters (checkpoints/best.pt's), and the next policy step starts from them.
     # None: no restarts (the seed paper's; best.pt only picks what is delivered). Why: on
     # shape matching runs had a policy inserting in 80-90 % of 20 episodes and lost it within

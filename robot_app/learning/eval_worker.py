@@ -27,16 +27,12 @@ from robot_app.learning.delivery import DeliveredPolicy
 from robot_app.learning.payloads import PolicyPayload, RestartPayload
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import evaluate_deterministic
-from robot_app.learning.telemetry import (EvalRecord, confirm_evaluation, confirmation_episodes,
-                                          pass_distance)
+from robot_app.learning.telemetry import (RESTART_MIN_BEST, EvalRecord, confirm_evaluation,
+                                          confirmation_episodes, pass_distance)
 from robot_app.types import N_JOINTS, OBS_DIM
 
 POLL_S = 0.05  # how often it looks for a new policy version
 EVAL_SEED_OFFSET = 2**31  # evaluation reset seeds are >= this; training's are below it
-# A restart goes back only to a best evaluation at least this good (success rate): below it
-# there is no skill to lose, and going back would only undo the learning that is still to come.
-RESTART_MIN_BEST = 0.5
-
 
 def restart_due(best_rate: float, rate: float, drop: float | None) -> bool:
     """Should an evaluation at success rate `rate` send the policy worker back to the best

@@ -189,6 +189,11 @@ class EvalRecord(_Record):
 
 
 PASS_MARGIN = 0.2  # the default pass margin: a fraction of the task's threshold
+# A restart (AsyncConfig.restart_drop) goes back only to a best evaluation at least this good
+# (success rate): below it there is no skill to lose, and going back would only undo the
+# learning that is still to come. Here, not in eval_worker, so the CLI's help can name it
+# without importing torch.
+RESTART_MIN_BEST = 0.5
 
 
 def pass_rate_of(episodes, pass_distance_m: float) -> float:
