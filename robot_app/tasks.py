@@ -287,6 +287,13 @@ class Task(FrozenModel):
     # the policies that truly do 84 %, at 19 of 20 for 15 % (docs/results.md 0.9).
     # `robot-app run --pass-rate` overrides it.
     pass_rate: Annotated[float, Strict(), Field(ge=0.9, le=1.0)] = 0.9
+    # The guard band of that pass, a fraction of success_threshold_m: an episode counts towards
+    # the pass below threshold x (1 - pass_margin) (learning.telemetry.pass_distance). None: the
+    # learner's default, telemetry.PASS_MARGIN (0.2). It keeps a policy that ends just under the
+    # threshold from passing on one set and missing on fresh episodes; a task whose successes
+    # end well inside the threshold, or whose seated ends spread across it for geometric
+    # reasons (lego's 1 mm clearance), may set less. `robot-app run --pass-margin` overrides it.
+    pass_margin: Annotated[float, Strict(), Field(ge=0.0, lt=1.0)] | None = None
     # MB-MPO's trust region on this task: the mean KL one policy step may reach (None: the
     # improver's default, 0.03). Async and sequential MB-MPO use it; ME-TRPO and ME-PPO do
     # not; `robot-app run --max-kl` overrides it. Reach sets 0.06, measured on seeds 0-9

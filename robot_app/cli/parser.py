@@ -79,9 +79,9 @@ def _add_run_command(commands) -> None:
                           "threshold less the pass margin")
     run.add_argument("--pass-margin", type=float, default=None, metavar="FRACTION",
                      help="guard band of an evaluation's pass, a fraction of the task's "
-                          "threshold (default 0.2: reach's 0.03 m bar becomes 0.024 m), so the "
-                          "delivered policy is clear of the threshold on fresh episodes; 0: "
-                          "none")
+                          "threshold (default: the task file's pass_margin, else 0.2: reach's "
+                          "0.03 m bar becomes 0.024 m), so the delivered policy is clear of the "
+                          "threshold on fresh episodes; 0: none")
     run.add_argument("--pass-rate", type=float, default=None, metavar="FRACTION",
                      help="the fraction of an evaluation's episodes that must end below the "
                           "pass distance, in its first set and in its confirmation (default: "

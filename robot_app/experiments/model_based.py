@@ -34,6 +34,16 @@ def cell_pass_rate(task: str) -> float:
     return load_task(task).pass_rate
 
 
+def cell_pass_margin(task: str) -> float:
+    """A cell's pass margin, as `robot-app run` has it: the task file's pass_margin, else the
+    learner's default (learning.telemetry.PASS_MARGIN, 0.2)."""
+    from robot_app.learning.telemetry import PASS_MARGIN
+    from robot_app.tasks import load_task
+
+    margin = load_task(task).pass_margin
+    return PASS_MARGIN if margin is None else margin
+
+
 def cell_max_kl(task: str, algo: str, max_kl: float | None = None) -> float | None:
     """A cell's trust region, as `robot-app run` has it: the method's own (max_kl), else the
     task file's mbmpo_max_kl for MB-MPO, else None (the improver's default)."""
@@ -88,7 +98,8 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
                          pacing="realtime",
                          time_scale=s.time_scale, total_trajectories=1_000_000,
                          robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
-                         success_rate=cell_pass_rate(task), eval_episodes=s.eval_episodes,
+                         success_rate=cell_pass_rate(task), pass_margin=cell_pass_margin(task),
+                         eval_episodes=s.eval_episodes,
                          eval_interval_s=EVAL_INTERVAL_ROBOT_S / s.time_scale, dynamics=dynamics,
                          policy_max_kl=cell_max_kl(task, algo, max_kl),
                          learning_order=learning_order,
@@ -113,6 +124,7 @@ def run_sequential(cell: Cell, algo: str) -> dict:
                               time_scale=s.time_scale, iterations=100_000,
                               robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
                               success_rate=cell_pass_rate(cell.task),
+                              pass_margin=cell_pass_margin(cell.task),
                               policy_max_kl=cell_max_kl(cell.task, algo),
                               model_points_from_joints=cell_points_from_joints(cell.task),
                               eval_episodes=s.eval_episodes)

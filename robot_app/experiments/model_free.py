@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robot_app.experiments.cell import FINAL_EPISODES, SUCCESS_RATE, Cell
+from robot_app.experiments.model_based import cell_pass_margin
 from robot_app.learning.telemetry import pass_distance
 
 
@@ -116,7 +117,7 @@ def run_model_free(cell: Cell, algo: str) -> dict:
         return model.predict(obs.astype(np.float32), deterministic=True)[0]
 
     evaluate = _evaluator(cell, act, eval_env, writer, progress, period,
-                          pass_distance(task.success_threshold_m))
+                          pass_distance(task.success_threshold_m, cell_pass_margin(cell.task)))
 
     def on_step(local_vars: dict, _globals: dict) -> bool:  # False ends model.learn
         steps = local_vars["self"].num_timesteps

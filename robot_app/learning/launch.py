@@ -81,8 +81,8 @@ class RunRequest(FrozenModel):
     data_workers: int | None = Field(None, gt=0)
     eval_episodes: int | None = Field(None, ge=0)  # per evaluation; 0: none
     stop_on_success: bool = True
-    # the guard band of an evaluation's pass, a fraction of the task's threshold (None: 0.2;
-    # learning.telemetry.pass_distance)
+    # the guard band of an evaluation's pass, a fraction of the task's threshold (None: the task
+    # file's pass_margin, else 0.2; learning.telemetry.pass_distance)
     pass_margin: float | None = Field(None, ge=0, lt=1)
     # the fraction of an evaluation's episodes (each set's) that must end below the pass
     # distance (None: the task file's pass_rate, 0.9 unless it asks for more). Stricter only: issue 16's reliable criterion is at least 90 %.
@@ -306,8 +306,7 @@ def _async_config(request: RunRequest, task_ref: str):
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
                 "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
                 "confirm_episodes": request.confirm_episodes,
-                "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer,
-                "collection_batch": request.collection_batch,
+                "obs_normalizer": request.obs_normalizer, "collection_batch": request.collection_batch,
                 "deploy_average_steps": request.deploy_average,
                 "restart_drop": request.restart_from_best,
                 "visited_start_fraction": request.visited_starts,
@@ -334,7 +333,7 @@ def _sequential_config(request: RunRequest, task_ref: str):
                 "max_epochs": request.epochs, "policy_steps": request.policy_steps,
                 "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes,
                 "confirm_episodes": request.confirm_episodes,
-                "pass_margin": request.pass_margin, "obs_normalizer": request.obs_normalizer}
+                "obs_normalizer": request.obs_normalizer}
     values.update({k: v for k, v in optional.items() if v is not None})
     from_task = _from_the_task(request, task_ref)
     values["model_points_from_joints"] = from_task.pop("points_from_joints")
@@ -344,7 +343,8 @@ def _sequential_config(request: RunRequest, task_ref: str):
 
 def _from_the_task(request: RunRequest, task_ref: str) -> dict:
     """What the task file sets unless the request overrides it: the criterion (success_rate:
-    --pass-rate, else the task's pass_rate, 0.9 unless it asks for more), for MB-MPO the
+    --pass-rate, else the task's pass_rate, 0.9 unless it asks for more; pass_margin:
+    --pass-margin, else the task's, absent: the config's default, 0.2), for MB-MPO the
     trust region (policy_max_kl: --max-kl, else the task's mbmpo_max_kl; absent: the improver's
     default), and where the model's points come from (points_from_joints: --model-points,
     else the task's model_points; the caller puts it where its config keeps it)."""
@@ -354,6 +354,9 @@ def _from_the_task(request: RunRequest, task_ref: str) -> dict:
     task = load_task(task_ref)
     values = {"success_rate": (request.pass_rate if request.pass_rate is not None
                                else task.pass_rate)}
+    margin = request.pass_margin if request.pass_margin is not None else task.pass_margin
+    if margin is not None:
+        values["pass_margin"] = margin
     max_kl = trust_region(request.algo, task, request.max_kl)
     if max_kl is not None:
         values["policy_max_kl"] = max_kl

@@ -345,3 +345,17 @@ def test_a_grid_cell_takes_the_model_s_points_from_the_task_file_as_robot_app_ru
     variant = task_for(Cell("lego_stacking", "async-mbmpo", 0, tmp_path, None),
                        {"initial": {"noise_rad": 0.005}})
     assert cell_points_from_joints(variant)  # a variant keeps its task's model
+
+
+def test_a_grid_cell_takes_the_pass_margin_from_the_task_file_as_robot_app_run_does(tmp_path):
+    from robot_app.experiments.model_based import cell_pass_margin
+    from robot_app.learning.telemetry import PASS_MARGIN
+
+    assert cell_pass_margin("reach") == PASS_MARGIN  # no pass_margin in tasks/reach.toml
+    variant = task_for(Cell("reach", "async-mbmpo", 0, tmp_path, None),
+                       {"initial": {"noise_rad": 0.005}})
+    assert cell_pass_margin(variant) == PASS_MARGIN
+    edited = tmp_path / "reach_margin.toml"
+    text = Path(variant).read_text(encoding="utf-8")
+    edited.write_text(text.replace("\n[", "\npass_margin = 0.1\n\n[", 1), encoding="utf-8")
+    assert cell_pass_margin(str(edited)) == 0.1

@@ -18,6 +18,8 @@ from robot_app.learning.launch import RunRequest, RuntimeRun, make_run
 from robot_app.learning.launch_runs import GymRun, ReplayRun, VideoRun
 from robot_app.learning.runtime import LocalRuntime
 from robot_app.learning.runtime.sequential_run import SequentialRun
+from robot_app.learning.telemetry import PASS_MARGIN
+from robot_app.paths import tasks_dir
 from robot_app.panel.session import StartRequest
 from robot_app.runs import RunError, read_json
 
@@ -234,6 +236,24 @@ def test_the_model_s_points_come_from_the_task_file_unless_the_command_says(tmp_
     dynamics = saved["config"]["dynamics"]
     assert dynamics["points_from_joints"] is from_joints
     assert dynamics["motion_weight_scale_m"] == 0.002 and dynamics["seed"] == 4
+
+
+@pytest.mark.parametrize("option, margin", [([], 0.1), (["--pass-margin", "0.3"], 0.3)])
+@pytest.mark.parametrize("mode", ["async", "sequential"])
+def test_the_pass_margin_comes_from_the_task_file_unless_the_command_says(tmp_path, option,
+                                                                         margin, mode):
+    task = tmp_path / "reach_margin.toml"  # the shipped reach plus a pass_margin line
+    text = (tasks_dir() / "reach.toml").read_text(encoding="utf-8")
+    task.write_text(text.replace("\n[", "\npass_margin = 0.1\n\n[", 1), encoding="utf-8")
+    args = build_parser().parse_args(["run", str(task), "--mode", mode, *option,
+                                      "--runs-dir", str(tmp_path / "runs")])
+    saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
+    assert saved["config"]["pass_margin"] == margin
+    # and a task file without one keeps the learner's default band
+    plain = build_parser().parse_args(["run", "reach", "--mode", mode,
+                                       "--runs-dir", str(tmp_path / "plain")])
+    saved = json.loads((make_run(run_request(plain)).run_dir / "config.json").read_text())
+    assert saved["config"]["pass_margin"] == PASS_MARGIN
 
 
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):

@@ -94,6 +94,21 @@ def test_a_task_pass_rate_defaults_to_90_percent_and_loads_up_to_1(tmp_path: Pat
     assert load_task(_task(tmp_path, "pass_rate", 1.0)).pass_rate == 1.0
 
 
+@pytest.mark.parametrize("value", [-0.1, 1.0, 1.5, float("nan"), True, "0.1"])
+def test_a_task_pass_margin_outside_0_to_1_or_not_a_number_is_refused(tmp_path: Path,
+                                                                      value: Any) -> None:
+    path = _task(tmp_path, "pass_margin", value)
+    with pytest.raises(ConfigError) as info:
+        load_task(path)
+    assert "pass_margin" in str(info.value) and str(path) in str(info.value), str(info.value)
+
+
+def test_a_task_pass_margin_is_the_learner_s_default_unless_the_file_sets_it(tmp_path: Path) -> None:
+    assert load_task("reach").pass_margin is None  # the default band, telemetry.PASS_MARGIN
+    assert load_task(_task(tmp_path, "pass_margin", 0.1)).pass_margin == 0.1
+    assert load_task(_task(tmp_path, "pass_margin", 0.0)).pass_margin == 0.0  # no band
+
+
 @pytest.mark.parametrize("value", [0.0, -0.03, 1.5, float("nan"), True, "0.06"])
 def test_a_task_trust_region_that_is_not_a_kl_in_0_to_1_is_refused(tmp_path: Path,
                                                                   value: Any) -> None:
