@@ -352,6 +352,7 @@ def test_a_grid_cell_takes_the_pass_margin_from_the_task_file_as_robot_app_run_d
     from robot_app.learning.telemetry import PASS_MARGIN
 
     assert cell_pass_margin("reach") == PASS_MARGIN  # no pass_margin in tasks/reach.toml
+    assert cell_pass_margin("lego_stacking") == 0.1  # tasks/lego_stacking.toml sets it
     variant = task_for(Cell("reach", "async-mbmpo", 0, tmp_path, None),
                        {"initial": {"noise_rad": 0.005}})
     assert cell_pass_margin(variant) == PASS_MARGIN
