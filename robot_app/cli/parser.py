@@ -102,9 +102,9 @@ def _add_run_command(commands) -> None:
     run.add_argument("--restart-from-best", type=float, default=None, metavar="DROP",
                      help="async: when an evaluation's success rate falls DROP (0-1, e.g. 0.3) "
                           "or more below the best evaluation's, and that best was at least "
-                          f"{RESTART_MIN_BEST * 100:.0f}%%, the next policy step starts from the best evaluated policy "
-                          "(checkpoints/best.pt) instead of the latest; eval.csv's "
-                          "restarted_to names it")
+                          f"{RESTART_MIN_BEST * 100:.0f}%%, the next policy step starts from the "
+                          "best evaluated policy (checkpoints/best.pt) instead of the latest; "
+                          "eval.csv's restarted_to names it")
     run.add_argument("--no-confirm-pass", action="store_true",
                      help="count an evaluation that passes at once, without the second, fresh "
                           "set of episodes that must pass too (for ablations)")

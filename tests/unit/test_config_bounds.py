@@ -103,7 +103,8 @@ def test_a_task_pass_margin_outside_0_to_1_or_not_a_number_is_refused(tmp_path: 
     assert "pass_margin" in str(info.value) and str(path) in str(info.value), str(info.value)
 
 
-def test_a_task_pass_margin_is_the_learner_s_default_unless_the_file_sets_it(tmp_path: Path) -> None:
+def test_a_task_pass_margin_is_the_learner_s_default_unless_the_file_sets_it(tmp_path: Path
+                                                                           ) -> None:
     assert load_task("reach").pass_margin is None  # the default band, telemetry.PASS_MARGIN
     assert load_task(_task(tmp_path, "pass_margin", 0.1)).pass_margin == 0.1
     assert load_task(_task(tmp_path, "pass_margin", 0.0)).pass_margin == 0.0  # no band
