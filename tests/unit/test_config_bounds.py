@@ -80,13 +80,19 @@ def test_a_control_rate_outside_1_to_1000_hz_is_refused(tmp_path: Path, value: A
     assert "control.rate_hz" in str(info.value), str(info.value)
 
 
-@pytest.mark.parametrize("value", [0.8, 1.5, float("nan"), True, "0.95"])
-def test_a_task_pass_rate_below_90_percent_or_not_a_number_is_refused(tmp_path: Path,
-                                                                      value: Any) -> None:
-    path = _task(tmp_path, "pass_rate", value)  # issue 16: the criterion is never looser
+# a task file's criterion and trust region: out of range, or not a number, is refused, naming
+# the field and the file. pass_rate: issue 16's criterion is never looser than 90 %.
+@pytest.mark.parametrize("field, value", [
+    *[("pass_rate", v) for v in (0.8, 1.5, float("nan"), True, "0.95")],
+    *[("pass_margin", v) for v in (-0.1, 1.0, 1.5, float("nan"), True, "0.1")],
+    *[("mbmpo_max_kl", v) for v in (0.0, -0.03, 1.5, float("nan"), True, "0.06")],
+])
+def test_a_task_pass_rule_or_trust_region_out_of_range_is_refused(tmp_path: Path, field: str,
+                                                                  value: Any) -> None:
+    path = _task(tmp_path, field, value)
     with pytest.raises(ConfigError) as info:
         load_task(path)
-    assert "pass_rate" in str(info.value), str(info.value)
+    assert field in str(info.value) and str(path) in str(info.value), str(info.value)
 
 
 def test_a_task_pass_rate_defaults_to_90_percent_and_loads_up_to_1(tmp_path: Path) -> None:
@@ -94,29 +100,11 @@ def test_a_task_pass_rate_defaults_to_90_percent_and_loads_up_to_1(tmp_path: Pat
     assert load_task(_task(tmp_path, "pass_rate", 1.0)).pass_rate == 1.0
 
 
-@pytest.mark.parametrize("value", [-0.1, 1.0, 1.5, float("nan"), True, "0.1"])
-def test_a_task_pass_margin_outside_0_to_1_or_not_a_number_is_refused(tmp_path: Path,
-                                                                      value: Any) -> None:
-    path = _task(tmp_path, "pass_margin", value)
-    with pytest.raises(ConfigError) as info:
-        load_task(path)
-    assert "pass_margin" in str(info.value) and str(path) in str(info.value), str(info.value)
-
-
 def test_a_task_pass_margin_is_the_learner_s_default_unless_the_file_sets_it(tmp_path: Path
                                                                            ) -> None:
     assert load_task("reach").pass_margin is None  # the default band, telemetry.PASS_MARGIN
     assert load_task(_task(tmp_path, "pass_margin", 0.1)).pass_margin == 0.1
     assert load_task(_task(tmp_path, "pass_margin", 0.0)).pass_margin == 0.0  # no band
-
-
-@pytest.mark.parametrize("value", [0.0, -0.03, 1.5, float("nan"), True, "0.06"])
-def test_a_task_trust_region_that_is_not_a_kl_in_0_to_1_is_refused(tmp_path: Path,
-                                                                  value: Any) -> None:
-    path = _task(tmp_path, "mbmpo_max_kl", value)
-    with pytest.raises(ConfigError) as info:
-        load_task(path)
-    assert "mbmpo_max_kl" in str(info.value) and str(path) in str(info.value), str(info.value)
 
 
 def test_a_task_trust_region_loads_and_is_unset_where_a_task_sets_none(tmp_path: Path) -> None:
