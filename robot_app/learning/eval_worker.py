@@ -34,6 +34,7 @@ from robot_app.types import N_JOINTS, OBS_DIM
 POLL_S = 0.05  # how often it looks for a new policy version
 EVAL_SEED_OFFSET = 2**31  # evaluation reset seeds are >= this; training's are below it
 
+
 def restart_due(best_rate: float, rate: float, drop: float | None) -> bool:
     """Should an evaluation at success rate `rate` send the policy worker back to the best
     evaluation's parameters (success rate `best_rate`)? With restart_drop `drop` (None: never):
