@@ -294,6 +294,13 @@ class Task(FrozenModel):
     # end well inside the threshold, or whose seated ends spread across it for geometric
     # reasons (lego's 1 mm clearance), may set less. `robot-app run --pass-margin` overrides it.
     pass_margin: Annotated[float, Strict(), Field(ge=0.0, lt=1.0)] | None = None
+    # The size of that confirmation set, the fresh episodes run only after a first set of 20
+    # passed (None: as many as the first set, 20). More separates a policy that truly does the
+    # task from one that passed by luck: at pass_rate 0.94, 19 of 20 then 47 of 50 passes a
+    # policy that truly does 88 % in 4 % of its evaluations and one at 96 % in 70 %; 19 + 19
+    # of 20 in 8 % and 66 % (docs/results.md 0.12 item 6). An integer, at least 20.
+    # `robot-app run --confirm-episodes` overrides it.
+    confirm_episodes: Annotated[int, Strict(), Field(ge=20, le=1000)] | None = None
     # MB-MPO's trust region on this task: the mean KL one policy step may reach (None: the
     # improver's default, 0.03). Async and sequential MB-MPO use it; ME-TRPO and ME-PPO do
     # not; `robot-app run --max-kl` overrides it. Reach sets 0.06, measured on seeds 0-9

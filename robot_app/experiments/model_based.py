@@ -44,6 +44,14 @@ def cell_pass_margin(task: str) -> float:
     return PASS_MARGIN if margin is None else margin
 
 
+def cell_confirm_episodes(task: str) -> int | None:
+    """A cell's confirmation set, as `robot-app run` has it: the task file's confirm_episodes,
+    else None (as many as the first set)."""
+    from robot_app.tasks import load_task
+
+    return load_task(task).confirm_episodes
+
+
 def cell_max_kl(task: str, algo: str, max_kl: float | None = None) -> float | None:
     """A cell's trust region, as `robot-app run` has it: the method's own (max_kl), else the
     task file's mbmpo_max_kl for MB-MPO, else None (the improver's default)."""
@@ -99,6 +107,7 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
                          time_scale=s.time_scale, total_trajectories=1_000_000,
                          robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
                          success_rate=cell_pass_rate(task), pass_margin=cell_pass_margin(task),
+                         confirm_episodes=cell_confirm_episodes(task),
                          eval_episodes=s.eval_episodes,
                          eval_interval_s=EVAL_INTERVAL_ROBOT_S / s.time_scale, dynamics=dynamics,
                          policy_max_kl=cell_max_kl(task, algo, max_kl),
@@ -125,6 +134,7 @@ def run_sequential(cell: Cell, algo: str) -> dict:
                               robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
                               success_rate=cell_pass_rate(cell.task),
                               pass_margin=cell_pass_margin(cell.task),
+                              confirm_episodes=cell_confirm_episodes(cell.task),
                               policy_max_kl=cell_max_kl(cell.task, algo),
                               model_points_from_joints=cell_points_from_joints(cell.task),
                               eval_episodes=s.eval_episodes)

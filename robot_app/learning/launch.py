@@ -305,7 +305,6 @@ def _async_config(request: RunRequest, task_ref: str):
     optional = {"pacing": request.pacing, "total_trajectories": request.trajectories,
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
                 "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
-                "confirm_episodes": request.confirm_episodes,
                 "obs_normalizer": request.obs_normalizer,
                 "collection_batch": request.collection_batch,
                 "deploy_average_steps": request.deploy_average,
@@ -333,7 +332,6 @@ def _sequential_config(request: RunRequest, task_ref: str):
     optional = {"iterations": request.iterations, "rollouts_per_iteration": request.rollouts,
                 "max_epochs": request.epochs, "policy_steps": request.policy_steps,
                 "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes,
-                "confirm_episodes": request.confirm_episodes,
                 "obs_normalizer": request.obs_normalizer}
     values.update({k: v for k, v in optional.items() if v is not None})
     from_task = _from_the_task(request, task_ref)
@@ -345,7 +343,8 @@ def _sequential_config(request: RunRequest, task_ref: str):
 def _from_the_task(request: RunRequest, task_ref: str) -> dict:
     """What the task file sets unless the request overrides it: the criterion (success_rate:
     --pass-rate, else the task's pass_rate, 0.9 unless it asks for more; pass_margin:
-    --pass-margin, else the task's, absent: the config's default, 0.2), for MB-MPO the
+    --pass-margin, else the task's, absent: the config's default, 0.2; confirm_episodes:
+    --confirm-episodes, else the task's, absent: as many as the first set), for MB-MPO the
     trust region (policy_max_kl: --max-kl, else the task's mbmpo_max_kl; absent: the improver's
     default), and where the model's points come from (points_from_joints: --model-points,
     else the task's model_points; the caller puts it where its config keeps it)."""
@@ -358,6 +357,10 @@ def _from_the_task(request: RunRequest, task_ref: str) -> dict:
     margin = request.pass_margin if request.pass_margin is not None else task.pass_margin
     if margin is not None:
         values["pass_margin"] = margin
+    confirm = (request.confirm_episodes if request.confirm_episodes is not None
+               else task.confirm_episodes)
+    if confirm is not None:
+        values["confirm_episodes"] = confirm
     max_kl = trust_region(request.algo, task, request.max_kl)
     if max_kl is not None:
         values["policy_max_kl"] = max_kl

@@ -18,6 +18,7 @@ from robot_app.experiments.contact import contact_sim, touching_fixture
 from robot_app.experiments.methods import OLD_LIMITS
 from robot_app.experiments.model_based import edit_toml_value, task_for
 from robot_app.experiments.report import plot_groups
+from robot_app.paths import tasks_dir
 
 ROOT = Path(__file__).resolve().parents[2]
 GRID = [sys.executable, "-m", "robot_app.cli", "experiments", "grid"]
@@ -360,3 +361,14 @@ def test_a_grid_cell_takes_the_pass_margin_from_the_task_file_as_robot_app_run_d
     text = Path(variant).read_text(encoding="utf-8")
     edited.write_text(text.replace("\n[", "\npass_margin = 0.1\n\n[", 1), encoding="utf-8")
     assert cell_pass_margin(str(edited)) == 0.1
+
+
+def test_a_grid_cell_takes_the_confirmation_set_from_the_task_file_as_robot_app_run_does(
+        tmp_path):
+    from robot_app.experiments.model_based import cell_confirm_episodes
+
+    assert cell_confirm_episodes("reach") is None  # as many as the first set
+    edited = tmp_path / "reach_confirm.toml"
+    text = (tasks_dir() / "reach.toml").read_text(encoding="utf-8")
+    edited.write_text(text.replace("\n[", "\nconfirm_episodes = 50\n\n[", 1), encoding="utf-8")
+    assert cell_confirm_episodes(str(edited)) == 50

@@ -238,22 +238,30 @@ def test_the_model_s_points_come_from_the_task_file_unless_the_command_says(tmp_
     assert dynamics["motion_weight_scale_m"] == 0.002 and dynamics["seed"] == 4
 
 
-@pytest.mark.parametrize("option, margin", [([], 0.1), (["--pass-margin", "0.3"], 0.3)])
+# (config key, task file value, command-line value, the config's value without either)
+PASS_RULES = [("pass_margin", 0.1, 0.3, PASS_MARGIN),
+              ("confirm_episodes", 50, 30, None)]  # None: as many as the first set
+
+
+@pytest.mark.parametrize("key, in_file, on_command, default", PASS_RULES)
+@pytest.mark.parametrize("override", [False, True])
 @pytest.mark.parametrize("mode", ["async", "sequential"])
-def test_the_pass_margin_comes_from_the_task_file_unless_the_command_says(tmp_path, option,
-                                                                         margin, mode):
-    task = tmp_path / "reach_margin.toml"  # the shipped reach plus a pass_margin line
+def test_the_pass_rule_comes_from_the_task_file_unless_the_command_says(tmp_path, key, in_file,
+                                                                       on_command, default,
+                                                                       override, mode):
+    task = tmp_path / "reach_rule.toml"  # the shipped reach plus one pass-rule line
     text = (tasks_dir() / "reach.toml").read_text(encoding="utf-8")
-    task.write_text(text.replace("\n[", "\npass_margin = 0.1\n\n[", 1), encoding="utf-8")
+    task.write_text(text.replace("\n[", f"\n{key} = {in_file}\n\n[", 1), encoding="utf-8")
+    option = ["--" + key.replace("_", "-"), str(on_command)] if override else []
     args = build_parser().parse_args(["run", str(task), "--mode", mode, *option,
                                       "--runs-dir", str(tmp_path / "runs")])
     saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
-    assert saved["config"]["pass_margin"] == margin
-    # and a task file without one keeps the learner's default band
+    assert saved["config"][key] == (on_command if override else in_file)
+    # and a task file without the line keeps the learner's default
     plain = build_parser().parse_args(["run", "reach", "--mode", mode,
                                        "--runs-dir", str(tmp_path / "plain")])
     saved = json.loads((make_run(run_request(plain)).run_dir / "config.json").read_text())
-    assert saved["config"]["pass_margin"] == PASS_MARGIN
+    assert saved["config"][key] == default
 
 
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):
