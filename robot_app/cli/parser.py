@@ -92,7 +92,8 @@ def _add_run_command(commands) -> None:
                           "the policy that passed: checkpoints/success.pt)")
     run.add_argument("--confirm-episodes", type=int, default=None, metavar="N",
                      help="episodes of the confirmation set, run only after a first set passed "
-                          "(default: as many as --eval-episodes; at least 20); it must pass at "
+                          "(default: the task file's confirm_episodes, else as many as "
+                          "--eval-episodes; at least 20); it must pass at "
                           "--pass-rate too")
     run.add_argument("--deploy-average", type=int, default=None, metavar="STEPS",
                      help="async: evaluate and deliver the Polyak (exponential moving) average "
