@@ -6,7 +6,9 @@ d (m) is the Euclidean norm of the 9-vector difference between the three object 
 *next* observation and their targets (m, base frame), qd (rad/s) the next joint velocities and u
 (N·m) the 7 commanded joint torques. d_k is d with each point's error across the base z axis (its
 x and y components) scaled by the lateral weight k; the default k = 1 gives d_k = d, the seed
-paper's reward. The log term pays for precision near the goal: at d = 0 the defaults give
+paper's reward. With lateral fade heights (low, high), a point's k applies in full while the
+point is at least `high` above its target (base z) and fades linearly to 1 at `low` and below:
+inside a hole the walls bound the lateral error, so k there would only devalue depth. The log term pays for precision near the goal: at d = 0 the defaults give
 r = -log(1e-5) = +11.51. The reported distance and every success criterion use d, never d_k.
 
 One implementation serves numpy and torch. Torch tensors are computed with torch ops (dtype,
@@ -24,7 +26,7 @@ from dataclasses import dataclass
 from typing import Annotated, Any, NamedTuple, Protocol
 
 import numpy as np
-from pydantic import AfterValidator
+from pydantic import AfterValidator, Strict, model_validator
 
 from robot_app.config import FrozenModel, PositiveFloat
 from robot_app.errors import ShapeError
@@ -42,6 +44,8 @@ def _non_negative(value: float) -> float:
 
 
 NonNegativeFloat = Annotated[float, AfterValidator(_non_negative)]
+# Strict: a list of numbers in a task file, never booleans or strings read as numbers.
+_Height = Annotated[float, Strict(), AfterValidator(_non_negative)]
 
 
 class RewardWeights(FrozenModel):
@@ -62,6 +66,21 @@ class RewardWeights(FrozenModel):
     distance cost. 1 is the plain distance. Above 1, for a task that inserts along base z, a
     millimetre off the insertion axis costs k times a millimetre of height, so the policy is
     paid to line up before it descends onto the face around the hole."""
+    lateral_fade_heights_m: tuple[_Height, _Height] | None = None
+    """(low, high) m, heights of a point above its target along base z, 0 <= low < high: k
+    applies in full at `high` and above, fades linearly to 1 at `low` and below. For an insertion
+    task, `high` at the hole's mouth: a point inside the hole cannot stray further off the axis
+    than the clearance, so k there only makes depth worth less. None: k at every height."""
+
+    @model_validator(mode="after")
+    def _fade_heights_ordered(self) -> RewardWeights:
+        if self.lateral_fade_heights_m is not None:
+            low, high = self.lateral_fade_heights_m
+            if not low < high:
+                raise ValueError(
+                    f"lateral_fade_heights_m must be [low, high] with low < high (m above the "
+                    f"target), got [{low}, {high}]")
+        return self
 
 
 class RewardTask(Protocol):
@@ -142,12 +161,15 @@ def _target_like(target_points: Any, like: Any, xp: Any) -> Any:
     return target.reshape(POINTS_DIM)
 
 
-def _lateral_scale(k: float, like: Any, xp: Any) -> Any:
-    """(9,) scales of the point coordinates, (k, k, 1) per point, in `like`'s dtype and device."""
-    scale = [k, k, 1.0] * N_POINTS
-    if xp is np:
-        return np.asarray(scale, dtype=like.dtype)
-    return xp.as_tensor(scale, dtype=like.dtype, device=like.device)
+def _distance_cost_squared(error: Any, weights: RewardWeights, xp: Any) -> Any:
+    """d_k^2 (...,) m^2 of the point errors (..., 9) m, base frame (see the module docstring)."""
+    lateral2 = error[..., 0::3] ** 2 + error[..., 1::3] ** 2  # (..., 3) per point, across base z
+    height = error[..., 2::3]  # (..., 3) m above the target, along base z
+    k = weights.lateral_weight
+    if weights.lateral_fade_heights_m is not None:
+        low, high = weights.lateral_fade_heights_m
+        k = 1.0 + (k - 1.0) * xp.clip((height - low) / (high - low), 0.0, 1.0)
+    return (k * k * lateral2 + height * height).sum(-1)
 
 
 def _squared_norm(x: Any) -> Any:
@@ -184,8 +206,7 @@ def _terms(
     error = next_obs[..., POINTS_SLICE] - target
     # d^2, not d: the gradient of sqrt is infinite at d = 0, that of d^2 is 0.
     d2 = _squared_norm(error)
-    dk2 = d2 if weights.lateral_weight == 1.0 else _squared_norm(
-        error * _lateral_scale(weights.lateral_weight, error, xp))
+    dk2 = d2 if weights.lateral_weight == 1.0 else _distance_cost_squared(error, weights, xp)
     terms = RewardTerms(
         distance=xp.sqrt(d2),
         distance_cost=weights.w * dk2 + weights.v * xp.log(dk2 + weights.alpha),

@@ -264,3 +264,57 @@ def test_mixing_numpy_and_torch_inputs_raises_type_error_naming_them():
     torch_targets = SimpleNamespace(target_points=torch.zeros(3, 3), reward=RewardWeights())
     with pytest.raises(TypeError, match="target_points is a torch tensor"):
         reward(np.zeros(OBS_DIM), np.zeros(N_JOINTS), np.zeros(OBS_DIM), torch_targets)
+
+
+def _cost_at(offset: np.ndarray, task) -> float:
+    obs = obs_at_target(offset)
+    return float(reward(obs, np.zeros(N_JOINTS), obs, task))
+
+
+@pytest.mark.parametrize("height_m, k_there", [(0.05, 10.0), (0.04, 10.0), (0.035, 5.5),
+                                               (0.03, 1.0), (0.01, 1.0), (-0.002, 1.0)])
+def test_fade_heights_apply_the_lateral_weight_in_full_above_high_and_not_below_low(
+        height_m, k_there):
+    plain = make_task()
+    faded = make_task(lateral_weight=10.0, lateral_fade_heights_m=(0.03, 0.04))
+    across = np.zeros(9)
+    across[[0, 1]] = [0.002, -0.001]  # x, y of point 0 (m)
+    along = np.zeros(9)
+    along[[2, 5, 8]] = height_m  # every point `height_m` above its target (base z)
+    # k between the heights is linear in the point's height: 1 + (10 - 1) * 0.5 at 35 mm.
+    assert _cost_at(across + along, faded) == pytest.approx(
+        _cost_at(k_there * across + along, plain), abs=1e-12)
+
+
+def test_fade_heights_use_each_points_own_height():
+    plain = make_task()
+    faded = make_task(lateral_weight=4.0, lateral_fade_heights_m=(0.0, 0.01))
+    offset = np.zeros(9)
+    offset[[0, 2]] = [0.003, 0.02]   # point 0: 3 mm across, 20 mm up: k = 4
+    offset[[3, 5]] = [0.003, 0.0]    # point 1: 3 mm across, at the target's height: k = 1
+    offset[[7, 8]] = [0.003, 0.005]  # point 2: 3 mm across, 5 mm up: k = 2.5
+    scaled = offset.copy()
+    scaled[[0, 3, 7]] = [0.012, 0.003, 0.0075]
+    assert _cost_at(offset, faded) == pytest.approx(_cost_at(scaled, plain), abs=1e-12)
+
+
+def test_numpy_and_torch_agree_with_fade_heights_and_the_gradient_is_finite():
+    obs, action, next_obs = random_batch(np.random.default_rng(11), 64)
+    task = make_task(lateral_weight=6.0, lateral_fade_heights_m=(0.02, 0.05))
+    expected = reward(obs, action, next_obs, task)
+    tensors = [torch.from_numpy(a).requires_grad_(True) for a in (obs, action, next_obs)]
+    got = reward(*tensors, task)
+    np.testing.assert_allclose(got.detach().numpy(), expected, rtol=1e-12, atol=1e-12)
+    got.sum().backward()
+    assert torch.isfinite(tensors[2].grad).all() and tensors[2].grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("bad, problem", [
+    ((0.04, 0.03), "low < high"), ((0.03, 0.03), "low < high"), ((-0.01, 0.03), ">= 0"),
+    ((0.0, float("inf")), "finite"), ((True, 0.04), "valid number"),
+    (("0.03", 0.04), "valid number"), ((0.03,), "required"), ((0.01, 0.02, 0.03), "at most 2"),
+])
+def test_fade_heights_refuse_what_is_not_two_ordered_heights(bad, problem):
+    with pytest.raises(ValidationError, match="lateral_fade_heights_m") as info:
+        RewardWeights(lateral_weight=6.0, lateral_fade_heights_m=bad)
+    assert problem in str(info.value)

@@ -735,3 +735,21 @@ def test_a_task_name_that_is_not_a_plain_word_is_refused_naming_the_field(
 @pytest.mark.parametrize("name", ["reach_2", "Reach-B", "x" * 64])
 def test_a_plain_word_is_a_valid_task_name(bad_dir: Path, name: str) -> None:
     assert load_task(write(bad_dir, mutated("reach", "name", name))).name == name
+
+
+def test_lateral_fade_heights_load_from_a_task_file(bad_dir: Path) -> None:
+    task = load_task(write(bad_dir, mutated("shape_matching", "reward.lateral_fade_heights_m",
+                                            [0.03, 0.04])))
+    assert task.reward.lateral_fade_heights_m == (0.03, 0.04)
+
+
+@pytest.mark.parametrize("heights, fragment", [
+    ([0.04, 0.03], "low < high"), ([0.03], "reward.lateral_fade_heights_m.1"),
+    ([-0.01, 0.04], "reward.lateral_fade_heights_m.0"), ([True, 0.04], "valid number"),
+    (0.04, "valid tuple"),
+])
+def test_malformed_lateral_fade_heights_are_refused_by_name(bad_dir: Path, heights: Any,
+                                                            fragment: str) -> None:
+    message = config_error(write(bad_dir, mutated(
+        "shape_matching", "reward.lateral_fade_heights_m", heights)), fragment)
+    assert "lateral_fade_heights_m" in message
