@@ -186,17 +186,24 @@ def _shown(value: float, spec: str) -> str:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    from robot_app.errors import ConfigError
     from robot_app.evaluation import evaluate_run
 
-    report = evaluate_run(Path(args.run), episodes=args.episodes, video=not args.no_video,
+    if args.in_run_starts and (args.episodes is not None or args.seed):
+        raise ConfigError("--in-run-starts replays all the episodes of the in-run evaluation, "
+                          "on its own reset seeds: leave out --episodes and --seed")
+    episodes = None if args.in_run_starts else (10 if args.episodes is None else args.episodes)
+    report = evaluate_run(Path(args.run), episodes=episodes, video=not args.no_video,
                           plot=not args.no_plot, checkpoint=args.checkpoint,
-                          planner=args.planner, seed=args.seed)
+                          planner=args.planner, seed=args.seed, in_run_starts=args.in_run_starts)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    if args.episodes:
+    if report.get("in_run"):
+        _print_in_run_replay(report)
+    elif episodes:
         print(f"{report['task']}: {report.get('checkpoint') or 'policy'} (version "
-              f"{report['policy_version']}), {args.episodes} deterministic episodes on the "
+              f"{report['policy_version']}), {episodes} deterministic episodes on the "
               f"simulated arm" + (f", the starts of seed {args.seed}" if args.seed else ""))
         print(f"  median final distance {report['median_final_distance_m']:.4f} m (threshold "
               f"{report['success_threshold_m']:g} m), success {report['success_rate']:.0%}")
@@ -211,6 +218,27 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         if report.get(key):
             print(f"  {key}: {report[key]}")
     return 0
+
+
+def _print_in_run_replay(report: dict) -> None:
+    """The replay of an in-run evaluation (eval --in-run-starts) beside what the run recorded."""
+    in_run, n = report["in_run"], report["episodes"]
+    replayed = int(round(report["success_rate"] * n))
+    recorded = in_run.get("success_rate")
+    print(f"{report['task']}: {report.get('checkpoint') or 'policy'} (version "
+          f"{report['policy_version']}), the {n} starts of the in-run evaluation it was saved "
+          f"for (at {in_run.get('robot_time_s', float('nan')):.1f} s of training robot time)")
+    print(f"  replayed: {replayed} of {n} below the {report['success_threshold_m']:g} m "
+          f"threshold ({report['success_rate']:.1%}), median final distance "
+          f"{report['median_final_distance_m']:.4f} m")
+    if isinstance(recorded, (int, float)):
+        same = abs(recorded - report["success_rate"]) < 0.5 / n
+        median = in_run.get("final_distance_m")
+        print(f"  in-run:   {recorded:.1%} below the threshold"
+              + (f", median final distance {median:.4f} m"
+                 if isinstance(median, (int, float)) else "")
+              + ("" if same else "  (the replay differs: the run's simulator or task file "
+                                 "is not the one it learned on)"))
 
 
 def _cmd_gym(args: argparse.Namespace) -> int:

@@ -179,7 +179,7 @@ def _add_run_folder_commands(commands) -> None:
 
     evaluate = commands.add_parser("eval", help="evaluate a run's policy; video and plot")
     evaluate.add_argument("run", help="the run folder")
-    evaluate.add_argument("--episodes", type=_nonnegative_int, default=10,
+    evaluate.add_argument("--episodes", type=_nonnegative_int, default=None,
                           help="deterministic episodes on the simulated arm (default 10; 0: "
                                "only the learning curves)")
     evaluate.add_argument("--checkpoint", default=None, metavar="NAME",
@@ -195,6 +195,10 @@ def _add_run_folder_commands(commands) -> None:
                                "run, the check `experiments seeds` reads, eval/eval.json); "
                                "another N draws other starts and writes eval/eval_seedN.json, "
                                "leaving the check as it is")
+    evaluate.add_argument("--in-run-starts", action="store_true",
+                          help="replay the in-run evaluation the checkpoint was saved for "
+                               "(success.pt: the one that passed), on its own reset seeds, all "
+                               "of its episodes, and compare; writes eval/eval_inrun.json")
     evaluate.add_argument("--no-video", action="store_true", help="skip the episode video")
     evaluate.add_argument("--no-plot", action="store_true", help="skip the learning-curve plot")
     evaluate.add_argument("--json", action="store_true", help="print the report as JSON")

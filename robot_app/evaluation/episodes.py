@@ -21,19 +21,25 @@ EVAL_DIR = "eval"
 REPORT_NAME = "eval.json"
 
 
-def eval_file_names(planner: str | None, seed: int = 0) -> tuple[str, str]:
+def eval_file_names(planner: str | None, seed: int = 0,
+                    in_run_starts: bool = False) -> tuple[str, str]:
     """(report, video) file names in RUN/eval/ for the policy alone or through a planner, on
-    the reset seeds of `seed` (episode_seeds).
+    the reset seeds of `seed` (episode_seeds) or on those of the in-run evaluation the
+    checkpoint was saved for (in_run_starts).
 
     Only the policy alone on seed 0, the same starts for every run, writes the plain check
     (eval.json, episode.gif), which `robot-app experiments seeds` reads and the panel replays.
     A planner's evaluation (eval_mppi.json, episode_mppi.gif), one on other starts
-    (eval_seed3.json, episode_seed3.gif) or both (eval_mppi_seed3.json) get their own files,
-    so that they never replace it.
+    (eval_seed3.json, episode_seed3.gif; the in-run starts: eval_inrun.json) or both
+    (eval_mppi_seed3.json) get their own files, so that they never replace it.
     """
     if seed < 0:
         raise ConfigError(f"seed must be >= 0, got {seed}")
-    suffix = (f"_{planner}" if planner else "") + (f"_seed{seed}" if seed else "")
+    if in_run_starts and seed:
+        raise ConfigError("the in-run starts are the in-run evaluation's own reset seeds: "
+                          "give no seed with them")
+    suffix = ((f"_{planner}" if planner else "") + (f"_seed{seed}" if seed else "")
+              + ("_inrun" if in_run_starts else ""))
     if not suffix:
         return REPORT_NAME, VIDEO_NAME
     return f"eval{suffix}.json", f"episode{suffix}.gif"
@@ -70,14 +76,39 @@ class EvalReport:
     # (p50, p95, max; ms), against the task's period.
     planner: str = ""
     plan_ms: dict = field(default_factory=dict)
+    # On the in-run starts (in_run_starts_of): the in-run evaluation the checkpoint was saved
+    # for, as the run recorded it (policy_version, robot_time_s, episodes, success_rate,
+    # pass_rate, ...), to compare with this replay's success_rate; {} otherwise.
+    in_run: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10, seed: int = 0,
+def in_run_starts_of(info: dict) -> tuple[list[int], dict]:
+    """(reset seeds, evaluation) of the in-run evaluation a policy checkpoint was saved for
+    (info: run_policy.load_policy's; robot_app.learning.delivery.saved_evaluation), the
+    seeds in the order its episodes ran. Raises RunError for a checkpoint saved for no
+    evaluation (policy.pt) or before evaluations kept their reset seeds."""
+    name = Path(info["checkpoint"]).name
+    evaluation = info.get("evaluation")
+    if not evaluation:
+        raise RunError(
+            f"{name} was not saved for an in-run evaluation (only success.pt and best.pt are), "
+            f"so it has no in-run starts to replay: give --checkpoint success.pt or best.pt, "
+            f"or evaluate it on fresh starts (leave out --in-run-starts)")
+    seeds = evaluation.get("reset_seeds")
+    if not seeds:
+        raise RunError(
+            f"{name} was saved before in-run evaluations kept their reset seeds, so its "
+            f"evaluation cannot be replayed; evaluate it on fresh starts (leave out "
+            f"--in-run-starts)")
+    return [int(s) for s in seeds], {k: v for k, v in evaluation.items() if k != "reset_seeds"}
+
+
+def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int | None = 10, seed: int = 0,
                                checkpoint: str | None = None, planner: str | None = None,
-                               planner_config=None) -> EvalReport:
+                               planner_config=None, in_run_starts: bool = False) -> EvalReport:
     """Run `episodes` deterministic episodes of run_dir's policy checkpoint (MuJoCo, fast).
 
     checkpoint: a file name in run_dir/checkpoints/ (success.pt, best.pt, policy.pt: the last
@@ -86,25 +117,41 @@ def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int = 10, seed: in
     last ensemble (checkpoints/model.pt), same reset seeds; planner_config: its PlannerConfig
     (None: the defaults).
 
+    in_run_starts: the reset seeds of the in-run evaluation the checkpoint was saved for
+    (in_run_starts_of), all of them, instead of those of `seed`: the deterministic replay of
+    that evaluation, whose record lands in the report's in_run. episodes must then be None or
+    their number.
+
     Success is the env's: final distance (norm of the 9-vector of point errors, m) below the
-    task's success_threshold_m. Raises RunError (see load_policy) and ConfigError (a ValueError)
-    for episodes < 1.
+    task's success_threshold_m. Raises RunError (see load_policy, in_run_starts_of) and
+    ConfigError (a ValueError) for episodes < 1.
     """
     from robot_app.env import PR2Env
     from robot_app.learning.planner import planner_for_run
     from robot_app.learning.steps import collect_episode, evaluate_deterministic
 
-    if episodes < 1:
-        raise ConfigError(f"episodes must be >= 1, got {episodes}")
     check_planner(planner)
+    eval_file_names(planner, seed, in_run_starts)  # refuses a seed with the in-run starts
+    if not in_run_starts and (episodes is None or episodes < 1):
+        raise ConfigError(f"episodes must be >= 1, got {episodes}")
     policy, info = load_policy(run_dir, checkpoint)
+    in_run: dict = {}
+    if in_run_starts:
+        seeds, in_run = in_run_starts_of(info)
+        if episodes is not None and episodes != len(seeds):
+            raise ConfigError(
+                f"the in-run evaluation {Path(info['checkpoint']).name} was saved for ran "
+                f"{len(seeds)} episodes, and a replay runs all of them: leave out episodes "
+                f"(got {episodes})")
+    else:
+        seeds = episode_seeds(seed, episodes)
     task = load_task(info["task"])
     report = EvalReport(run_dir=str(run_dir), task=task.name, mode=info["mode"],
                         policy_version=info["version"], policy_steps=info["steps"],
-                        episodes=episodes, seed=seed,
+                        episodes=len(seeds), seed=seed,
                         success_threshold_m=float(task.success_threshold_m),
                         horizon_steps=int(task.control.horizon_steps),
-                        seeds=episode_seeds(seed, episodes), checkpoint=info["checkpoint"])
+                        seeds=seeds, checkpoint=info["checkpoint"], in_run=in_run)
     started = time.monotonic()
     mppi = planner_for_run(run_dir, policy, task, planner_config) if planner else None
     plan_ms: list[float] = []
@@ -147,9 +194,9 @@ def timed(act, times_ms: list[float]):
 # --- 4. all of it ------------------------------------------------------------------------------
 
 
-def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, plot: bool = True,
-                 seed: int = 0, checkpoint: str | None = None,
-                 planner: str | None = None) -> dict:
+def evaluate_run(run_dir: str | Path, episodes: int | None = 10, video: bool = True,
+                 plot: bool = True, seed: int = 0, checkpoint: str | None = None,
+                 planner: str | None = None, in_run_starts: bool = False) -> dict:
     """Episodes, video and plot of a run folder, written to run_dir/eval/; a JSON-able dict.
 
     The dict holds every EvalReport field at the top level (task, policy_version,
@@ -158,6 +205,9 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
     or None), "report" (the eval.json path), "video_info", "plot_info" and "notes". It is also
     written to run_dir/eval/eval.json; through a planner, to eval_<planner>.json with the video
     episode_<planner>.gif (eval_file_names), leaving the plain check and video as they were.
+    in_run_starts: replay the in-run evaluation the checkpoint was saved for, on its reset seeds
+    (evaluate_policy_checkpoint; episodes None), to eval_inrun.json; the video is its first
+    episode.
 
     episodes 0 with video=False plots the curves only, which works for a run without a policy
     checkpoint. Raises RunError (no such run, no checkpoint when episodes or video need it, no
@@ -167,14 +217,19 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
     check_planner(planner)
     mode, config, status = read_run_config(run_dir)
     out = run_dir / EVAL_DIR
-    report_name, video_name = eval_file_names(planner, seed)
+    report_name, video_name = eval_file_names(planner, seed, in_run_starts)
     notes: list[str] = []
     result: dict = {"run_dir": str(run_dir), "mode": mode, "task": config.get("task"),
                     "state": status.get("state", "unknown")}
-    if episodes > 0:
+    first_seed = None  # the video's reset seed (None: episode_seeds(seed, 1)[0])
+    if episodes is None and not in_run_starts:
+        raise ConfigError("episodes must be a number >= 0 (None only with in_run_starts)")
+    if in_run_starts or episodes > 0:
         report = evaluate_policy_checkpoint(run_dir, episodes=episodes, seed=seed,
-                                            checkpoint=checkpoint, planner=planner)
+                                            checkpoint=checkpoint, planner=planner,
+                                            in_run_starts=in_run_starts)
         result.update(report.to_dict())
+        first_seed = report.seeds[0] if in_run_starts else None
     else:
         if episodes < 0:
             raise ConfigError(f"episodes must be >= 0, got {episodes}")
@@ -187,7 +242,8 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, video: bool = True, pl
     result["video"] = result["video_mp4"] = result["video_info"] = None
     if video:
         info = record_episode_video(run_dir, None, out / video_name, seed=seed,
-                                    checkpoint=checkpoint, planner=planner)
+                                    checkpoint=checkpoint, planner=planner,
+                                    episode_seed=first_seed)
         result.update(video=info.path, video_mp4=info.mp4_path, video_info=info.to_dict())
         notes += info.notes
         if result.get("policy_version") is None:

@@ -208,12 +208,13 @@ def _write_mp4(frames: list[np.ndarray], path: Path, fps: float, plugin: str) ->
 def record_episode_video(source, task: str | Task | None, path: str | Path, width: int = 320,
                          height: int = 240, fps: float = 10, seed: int = 0,
                          annotate: bool = True, mp4: bool = True,
-                         checkpoint: str | None = None, planner: str | None = None) -> VideoInfo:
+                         checkpoint: str | None = None, planner: str | None = None,
+                         episode_seed: int | None = None) -> VideoInfo:
     """Render one deterministic episode offscreen and write it as an animated GIF.
 
     source: a run folder (its delivered policy, or the named checkpoint in its checkpoints/;
         task None means the run's task) or a GaussianMLPPolicy (task then required). The
-        episode's reset seed is episode_seeds(seed, 1)[0], the seed of
+        episode's reset seed is episode_seed, else episode_seeds(seed, 1)[0], the seed of
         evaluate_policy_checkpoint's first episode.
     path: the GIF (e.g. RUN/eval/episode.gif). One frame per control step (10 Hz for the
         shipped tasks): the start state, then the state after every step, so a full episode
@@ -245,7 +246,7 @@ def record_episode_video(source, task: str | Task | None, path: str | Path, widt
     if width < 16 or height < 16 or not fps > 0:
         raise ConfigError(f"need width, height >= 16 and fps > 0, got {width}x{height} at {fps}")
     path = Path(path)
-    episode_seed = episode_seeds(seed, 1)[0]
+    episode_seed = episode_seeds(seed, 1)[0] if episode_seed is None else int(episode_seed)
     choose = lambda obs: policy.act(obs, deterministic=True)  # noqa: E731
     if planner is not None:
         from robot_app.learning.planner import check_planner, planner_for_run

@@ -17,7 +17,9 @@ saves the parameters it evaluated, as they were, whenever they are worth keeping
 
 Each file is a policy checkpoint (robot_app.learning.checkpoints) with one more entry,
 "evaluation": the EvalRecord's fields (success rate, median distance, training robot time,
-episodes, policy version).
+episodes, policy version) and "reset_seeds", the reset seed of each of its episodes in the
+order they ran (the first set, then the confirmation set; saved_evaluation), so that
+`robot-app eval RUN --in-run-starts` replays that evaluation exactly.
 """
 
 from __future__ import annotations
@@ -101,6 +103,16 @@ class DeliveredPolicy:
               evaluation: dict) -> None:
         save_policy(self.folder / name, policy, deployed, version=version, steps=steps,
                     task=self.task, evaluation=evaluation)
+
+
+def saved_evaluation(record, episodes) -> dict:
+    """What a checkpoint keeps of the evaluation it is saved for: the EvalRecord's fields and
+    "reset_seeds", the reset seed of each of `episodes` (steps.Episode: the first set, then the
+    confirmation set, as they ran). Raises ValueError when an episode's seed is not known."""
+    seeds = [e.reset_seed for e in episodes]
+    if any(s is None for s in seeds):
+        raise ValueError("an evaluation episode without its reset seed cannot be replayed")
+    return {**record.to_record(), "reset_seeds": [int(s) for s in seeds]}
 
 
 def delivered_policy_path(run_dir: str | Path) -> Path:

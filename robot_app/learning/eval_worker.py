@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from robot_app.learning.async_config import AsyncConfig, Servers, WorkerContext
-from robot_app.learning.delivery import DeliveredPolicy
+from robot_app.learning.delivery import DeliveredPolicy, saved_evaluation
 from robot_app.learning.payloads import PolicyPayload, RestartPayload
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import evaluate_deterministic
@@ -129,7 +129,8 @@ class EvalWorker:
                     pass_distance_m=bar, confirmation=confirmation)
                 policy.set_flat_params(payload.theta)  # saved beside what acted (deployed)
                 saved = keeper.offer(policy, payload.deployed, version=version, steps=version,
-                                     evaluation=record.to_record())
+                                     evaluation=saved_evaluation(record,
+                                                                 [*episodes, *confirmation]))
                 restarted_to = restarts.after(keeper, version=version,
                                               descends_from=payload.restarts,
                                               success_rate=record.success_rate)

@@ -40,7 +40,7 @@ from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import (Episode, collect_episode, collection_params, deploy,
                                       evaluate_deterministic, fit_until_stopped, improve,
                                       sample_starts)
-from robot_app.learning.delivery import DeliveredPolicy
+from robot_app.learning.delivery import DeliveredPolicy, saved_evaluation
 from robot_app.learning.eval_worker import evaluation_seeds
 from robot_app.learning.normaliser import ObsNormalizer, policy_obs_stats
 from robot_app.learning.telemetry import (DataRecord, EvalRecord, ModelRecord, PolicyRecord,
@@ -286,7 +286,9 @@ class SequentialLearner:
         if self.keeper is not None:
             deployed = self.policy.get_flat_params() if self.deployed is None else self.deployed
             saved = self.keeper.offer(self.policy, deployed, version=self.policy_version,
-                                      steps=self.policy_version, evaluation=record.to_record())
+                                      steps=self.policy_version,
+                                      evaluation=saved_evaluation(record,
+                                                                  [*episodes, *confirmation]))
             record = dataclasses.replace(record, saved="+".join(saved))
         self.emit(*record.item())
         return record

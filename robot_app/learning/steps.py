@@ -46,7 +46,8 @@ class Episode:
     last `is_success`. reset_robot_time_s: robot time the reset took (s; 0 for a teleport).
     safety_events: steps on which a safety stage changed the command; safety_zeroed: steps sent
     as zero torque (fault, e-stop). overruns: control-loop overruns during the episode.
-    wall_start, wall_end: time.time() at the reset and after the last step (s).
+    wall_start, wall_end: time.time() at the reset and after the last step (s). reset_seed:
+    the seed env.reset was given (None: not known), so an evaluation can be replayed exactly.
     """
 
     obs: np.ndarray
@@ -61,6 +62,7 @@ class Episode:
     overruns: int = 0
     wall_start: float = float("nan")
     wall_end: float = float("nan")
+    reset_seed: int | None = None
 
     @property
     def steps(self) -> int:
@@ -127,7 +129,8 @@ def collect_episode(env, act: Act, seed: int, *, action_scale: np.ndarray | None
                    success=bool(info.get("is_success", False)), reset_robot_time_s=reset_time,
                    safety_events=safety_events, safety_zeroed=safety_zeroed,
                    overruns=(loop.rate.stats.overruns - overruns_before) if loop is not None else 0,
-                   wall_start=wall_start, wall_end=time.time())
+                   wall_start=wall_start, wall_end=time.time(),
+                   reset_seed=None if seed is None else int(seed))
 
 
 def sample_starts(start_states: Sequence[np.ndarray] | np.ndarray, rng: np.random.Generator,

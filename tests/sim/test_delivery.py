@@ -222,3 +222,55 @@ def test_the_runs_criterion_is_the_tasks_pass_rate_unless_the_cli_asks_for_anoth
     assert rate("lego_stacking") == 0.9
     assert rate("reach", "--pass-rate", "0.95") == 0.95
     assert rate("shape_matching", "--pass-rate", "1.0") == 1.0
+
+
+def test_eval_in_run_starts_replays_the_passing_evaluation_exactly(passing_run, capsys):
+    from robot_app.cli import main
+
+    _, run_dir, _ = passing_run
+    recorded = load_policy(run_dir / "checkpoints" / SUCCESS_CHECKPOINT)[1]["evaluation"]
+    seeds = recorded["reset_seeds"]  # the 20 that passed, then the 30 that confirmed them
+    assert len(seeds) == len(set(seeds)) == recorded["episodes"] == 50
+    assert min(seeds) >= EVAL_SEED_OFFSET  # none of training's starts
+
+    code = main(["eval", str(run_dir), "--in-run-starts", "--no-video", "--no-plot", "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    report = read_json(run_dir / "eval" / "eval_inrun.json")  # the plain check is left alone
+    assert report["seeds"] == seeds and report["episodes"] == 50
+    # Deterministic episodes of the same parameters from the same starts: the same distances,
+    # so the same median to the last bit, and the same success rate.
+    assert report["median_final_distance_m"] == recorded["final_distance_m"]
+    assert report["success_rate"] == recorded["success_rate"]
+    assert report["in_run"]["policy_version"] == recorded["policy_version"]
+    assert "reset_seeds" not in report["in_run"]
+
+    assert main(["eval", str(run_dir), "--in-run-starts", "--no-video", "--no-plot"]) == 0
+    out = capsys.readouterr().out
+    assert "the 50 starts of the in-run evaluation" in out and "replayed: 50 of 50" in out
+    assert "in-run:   100.0% below the threshold, median final distance" in out
+    assert "differs" not in out
+
+
+def test_eval_in_run_starts_refuses_what_it_cannot_replay(passing_run, capsys):
+    from robot_app.cli import main
+
+    _, run_dir, _ = passing_run
+    folder = run_dir / "checkpoints"
+    policy, info = load_policy(folder / SUCCESS_CHECKPOINT)
+    older = {k: v for k, v in info["evaluation"].items() if k != "reset_seeds"}
+    save_policy(folder / "older.pt", policy, info["deployed_theta"], version=info["version"],
+                steps=info["steps"], task=info["task"], evaluation=older)
+    try:
+        for extra, says in ((["--episodes", "5"], "leave out --episodes and --seed"),
+                            (["--seed", "3"], "leave out --episodes and --seed"),
+                            (["--checkpoint", "policy.pt"],
+                             "policy.pt was not saved for an in-run evaluation"),
+                            (["--checkpoint", "older.pt"],
+                             "older.pt was saved before in-run evaluations kept their reset")):
+            code = main(["eval", str(run_dir), "--in-run-starts", "--no-video", "--no-plot",
+                         *extra])
+            err = capsys.readouterr().err
+            assert code == 2 and says in err, err
+    finally:
+        (folder / "older.pt").unlink()

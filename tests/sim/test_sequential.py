@@ -119,6 +119,14 @@ def test_a_sequential_run_writes_the_streams_and_columns_of_an_async_run(tmp_pat
     assert model[-1].transitions == 4 * HORIZON and {m.version for m in model} == {1, 2}
     assert len(read_metrics(tmp_path, "sequential")) == 2  # one row per iteration, kept
 
+    # The best evaluated policy keeps its evaluation's reset seeds (eval --in-run-starts).
+    from robot_app.learning.checkpoints import load_policy
+    from robot_app.learning.eval_worker import EVAL_SEED_OFFSET
+
+    best = load_policy(tmp_path / "checkpoints" / "best.pt")[1]["evaluation"]
+    assert len(best["reset_seeds"]) == best["episodes"] == 1
+    assert best["reset_seeds"][0] >= EVAL_SEED_OFFSET
+
     plotted = plot_learning_curves(tmp_path, tmp_path / "curves.png")
     assert {"final distance", "model validation loss", "data staleness",
             "policy staleness"} <= set(plotted["panels"])
