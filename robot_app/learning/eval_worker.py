@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -29,6 +30,7 @@ from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import evaluate_deterministic
 from robot_app.learning.telemetry import (RESTART_MIN_BEST, EvalRecord, confirm_evaluation,
                                           confirmation_episodes, pass_distance)
+from robot_app.runs import read_metrics
 from robot_app.types import N_JOINTS, OBS_DIM
 
 POLL_S = 0.05  # how often it looks for a new policy version
@@ -47,6 +49,15 @@ def restart_due(best_rate: float, rate: float, drop: float | None) -> bool:
 def evaluation_seeds(rng: np.random.Generator, episodes: int) -> list[int]:
     """Fresh reset seeds for one evaluation, disjoint from every training episode's."""
     return [EVAL_SEED_OFFSET + int(s) for s in rng.integers(2**31, size=episodes)]
+
+
+def evaluation_stream(seed: int, run_dir: str | Path, resume: bool) -> np.random.Generator:
+    """The evaluator's stream of reset seeds (evaluation_seeds). A run's first session draws
+    from [seed, 2000], as runs always have; a resumed session from [seed, 2000, n], n the
+    evaluations its run folder already recorded (metrics/eval.csv), so that a resume does not
+    evaluate again on the earlier sessions' starts, in the same order."""
+    earlier = len(read_metrics(run_dir, "eval")) if resume else 0
+    return np.random.default_rng([seed, 2000, earlier] if earlier else [seed, 2000])
 
 
 class Restarts:
@@ -90,7 +101,7 @@ class EvalWorker:
 
         config, task = self.config, self.config.load_task()
         policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
-        rng = np.random.default_rng([config.seed, 2000])
+        rng = evaluation_stream(config.seed, self.ctx.run_dir, self.ctx.resume)
         version, last = 0, -np.inf
         restarts = Restarts(self.servers.restart, config.restart_drop)
         env = PR2Env(task, pacing="fast")

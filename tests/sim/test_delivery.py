@@ -274,3 +274,22 @@ def test_eval_in_run_starts_refuses_what_it_cannot_replay(passing_run, capsys):
             assert code == 2 and says in err, err
     finally:
         (folder / "older.pt").unlink()
+
+
+def test_a_resumed_evaluator_draws_starts_the_earlier_sessions_did_not(tmp_path):
+    from robot_app.learning.eval_worker import evaluation_stream
+
+    first = evaluation_seeds(evaluation_stream(3, tmp_path, resume=False), 20)
+    # a first session's stream is the one every run has drawn from: replays of older runs hold
+    assert first == evaluation_seeds(np.random.default_rng([3, 2000]), 20)
+    (tmp_path / "metrics").mkdir()
+    (tmp_path / "metrics" / "eval.csv").write_text("policy_version,success_rate\n1,0.5\n2,0.6\n")
+    assert evaluation_seeds(evaluation_stream(3, tmp_path, resume=False), 20) == first
+    stream = evaluation_stream(3, tmp_path, resume=True)  # after the 2 evaluations recorded
+    resumed = evaluation_seeds(stream, 20)
+    assert resumed == evaluation_seeds(np.random.default_rng([3, 2000, 2]), 20)
+    earlier = set(evaluation_seeds(np.random.default_rng([3, 2000]), 2 * 20))
+    assert not earlier & set(resumed)
+    # a resume with nothing recorded yet (stopped before its first evaluation) starts as new
+    (tmp_path / "metrics" / "eval.csv").write_text("policy_version,success_rate\n")
+    assert evaluation_seeds(evaluation_stream(3, tmp_path, resume=True), 20) == first
