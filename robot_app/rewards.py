@@ -7,8 +7,10 @@ d (m) is the Euclidean norm of the 9-vector difference between the three object 
 (N·m) the 7 commanded joint torques. d_k is d with each point's error across the base z axis (its
 x and y components) scaled by the lateral weight k; the default k = 1 gives d_k = d, the seed
 paper's reward. With lateral fade heights (low, high), a point's k applies in full while the
-point is at least `high` above its target (base z) and fades linearly to 1 at `low` and below:
-inside a hole the walls bound the lateral error, so k there would only devalue depth. The log term pays for precision near the goal: at d = 0 the defaults give
+point is at least `high` above its target (base z) and fades linearly to 1 at `low` and below,
+so that inside a hole, where the walls bound the lateral error, depth keeps its plain value (no
+shipped task sets them: faded, the insertion tasks seated deeper and jammed more; docs/results.md
+0.23). The log term pays for precision near the goal: at d = 0 the defaults give
 r = -log(1e-5) = +11.51. The reported distance and every success criterion use d, never d_k.
 
 One implementation serves numpy and torch. Torch tensors are computed with torch ops (dtype,

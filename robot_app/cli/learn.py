@@ -237,8 +237,8 @@ def _print_in_run_replay(report: dict) -> None:
         print(f"  in-run:   {recorded:.1%} below the threshold"
               + (f", median final distance {median:.4f} m"
                  if isinstance(median, (int, float)) else "")
-              + ("" if same else "  (the replay differs: the run's simulator or task file "
-                                 "is not the one it learned on)"))
+              + ("" if same else "  (the replay differs: the simulator, the task file or "
+                                 "robot_app changed since the run)"))
 
 
 def _cmd_gym(args: argparse.Namespace) -> int:
