@@ -54,14 +54,16 @@ def make_backend(task: Task, backend: str | Backend = "mujoco", *,
 
 @contextlib.contextmanager
 def make_arm(backend: str, task: str | Task, *, pacing: str = "fast", time_scale: float = 1.0,
-             calibration=None, reset_mode: str | None = None) -> Iterator[PR2Env]:
+             calibration=None, reset_mode: str | None = None,
+             reset_noise_rad: float | None = None) -> Iterator[PR2Env]:
     """A ready PR2Env on the named backend of the HAL registry; closed on exit (the backend
     disconnected: zero torque, drives disabled; simulated drives stopped).
 
     pacing, time_scale: MuJoCo's (the CAN arm always runs in real time). calibration: a name in
     calibration/, a path or a Calibration; required by "can", and it tightens the safety limits
     on any backend. reset_mode: None picks "teleport" where the backend can (MuJoCo), else
-    "physical" (a JointMove through the safety layer, taking robot time).
+    "physical" (a JointMove through the safety layer, taking robot time). reset_noise_rad: as
+    PR2Env's (the training arm passes the task's training noise).
     """
     from robot_app.calibration import load_calibration
 
@@ -72,7 +74,7 @@ def make_arm(backend: str, task: str | Task, *, pacing: str = "fast", time_scale
                       calibration=calibration) as opened:
         mode = reset_mode or ("teleport" if hasattr(opened, "teleport") else "physical")
         env = PR2Env(task, backend=opened, pacing=pacing, time_scale=time_scale,
-                     reset_mode=mode, calibration=calibration)
+                     reset_mode=mode, calibration=calibration, reset_noise_rad=reset_noise_rad)
         try:
             yield env
         finally:
@@ -90,15 +92,25 @@ class PR2Env(gym.Env):
         reset_mode: "teleport" (MuJoCo only) or "physical" (a JointMove to the start through the
             safety layer, taking robot time).
         calibration: for backend "can"; also tightens the safety limits when given.
+        reset_noise_rad: the reset noise (rad, uniform ± per joint); None: the task's noise_rad,
+            the starts every evaluation uses. The training arm passes the task's
+            initial.training_noise.
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, task: str | Task = "reach", *, backend: str | Backend = "mujoco",
                  pacing: str = "fast", time_scale: float = 1.0, reset_mode: str = "teleport",
-                 calibration=None, can_bus=None) -> None:
+                 calibration=None, can_bus=None, reset_noise_rad: float | None = None) -> None:
         super().__init__()
         self.task = task if isinstance(task, Task) else load_task(task)
+        if reset_noise_rad is None:
+            reset_noise_rad = self.task.initial.noise_rad
+        elif (isinstance(reset_noise_rad, bool) or not isinstance(reset_noise_rad, (int, float))
+              or not 0.0 <= reset_noise_rad <= 0.5):
+            raise ConfigError(f"reset_noise_rad must be a number of rad in [0, 0.5] (uniform ± "
+                              f"per joint), got {reset_noise_rad!r}")
+        self.reset_noise_rad = float(reset_noise_rad)
         if reset_mode not in RESET_MODES:
             raise ConfigError(f"reset_mode must be one of {RESET_MODES}, got {reset_mode!r}")
         if calibration is not None and isinstance(calibration, str):
@@ -140,14 +152,15 @@ class PR2Env(gym.Env):
 
     # -- gymnasium API ---------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Start an episode at the task's initial configuration plus uniform reset noise.
+        """Start an episode at the task's initial configuration plus uniform reset noise
+        (reset_noise_rad, rad per joint).
 
         options: {"initial_q": (7,) rad} starts exactly there instead (no noise).
         """
         super().reset(seed=seed)
         options = options or {}
         q0 = np.asarray(options.get("initial_q", self.task.initial_q), dtype=float).copy()
-        noise = self.task.initial.noise_rad if "initial_q" not in options else 0.0
+        noise = self.reset_noise_rad if "initial_q" not in options else 0.0
         if noise > 0:
             q0 = np.clip(q0 + self.np_random.uniform(-noise, noise, q0.shape),
                          self.kinematics.lower, self.kinematics.upper)

@@ -256,7 +256,19 @@ class Target(FrozenModel):
 
 class Initial(FrozenModel):
     joint_positions: JointPositions  # rad
-    noise_rad: Annotated[float, Strict(), Field(ge=0.0, le=0.5)] = 0.0  # uniform ± per joint
+    # Uniform ± per joint (rad) at every reset: the starts the run is evaluated on (in-run,
+    # `robot-app eval`, the panel's replay) and, unless the next field says otherwise, trained on.
+    noise_rad: Annotated[float, Strict(), Field(ge=0.0, le=0.5)] = 0.0
+    # Optional: the training arm's reset noise (rad, uniform ± per joint), wider than noise_rad
+    # so that training sees more of the starts far off the goal that the evaluation's noise draws
+    # only now and then. Evaluation keeps noise_rad, so the criterion is not touched. None (the
+    # default): the training arm resets with noise_rad.
+    training_noise_rad: Annotated[float | None, Strict(), Field(ge=0.0, le=0.5)] = None
+
+    @property
+    def training_noise(self) -> float:
+        """The training arm's reset noise (rad, uniform ± per joint)."""
+        return self.noise_rad if self.training_noise_rad is None else self.training_noise_rad
 
 
 class Control(FrozenModel):

@@ -105,7 +105,8 @@ def run_model_free(cell: Cell, algo: str) -> dict:
     # Actions in [-1, 1], torque = a x limits: the model-based policies' convention, so that
     # collect_rollout (the evaluator of every method) runs these policies unchanged.
     unit = np.ones(len(task.torque_limits), np.float32)  # float32 bounds: no gymnasium warning
-    env = gym.wrappers.RescaleAction(PR2Env(task, pacing="fast"), -unit, unit)
+    env = gym.wrappers.RescaleAction(  # the training arm: the task's training reset noise
+        PR2Env(task, pacing="fast", reset_noise_rad=task.initial.training_noise), -unit, unit)
     eval_env = PR2Env(task, pacing="fast")
     model, hyper = _sb3_model(algo, env, cell.seed, s.model_free_steps)
     config = _config(cell, algo, model, hyper)

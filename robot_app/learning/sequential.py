@@ -151,7 +151,7 @@ class SequentialLearner:
         self.env_steps = self.policy_version = 0  # policy versions count policy steps
         self.deployed: np.ndarray | None = None  # steps.deploy's flat parameters, once improved
         self.env = PR2Env(task, pacing=config.pacing, time_scale=config.time_scale,
-                          reset_mode=config.reset)
+                          reset_mode=config.reset, reset_noise_rad=task.initial.training_noise)
         # Evaluation runs on its own simulated arm, as fast as it can: it measures the policy
         # and costs neither the training arm's robot time nor its wall time.
         self.eval_env = PR2Env(task, pacing="fast") if config.eval_episodes else None

@@ -167,6 +167,9 @@ class DataWorker:
                        "reset_mode": config.reset}
         else:  # the CAN arm runs in real time; a virtual bus ("sim") runs the simulated drives
             options = {"calibration": config.calibration or "sim"}
+        # The training arm: it resets with the task's training noise (noise_rad unless the task
+        # file widens it); every evaluation arm keeps noise_rad.
+        options["reset_noise_rad"] = task.initial.training_noise
         with make_arm(config.backend, task, **options) as env:  # the HAL registry's arm
             start_log = getattr(env.backend, "start_log", None)  # the CAN backend's flight log
             if start_log is not None:  # one file per session: a resume never overwrites one

@@ -135,6 +135,24 @@ def test_a_physical_reset_moves_the_arm_back_through_the_safety_layer_taking_rob
     env.close()
 
 
+@pytest.mark.parametrize("noise", [-0.01, 0.51, float("nan"), True, "0.1"])
+def test_a_bad_reset_noise_is_refused_before_the_arm_opens(noise):
+    from robot_app.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="reset_noise_rad must be a number of rad in"):
+        PR2Env("reach", reset_noise_rad=noise)
+
+
+def test_the_reset_noise_can_be_set_per_arm_and_zero_starts_exactly_at_the_initial_pose():
+    env = PR2Env("reach", reset_noise_rad=0.0)
+    try:
+        observation, _ = env.reset(seed=3)
+        assert env.reset_noise_rad == 0.0
+        np.testing.assert_array_equal(observation[:7], env.task.initial_q.astype(np.float32))
+    finally:
+        env.close()
+
+
 # Where random exploration on shape matching left the arm (rad, from the task's start): the
 # upper-arm roll spun 2.4 rad away and the forearm and fingers resting on the table. Computed
 # torque clipped joint by joint pressed the forearm down there for the whole 10 s timeout.

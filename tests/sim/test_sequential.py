@@ -197,3 +197,57 @@ def test_the_budget_ends_collection_at_an_episode_not_at_the_round_s_end():
     episode_s = 30 * 0.1  # plus its reset, which the check below allows for
     assert 10.0 <= stats.robot_time_s < 10.0 + 2 * episode_s + 3.0
     assert stats.env_steps < 5 * 30  # the round was cut short
+
+
+def wide_training_noise_task(folder, training_noise_rad: float = 0.3):
+    """reach (noise_rad 0.05) with the training arm's reset noise widened, as a task file."""
+    from robot_app.tasks import tasks_dir
+
+    text = (tasks_dir() / "reach.toml").read_text(encoding="utf-8")
+    assert "\nnoise_rad = 0.05" in text
+    text = text.replace("\nnoise_rad = 0.05", f"\ntraining_noise_rad = {training_noise_rad}\n"
+                                              "noise_rad = 0.05", 1)
+    path = folder / "reach_wide.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def start_offsets(observations, task) -> np.ndarray:
+    """Each episode's largest joint offset from the task's initial configuration (rad)."""
+    return np.abs(np.asarray(observations)[:, :7] - task.initial_q).max(axis=1)
+
+
+def test_the_training_arm_resets_with_the_training_noise_and_evaluation_with_the_task_s(tmp_path):
+    path = wide_training_noise_task(tmp_path)
+    task = load_task(path)
+    # The data worker's arm: its one trajectory starts farther out than noise_rad allows.
+    config = AsyncConfig(task=str(path), pacing="fast", total_trajectories=3, eval_episodes=0,
+                         reset="teleport")
+    ctx = mp.get_context("spawn")
+    servers = Servers(
+        data=LocalDataServer(ctx, TrajectoryJournal(tmp_path / "data")), model=None,
+        policy=SharedParamServer(ctx, ParamLayout.of(PolicyPayload.template(config)),
+                                 tmp_path / "policy.bin"))
+    try:
+        DataWorker(config, 0, servers, WorkerContext(tmp_path, lambda: False,
+                                                     lambda stream, record: None)).run()
+        trajectories = servers.data.pull_all(wait_s=5.0)
+    finally:
+        servers.data.close()
+    assert len(trajectories) == 3
+    trained = start_offsets([t.obs[0] for t in trajectories], task)
+    assert trained.max() > 0.1 and trained.max() <= 0.3 + 1e-6, trained
+    # The sequential learner's training arm does the same; its evaluation arm keeps noise_rad.
+    learner = SequentialLearner(SequentialConfig(**{**TINY, "task": str(path)}, seed=0), task)
+    try:
+        assert learner.env.reset_noise_rad == 0.3
+        assert learner.eval_env.reset_noise_rad == 0.05
+    finally:
+        learner.close()
+    # Every evaluation arm (in-run, `robot-app eval`, replay) is a PR2Env(task): noise_rad.
+    env = PR2Env(task, pacing="fast")
+    try:
+        evaluated = start_offsets([env.reset(seed=s)[0] for s in range(8)], task)
+    finally:
+        env.close()
+    assert evaluated.max() <= 0.05 + 1e-6 and evaluated.max() > 0.02, evaluated

@@ -477,6 +477,20 @@ def test_a_negative_huge_or_non_finite_reset_noise_is_refused(bad_dir: Path, noi
     config_error(write(bad_dir, mutated("reach", "initial.noise_rad", noise)), "initial.noise_rad: ")
 
 
+def test_the_training_reset_noise_defaults_to_the_task_s_noise_and_can_be_wider(bad_dir: Path) -> None:
+    shipped = load_task(shipped_path("shape_matching"))
+    assert shipped.initial.training_noise_rad is None
+    assert shipped.initial.training_noise == shipped.initial.noise_rad == 0.02
+    wider = load_task(write(bad_dir, mutated("shape_matching", "initial.training_noise_rad", 0.03)))
+    assert wider.initial.training_noise == 0.03 and wider.initial.noise_rad == 0.02
+
+
+@pytest.mark.parametrize("noise", [-0.01, 0.51, math.nan, math.inf, "0.03", True])
+def test_a_bad_training_reset_noise_is_refused(bad_dir: Path, noise: Any) -> None:
+    config_error(write(bad_dir, mutated("shape_matching", "initial.training_noise_rad", noise)),
+                 "initial.training_noise_rad: ")
+
+
 @pytest.mark.parametrize("horizon", [0, -1, 10_001, 10**30])
 def test_a_horizon_outside_1_to_10000_steps_is_refused(bad_dir: Path, horizon: int) -> None:
     config_error(write(bad_dir, mutated("reach", "control.horizon_steps", horizon)), "control.horizon_steps: ")
