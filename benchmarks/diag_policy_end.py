@@ -19,6 +19,14 @@ every step with the Pinocchio forward kinematics of the 7 predicted joint angles
 points are that function of its joints on the arm), to see whether the members' error is in
 their points or in their joints.
 
+`--approach-height MM` adds, per episode and per outcome (the final distance below the task's
+threshold on the arm, or not), where the first object point (the peg's tip on shape matching)
+ends and how it arrives, on the arm and in the members: its height above its target along base
+z at the last step, and its offset from the target across base z (the hole's axis) at the first
+step it is within MM of the target's height (shape matching: 45, 5 mm above the hole's mouth).
+docs/results.md 0.24 has what it showed on shape matching: the members put every jam inside the
+hole.
+
 A diagnostic, not a speed benchmark: nothing in it depends on the CPU.
 """
 
@@ -90,8 +98,42 @@ def played_on_the_arm(run_dir: Path, episodes: int):
     return policy, info, task, target_points(task).reshape(-1), played
 
 
+def tip_approach(tip_path: np.ndarray, tip_target: np.ndarray, approach_m: float) -> dict:
+    """The first point's path (T, ..., 3) (m, base frame): its height above tip_target along
+    base z at the last step and its offset across base z at the first step within approach_m of
+    the target's height (the last step if it never comes that low), in mm; arrays over the
+    trailing axes (the members)."""
+    height = (tip_path[..., 2] - tip_target[2]) * 1e3  # (T, ...)
+    lateral = np.linalg.norm(tip_path[..., :2] - tip_target[:2], axis=-1) * 1e3
+    low = height <= approach_m * 1e3
+    first = np.where(low.any(axis=0), low.argmax(axis=0), len(height) - 1)
+    at_approach = np.take_along_axis(lateral, first[None], axis=0)[0]
+    return {"end_height_mm": height[-1].tolist(), "lateral_at_approach_mm": at_approach.tolist(),
+            "approach_step": (first + 1).tolist()}
+
+
+def approach_summary(rows: list[dict]) -> list[str]:
+    """Per outcome, the medians of tip_approach on the arm and over the members."""
+    lines = []
+    for name, done in (("succeeded", True), ("failed", False)):
+        group = [r for r in rows if r["succeeded"] == done]
+        if not group:
+            continue
+
+        def median(side: str, key: str) -> float:
+            return float(np.median(np.concatenate([np.ravel(r["approach"][side][key])
+                                                   for r in group])))
+        lines.append(
+            f"  {name}: {len(group)} episodes; the first point ends "
+            f"{median('arm', 'end_height_mm'):.1f} mm above its target on the arm, "
+            f"{median('members', 'end_height_mm'):.1f} mm in the members; off the target across "
+            f"base z on its approach {median('arm', 'lateral_at_approach_mm'):.1f} mm on the arm, "
+            f"{median('members', 'lateral_at_approach_mm'):.1f} mm in the members (medians)")
+    return lines
+
+
 def diagnose(run_dir: Path, episodes: int, fk_points: bool = False,
-             gap_from: tuple[int, ...] = (0,)) -> dict:
+             gap_from: tuple[int, ...] = (0,), approach_height_m: float | None = None) -> dict:
     policy, info, task, target, played = played_on_the_arm(run_dir, episodes)
     ensemble = run_ensemble(run_dir)
     kinematics = ArmKinematics.from_task(task) if fk_points else None
@@ -110,7 +152,15 @@ def diagnose(run_dir: Path, episodes: int, fk_points: bool = False,
             # the members' closed loop leaves the real one
             gaps[str(start)] = (np.linalg.norm(
                 from_there - episode.next_obs[start:, None, POINTS_SLICE], axis=2) * 1e3).tolist()
+        row = {}
+        if approach_height_m is not None:
+            row["succeeded"] = bool(d_mm[-1] < task.success_threshold_m * 1e3)
+            row["approach"] = {
+                "arm": tip_approach(episode.next_obs[:, POINTS_SLICE][:, :3], target[:3],
+                                    approach_height_m),
+                "members": tip_approach(imagined[:, :, :3], target[:3], approach_height_m)}
         rows.append({
+            **row,
             "arm_final_mm": float(d_mm[-1]), "arm_mm_at_10_20": [float(d_mm[9]), float(d_mm[19])],
             "members_final_mm": (np.linalg.norm(imagined[-1] - target, axis=1) * 1e3).tolist(),
             "member_arm_gap_mm": gaps,
@@ -130,16 +180,22 @@ def main(argv=None) -> int:
                         help="the members' points from forward kinematics of their joints")
     parser.add_argument("--gap-from", type=int, nargs="+", default=[0], metavar="STEP",
                         help="also start the members from the arm's state at these steps")
+    parser.add_argument("--approach-height", type=float, default=None, metavar="MM",
+                        help="per outcome: where the first point ends, and how far off its "
+                             "target across base z it is at its first step within MM above it")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
+    if args.approach_height is not None and not args.approach_height > 0:
+        parser.error("--approach-height must be a positive number of mm")
     if min(args.gap_from) < 0:
         parser.error("--gap-from steps must be >= 0")
     torch.set_num_threads(1)
     results = []
     for run in args.runs:
-        result = diagnose(run, args.episodes, args.fk_points, tuple(args.gap_from))
+        result = diagnose(run, args.episodes, args.fk_points, tuple(args.gap_from),
+                          None if args.approach_height is None else args.approach_height / 1e3)
         results.append(result)
         print(f"{result['task']} {run.name} ({Path(result['checkpoint']).name}; members' "
               f"points {result['members_points']}):")
@@ -158,6 +214,9 @@ def main(argv=None) -> int:
                   f"over episodes and members: " + "; ".join(
                       f"step {start + n}: {np.median(v):.1f} [{v.min():.1f}-{v.max():.1f}] mm"
                       for n, v in at))
+        if args.approach_height is not None:
+            print(f"  the first point, approach at {args.approach_height:g} mm above its target:")
+            print("\n".join(approach_summary(result["episodes"])))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0

@@ -508,3 +508,50 @@ def test_the_model_weighting_diagnostic_refits_on_a_run_s_journal_for_each_scale
                           str(run), "--scales", "-1"], capture_output=True, text=True,
                          timeout=120, cwd=REPO)
     assert bad.returncode == 2 and "positive scale" in bad.stderr
+
+
+def _end_diagnostic():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("diag_policy_end",
+                                                  REPO / "benchmarks" / "diag_policy_end.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    return diag
+
+
+def test_the_end_diagnostic_s_approach_is_the_first_point_s_end_height_and_its_offset_at_arrival():
+    diag = _end_diagnostic()
+    target = np.array([0.6, 0.25, 0.70])
+    # three steps of the first point (m, base frame) on the arm, and for two members
+    arm = target + np.array([[0.010, 0.0, 0.10], [0.003, 0.004, 0.04], [0.0, 0.002, 0.01]])
+    members = np.stack([arm, target + np.array([[0.0, 0.0, 0.2]] * 3)], axis=1)  # (3, 2, 3)
+    on_arm = diag.tip_approach(arm, target, 0.045)
+    assert on_arm["end_height_mm"] == pytest.approx(10.0)
+    assert on_arm["lateral_at_approach_mm"] == pytest.approx(5.0)  # at step 2, 40 mm up
+    assert on_arm["approach_step"] == 2
+    both = diag.tip_approach(members, target, 0.045)
+    assert both["end_height_mm"] == pytest.approx([10.0, 200.0])
+    assert both["lateral_at_approach_mm"] == pytest.approx([5.0, 0.0])  # never low: last step
+    assert both["approach_step"] == [2, 3]
+    rows = [{"succeeded": True, "approach": {"arm": on_arm, "members": both}}]
+    (line,) = diag.approach_summary(rows)
+    assert line.startswith("  succeeded: 1 episodes") and "ends 10.0 mm above" in line
+
+
+def test_the_end_diagnostic_reports_the_approach_per_outcome_on_a_real_run(planner_run, tmp_path):
+    out = tmp_path / "out.json"
+    script = str(REPO / "benchmarks" / "diag_policy_end.py")
+    done = subprocess.run([sys.executable, script, str(planner_run), "--episodes", "2",
+                           "--approach-height", "1000", "--json", str(out)],
+                          capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert done.returncode == 0, done.stdout + done.stderr
+    episodes = json.loads(out.read_text())[0]["episodes"]
+    for e in episodes:  # 1 m above the target: every point qualifies at its first step
+        assert e["approach"]["arm"]["approach_step"] == 1
+        assert np.shape(e["approach"]["members"]["end_height_mm"]) == (2,)
+        assert e["succeeded"] == (e["arm_final_mm"] < TASK.success_threshold_m * 1e3)
+    assert "approach at 1000 mm above its target" in done.stdout
+    refused = subprocess.run([sys.executable, script, str(planner_run), "--approach-height", "0"],
+                             capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert refused.returncode == 2 and "--approach-height must be a positive" in refused.stderr
