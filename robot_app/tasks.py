@@ -325,6 +325,14 @@ class Task(FrozenModel):
     # and reach set "joints", measured on seeds 0-9 (docs/results.md 0.16, 0.17); shape matching
     # keeps "learned" (0.17: fewer passes with "joints").
     model_points: Literal["learned", "joints"] = "learned"
+    # The fixture as a hard constraint on imagination (robot_app.learning.fixture): the
+    # object's first point may pass below the fixture's entry (shape matching: the hole's mouth,
+    # hole_depth_m above its target; lego stacking: the studs' top) only within this distance
+    # (m) of its target's axis (base z); an imagined step that crosses farther off is blocked,
+    # the arm stopped on the face, as on the arm. None (default): the learned ensemble alone.
+    # Why: the ensemble puts every real jam of shape matching inside the hole (docs/results.md
+    # 0.24). The arm and the evaluation are not touched. Not for reach (no fixture).
+    imagined_entry_tolerance_m: Annotated[float, Strict(), Field(gt=0.0, le=0.05)] | None = None
 
     source: Path | None = Field(default=None, exclude=True)  # set by load_task
 
@@ -364,6 +372,15 @@ class Task(FrozenModel):
             _raise(_rewrapped(exc, strip_first=value.get("kind") if isinstance(value, dict)
                               else None))
             raise
+
+    @model_validator(mode="after")
+    def _a_fixture_to_enter(self):
+        if self.imagined_entry_tolerance_m is not None and self.scene.kind == "reach":
+            _raise([_problem(("imagined_entry_tolerance_m",), "no_fixture",
+                             "a reach task has no fixture to enter; remove this field (it is "
+                             "for shape_matching and lego_stacking scenes)",
+                             self.imagined_entry_tolerance_m)])
+        return self
 
     @property
     def joint_names(self) -> tuple[str, ...]:

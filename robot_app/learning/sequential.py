@@ -35,6 +35,7 @@ from robot_app.learning.algorithms import ALGORITHMS, Algorithm  # noqa: F401 (r
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.checkpoints import POLICY_CHECKPOINT, save_policy
 from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
+from robot_app.learning.fixture import imagination_model
 from robot_app.learning.improvers import check_trust_region, make_improver
 from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import (Episode, collect_episode, collection_params, deploy,
@@ -180,7 +181,7 @@ class SequentialLearner:
                 self.buffer.all_arrays()[0], self.task, self.config.obs_normalizer))
         losses, epochs = self.fit(iteration, pulled=len(episodes))
         stats = self.improve(iteration)
-        self.deployed = deploy(self.improver, self.policy, self.trainer.model, self.starts_batch(),
+        self.deployed = deploy(self.improver, self.policy, self.imagined(), self.starts_batch(),
                                self.env.reward_fn, self.task.torque_limits)
         evaluation = self.evaluate()
         return IterationStats(
@@ -205,7 +206,7 @@ class SequentialLearner:
         for _ in range(config.rollouts_per_iteration):
             member, params = -1, None
             if iteration > 0:
-                member, params = collection_params(self.improver, policy, self.trainer.model,
+                member, params = collection_params(self.improver, policy, self.imagined(),
                                                    self.starts_batch(), self.env.reward_fn,
                                                    task.torque_limits, self.rng)
             if self.watch.hold_while_estopped(should_stop):
@@ -249,6 +250,11 @@ class SequentialLearner:
         return fit_until_stopped(trainer, self.buffer, self.config.max_epochs,
                                  after_epoch=after_epoch)
 
+    def imagined(self):
+        """What the policy imagines with: the trainer's ensemble, gated by the task's fixture
+        when its task file asks (learning.fixture)."""
+        return imagination_model(self.task, self.trainer.model)
+
     def improve(self, iteration: int) -> dict[str, float]:
         """G policy steps on rollouts imagined from real start states; the last step's stats."""
         def after_step(stats: dict, step_s: float) -> None:
@@ -256,7 +262,7 @@ class SequentialLearner:
             self.emit(*PolicyRecord(version=self.policy_version, model_version=iteration + 1,
                                     staleness=0, step_s=step_s, stats=stats).item())
 
-        history = improve(self.improver, self.policy, self.trainer.model, self.starts_batch,
+        history = improve(self.improver, self.policy, self.imagined(), self.starts_batch,
                           self.env.reward_fn, self.task.torque_limits,
                           steps=self.config.policy_steps, after_step=after_step)
         return history[-1]

@@ -41,6 +41,7 @@ from robot_app.learning.checkpoints import POLICY_CHECKPOINT, load_policy, save_
 from robot_app.learning.delivery import SUCCESS_CHECKPOINT
 from robot_app.learning.dynamics import EnsembleTrainer
 from robot_app.learning.eval_worker import EvalWorker  # noqa: F401 (re-export)
+from robot_app.learning.fixture import imagination_model
 from robot_app.learning.improvers import make_improver
 from robot_app.learning.normaliser import policy_obs_stats
 from robot_app.learning.payloads import (ModelPayload, PolicyPayload,  # noqa: F401 (re-exports)
@@ -369,6 +370,9 @@ class PolicyWorker:
         config, task = self.config, self.config.load_task()
         self.policy = policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
         ensemble = ensemble_of(config).eval().requires_grad_(False)
+        # What the policy imagines with: the ensemble, gated by the fixture when the task file
+        # asks (learning.fixture); new weights still go into `ensemble`.
+        imagined = imagination_model(task, ensemble)
         max_kl = {} if config.policy_max_kl is None else {"max_kl": config.policy_max_kl}
         improver = make_improver(config.algo, task.control.horizon_steps, seed=config.seed,
                                  **max_kl)
@@ -397,11 +401,11 @@ class PolicyWorker:
                 time.sleep(self.IDLE_WAIT_S)
                 continue
             began = time.monotonic()
-            stats = improve(improver, policy, ensemble, start_obs, reward_fn, scale)[0]  # step
+            stats = improve(improver, policy, imagined, start_obs, reward_fn, scale)[0]  # step
             # Also when a stop came during the step (about 0.1 s more): the last checkpoint's
             # deployed_theta must be this theta's adaptation, not theta itself.
             adapted = (member_params(policy, improver.adapted_params_all(
-                policy, ensemble, start_obs, reward_fn, scale)) if improver.adapts else None)
+                policy, imagined, start_obs, reward_fn, scale)) if improver.adapts else None)
             self.version, self.steps = self.version + 1, self.steps + 1
             model_steps += 1
             payload = PolicyPayload(theta=policy.get_flat_params(), model_version=model_version,

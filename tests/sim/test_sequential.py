@@ -251,3 +251,25 @@ def test_the_training_arm_resets_with_the_training_noise_and_evaluation_with_the
     finally:
         env.close()
     assert evaluated.max() <= 0.05 + 1e-6 and evaluated.max() > 0.02, evaluated
+
+
+def test_the_sequential_learner_imagines_through_the_task_s_fixture_gate_when_asked(tmp_path):
+    from robot_app.learning.fixture import FixtureEntryGate
+    from robot_app.tasks import tasks_dir
+
+    text = (tasks_dir() / "shape_matching.toml").read_text(encoding="utf-8")
+    path = tmp_path / "shape_gate.toml"
+    path.write_text(text.replace("\npass_rate = 0.95\n",
+                                 "\npass_rate = 0.95\nimagined_entry_tolerance_m = 0.004\n"),
+                    encoding="utf-8")
+    config = SequentialConfig(**{**TINY, "task": str(path)}, seed=0)
+    gated = SequentialLearner(config, load_task(path))
+    plain = SequentialLearner(SequentialConfig(**{**TINY, "task": "shape_matching"}, seed=0),
+                              load_task("shape_matching"))
+    try:
+        imagined = gated.imagined()
+        assert isinstance(imagined, FixtureEntryGate) and imagined.ensemble is gated.trainer.model
+        assert plain.imagined() is plain.trainer.model
+    finally:
+        gated.close()
+        plain.close()

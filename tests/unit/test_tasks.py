@@ -767,3 +767,13 @@ def test_malformed_lateral_fade_heights_are_refused_by_name(bad_dir: Path, heigh
     message = config_error(write(bad_dir, mutated(
         "shape_matching", "reward.lateral_fade_heights_m", heights)), fragment)
     assert "lateral_fade_heights_m" in message
+
+
+def test_the_imagined_fixture_tolerance_is_refused_on_reach_and_outside_its_range(bad_dir: Path) -> None:
+    config_error(write(bad_dir, mutated("reach", "imagined_entry_tolerance_m", 0.004)),
+                 "imagined_entry_tolerance_m: a reach task has no fixture to enter")
+    for bad in (0.0, -0.001, 0.06, "4 mm", True):
+        config_error(write(bad_dir, mutated("shape_matching", "imagined_entry_tolerance_m", bad)),
+                     "imagined_entry_tolerance_m: ")
+    assert load_task(write(bad_dir, mutated("lego_stacking", "imagined_entry_tolerance_m",
+                                            0.001))).imagined_entry_tolerance_m == 0.001
