@@ -15,6 +15,7 @@ from robot_app.hal.base import BackendState
 from robot_app.hal.can.driver import CanBackend
 from robot_app.hal.mujoco import MujocoBackend
 from robot_app.tasks import load_task
+from support.waiting import wait_until
 
 
 def drive_threads() -> int:
@@ -42,7 +43,10 @@ def test_can_on_a_virtual_bus_runs_the_simulated_drives_until_exit():
     with open_backend("can", load_task("reach"), calibration="sim") as backend:
         assert isinstance(backend, CanBackend)
         assert drive_threads() == before + 1
-        assert np.all(np.isfinite(backend.read().q))  # the drives answer
+        # the drives answer: their first states come within a few periods, later on a loaded
+        # machine (both cores busy), so wait for them rather than read once
+        wait_until(lambda: np.all(np.isfinite(backend.read().q)), timeout_s=30.0,
+                   what="the simulated drives' first joint states")
     assert backend.state == BackendState.DISCONNECTED
     assert drive_threads() == before  # stopped with the backend
 
