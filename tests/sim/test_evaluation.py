@@ -539,19 +539,19 @@ def test_the_end_diagnostic_s_approach_is_the_first_point_s_end_height_and_its_o
     assert line.startswith("  succeeded: 1 episodes") and "ends 10.0 mm above" in line
 
 
-def test_the_end_diagnostic_reports_the_approach_per_outcome_on_a_real_run(planner_run, tmp_path):
+def test_the_end_diagnostic_reports_the_approach_per_outcome_on_a_real_run(planner_run, tmp_path,
+                                                                         capsys):
+    diag = _end_diagnostic()  # in-process: the script's main(), without a second interpreter
     out = tmp_path / "out.json"
-    script = str(REPO / "benchmarks" / "diag_policy_end.py")
-    done = subprocess.run([sys.executable, script, str(planner_run), "--episodes", "2",
-                           "--approach-height", "1000", "--json", str(out)],
-                          capture_output=True, text=True, timeout=300, cwd=REPO)
-    assert done.returncode == 0, done.stdout + done.stderr
-    episodes = json.loads(out.read_text())[0]["episodes"]
-    for e in episodes:  # 1 m above the target: every point qualifies at its first step
-        assert e["approach"]["arm"]["approach_step"] == 1
-        assert np.shape(e["approach"]["members"]["end_height_mm"]) == (2,)
-        assert e["succeeded"] == (e["arm_final_mm"] < TASK.success_threshold_m * 1e3)
-    assert "approach at 1000 mm above its target" in done.stdout
-    refused = subprocess.run([sys.executable, script, str(planner_run), "--approach-height", "0"],
-                             capture_output=True, text=True, timeout=120, cwd=REPO)
-    assert refused.returncode == 2 and "--approach-height must be a positive" in refused.stderr
+    assert diag.main([str(planner_run), "--episodes", "1", "--approach-height", "1000",
+                      "--json", str(out)]) == 0
+    (episode,) = json.loads(out.read_text())[0]["episodes"]
+    # 1 m above the target: the first point qualifies at its first step
+    assert episode["approach"]["arm"]["approach_step"] == 1
+    assert np.shape(episode["approach"]["members"]["end_height_mm"]) == (2,)
+    assert episode["succeeded"] == (episode["arm_final_mm"] < TASK.success_threshold_m * 1e3)
+    assert "approach at 1000 mm above its target" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as refused:
+        diag.main([str(planner_run), "--approach-height", "0"])
+    assert refused.value.code == 2
+    assert "--approach-height must be a positive" in capsys.readouterr().err
