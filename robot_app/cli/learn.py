@@ -18,7 +18,8 @@ _RUN_FIELDS = ("task", "mode", "algo", "runtime", "address", "backend", "calibra
                "learning_order", "collection_batch", "epochs", "policy_steps", "seed", "device",
                "runs_dir", "reset", "pass_margin", "pass_rate", "obs_normalizer", "max_kl",
                "confirm_episodes", "deploy_average", "restart_from_best", "model_motion_scale",
-               "visited_starts", "policy_steps_per_trajectory", "model_points")
+               "visited_starts", "policy_steps_per_trajectory", "model_points",
+               "training_noise_rad")
 
 
 def run_request(args: argparse.Namespace):

@@ -138,6 +138,12 @@ def _add_run_command(commands) -> None:
                           "angles, as they are on the arm; learned: it predicts all 23 "
                           "(default: the task file's model_points; reach and lego stacking: "
                           "joints, shape matching: learned; docs/results.md 0.16, 0.17)")
+    run.add_argument("--training-noise-rad", type=float, default=None, metavar="RAD",
+                     help="async and sequential: the training arm's reset noise, uniform per "
+                          "joint around the task's start (0-0.5 rad; default: the task file's "
+                          "[initial] training_noise_rad, else its noise_rad; shape matching "
+                          "0.04, docs/results.md 0.25). Every evaluation keeps the task's "
+                          "noise_rad")
     run.add_argument("--visited-starts", type=float, default=None, metavar="FRACTION",
                      help="async: the share of the imagined rollouts (MB-MPO's adaptation and "
                           "deployment too) that start from states the arm visited after an "

@@ -79,6 +79,11 @@ class AsyncConfig(FrozenModel):
     # time counted as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick
     # experiments only, never for reported robot time.
     reset: Literal["physical", "teleport"] = "physical"
+    # The training arm's reset noise (rad, uniform per joint around the task's start; the CAN
+    # arm's and MuJoCo's alike). None: the task file's training_noise_rad, else its noise_rad;
+    # the launcher resolves it so config.json records what the run trained on. Every
+    # evaluation arm keeps the task's noise_rad, so the criterion does not move.
+    training_noise_rad: float | None = Field(None, ge=0.0, le=0.5)
     eval_interval_s: float = Field(5.0, gt=0)  # wall seconds between evaluations, at least
     seed: int = 0
     device: Literal["cpu", "cuda", "auto"] = "cpu"
@@ -174,6 +179,14 @@ class Servers:
     # the evaluator -> policy worker channel of AsyncConfig.restart_drop (payloads.
     # RestartPayload); None when the run makes no restarts
     restart: ParamServer | None = None
+
+
+def training_noise(config, task: Task) -> float:
+    """The training arm's reset noise (rad) of an AsyncConfig or SequentialConfig: its
+    training_noise_rad, else the task file's (initial.training_noise: training_noise_rad, else
+    noise_rad)."""
+    override = getattr(config, "training_noise_rad", None)
+    return task.initial.training_noise if override is None else float(override)
 
 
 def checkpoint_due(last: float, config: AsyncConfig) -> bool:

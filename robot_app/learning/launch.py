@@ -45,7 +45,7 @@ _COMMON = {"mode", "task", "algo", "seed"}
 _LEARNING = _COMMON | {"pacing", "time_scale", "budget_s", "eval_episodes", "stop_on_success",
                        "reset", "pass_margin", "pass_rate", "confirm_pass", "confirm_episodes",
                        "epochs", "policy_steps", "device", "runs_dir", "tensorboard", "backend",
-                       "obs_normalizer"}
+                       "obs_normalizer", "training_noise_rad"}
 MODE_FIELDS: dict[str, set[str]] = {
     "async": _LEARNING | {"runtime", "address", "calibration", "trajectories", "data_workers",
                          "learning_order", "collection_batch", "max_kl", "deploy_average",
@@ -96,6 +96,9 @@ class RunRequest(FrozenModel):
     # success rate falls this far below the best's (AsyncConfig.restart_drop; None: never)
     restart_from_best: float | None = Field(None, gt=0, le=1)
     reset: Literal["physical", "teleport"] = "physical"  # MuJoCo: how episodes start
+    # the training arm's reset noise (rad; None: the task file's training_noise_rad, else its
+    # noise_rad); evaluation always keeps the task's noise_rad
+    training_noise_rad: float | None = Field(None, ge=0, le=0.5)
     # what the policy's observation normaliser is fitted to (learning.normaliser; None: the
     # config's default)
     obs_normalizer: Literal["start_to_target", "first_data"] | None = None
@@ -346,8 +349,10 @@ def _from_the_task(request: RunRequest, task_ref: str) -> dict:
     --pass-margin, else the task's, absent: the config's default, 0.2; confirm_episodes:
     --confirm-episodes, else the task's, absent: as many as the first set), for MB-MPO the
     trust region (policy_max_kl: --max-kl, else the task's mbmpo_max_kl; absent: the improver's
-    default), and where the model's points come from (points_from_joints: --model-points,
-    else the task's model_points; the caller puts it where its config keeps it)."""
+    default), where the model's points come from (points_from_joints: --model-points,
+    else the task's model_points; the caller puts it where its config keeps it), and the
+    training arm's reset noise (training_noise_rad: --training-noise-rad, else the task's
+    initial.training_noise), resolved here so the run's config.json records it."""
     from robot_app.learning.improvers import trust_region
     from robot_app.tasks import load_task
 
@@ -365,6 +370,9 @@ def _from_the_task(request: RunRequest, task_ref: str) -> dict:
     if max_kl is not None:
         values["policy_max_kl"] = max_kl
     values["points_from_joints"] = (request.model_points or task.model_points) == "joints"
+    values["training_noise_rad"] = (request.training_noise_rad
+                                    if request.training_noise_rad is not None
+                                    else task.initial.training_noise)
     return values
 
 

@@ -32,6 +32,7 @@ from robot_app.control.operator import ArmSignals, ArmWatch
 from robot_app.env import PR2Env
 from robot_app.kinematics import ArmKinematics, target_points
 from robot_app.learning.algorithms import ALGORITHMS, Algorithm  # noqa: F401 (re-export)
+from robot_app.learning.async_config import training_noise
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.checkpoints import POLICY_CHECKPOINT, save_policy
 from robot_app.learning.dynamics import DynamicsConfig, EnsembleTrainer
@@ -85,6 +86,10 @@ class SequentialConfig(FrozenModel):
     # time counted as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick
     # experiments only, never for reported robot time.
     reset: str = Field("physical", pattern="^(physical|teleport)$")
+    # The training arm's reset noise (rad, uniform per joint around the task's start). None: the task file's training_noise_rad, else its noise_rad;
+    # the launcher resolves it so config.json records what the run trained on. Every
+    # evaluation arm keeps the task's noise_rad, so the criterion does not move.
+    training_noise_rad: float | None = Field(None, ge=0.0, le=0.5)
 
     @model_validator(mode="after")
     def _trust_region_fits_algo(self):
@@ -152,7 +157,8 @@ class SequentialLearner:
         self.env_steps = self.policy_version = 0  # policy versions count policy steps
         self.deployed: np.ndarray | None = None  # steps.deploy's flat parameters, once improved
         self.env = PR2Env(task, pacing=config.pacing, time_scale=config.time_scale,
-                          reset_mode=config.reset, reset_noise_rad=task.initial.training_noise)
+                          reset_mode=config.reset,
+                          reset_noise_rad=training_noise(config, task))
         # Evaluation runs on its own simulated arm, as fast as it can: it measures the policy
         # and costs neither the training arm's robot time nor its wall time.
         self.eval_env = PR2Env(task, pacing="fast") if config.eval_episodes else None

@@ -35,7 +35,7 @@ from robot_app import rewards
 from robot_app.control.operator import ArmSignals, ArmWatch  # noqa: F401 (ArmSignals: re-export)
 from robot_app.kinematics import ArmKinematics, target_points, task_reward
 from robot_app.learning.async_config import (AsyncConfig, Servers, WorkerContext,  # noqa: F401
-                                             checkpoint_due)
+                                             checkpoint_due, training_noise)
 from robot_app.learning.buffer import TransitionBuffer
 from robot_app.learning.checkpoints import POLICY_CHECKPOINT, load_policy, save_policy
 from robot_app.learning.delivery import SUCCESS_CHECKPOINT
@@ -168,9 +168,9 @@ class DataWorker:
                        "reset_mode": config.reset}
         else:  # the CAN arm runs in real time; a virtual bus ("sim") runs the simulated drives
             options = {"calibration": config.calibration or "sim"}
-        # The training arm: it resets with the task's training noise (noise_rad unless the task
-        # file widens it); every evaluation arm keeps noise_rad.
-        options["reset_noise_rad"] = task.initial.training_noise
+        # The training arm: it resets with the run's training noise (the task file's
+        # training_noise_rad or --training-noise-rad); every evaluation arm keeps noise_rad.
+        options["reset_noise_rad"] = training_noise(config, task)
         with make_arm(config.backend, task, **options) as env:  # the HAL registry's arm
             start_log = getattr(env.backend, "start_log", None)  # the CAN backend's flight log
             if start_log is not None:  # one file per session: a resume never overwrites one

@@ -100,6 +100,9 @@ def test_the_ray_runtime_is_built_for_runtime_ray_and_a_failed_build_leaves_no_f
     ({"mode": "sequential", "visited_starts": 0.5}, "visited_starts"),
     ({"policy_steps_per_trajectory": 0}, "policy_steps_per_trajectory"),
     ({"model_points": "both"}, "model_points"),
+    ({"training_noise_rad": -0.01}, "training_noise_rad"),
+    ({"mode": "sequential", "training_noise_rad": 0.6}, "training_noise_rad"),
+    ({"mode": "gym", "task": "Reacher-v5", "training_noise_rad": 0.04}, "training_noise_rad"),
     ({"mode": "gym", "task": "Reacher-v5", "model_points": "joints"}, "model_points"),
     ({"mode": "sequential", "policy_steps_per_trajectory": 1.0}, "policy_steps_per_trajectory"),
     ({"learning_order": "in_order", "policy_steps_per_trajectory": 1.0}, "caps the interleaved"),
@@ -236,6 +239,21 @@ def test_the_model_s_points_come_from_the_task_file_unless_the_command_says(tmp_
     dynamics = saved["config"]["dynamics"]
     assert dynamics["points_from_joints"] is from_joints
     assert dynamics["motion_weight_scale_m"] == 0.002 and dynamics["seed"] == 4
+
+
+@pytest.mark.parametrize("task, option, noise", [
+    ("shape_matching", [], 0.04),  # the task file's [initial] training_noise_rad
+    ("shape_matching", ["--training-noise-rad", "0.02"], 0.02),  # the ablation
+    ("lego_stacking", [], 0.02),  # no training_noise_rad in the file: its noise_rad
+    ("reach", ["--training-noise-rad", "0.1"], 0.1),
+])
+@pytest.mark.parametrize("mode", ["async", "sequential"])
+def test_the_training_noise_comes_from_the_task_file_unless_the_command_says(tmp_path, task,
+                                                                           option, noise, mode):
+    args = build_parser().parse_args(["run", task, "--mode", mode, *option,
+                                      "--runs-dir", str(tmp_path)])
+    saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
+    assert saved["config"]["training_noise_rad"] == noise  # resolved: the folder says it
 
 
 # (config key, task file value, command-line value, the config's value without either)

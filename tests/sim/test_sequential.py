@@ -217,25 +217,30 @@ def start_offsets(observations, task) -> np.ndarray:
     return np.abs(np.asarray(observations)[:, :7] - task.initial_q).max(axis=1)
 
 
-def test_the_training_arm_resets_with_the_training_noise_and_evaluation_with_the_task_s(tmp_path):
-    path = wide_training_noise_task(tmp_path)
-    task = load_task(path)
-    # The data worker's arm: its one trajectory starts farther out than noise_rad allows.
-    config = AsyncConfig(task=str(path), pacing="fast", total_trajectories=3, eval_episodes=0,
-                         reset="teleport")
+def data_worker_starts(config: AsyncConfig, folder) -> list[np.ndarray]:
+    """The first observations of the trajectories one DataWorker collects under `config`."""
     ctx = mp.get_context("spawn")
     servers = Servers(
-        data=LocalDataServer(ctx, TrajectoryJournal(tmp_path / "data")), model=None,
+        data=LocalDataServer(ctx, TrajectoryJournal(folder / "data")), model=None,
         policy=SharedParamServer(ctx, ParamLayout.of(PolicyPayload.template(config)),
-                                 tmp_path / "policy.bin"))
+                                 folder / "policy.bin"))
     try:
-        DataWorker(config, 0, servers, WorkerContext(tmp_path, lambda: False,
+        DataWorker(config, 0, servers, WorkerContext(folder, lambda: False,
                                                      lambda stream, record: None)).run()
         trajectories = servers.data.pull_all(wait_s=5.0)
     finally:
         servers.data.close()
-    assert len(trajectories) == 3
-    trained = start_offsets([t.obs[0] for t in trajectories], task)
+    assert len(trajectories) == config.total_trajectories
+    return [t.obs[0] for t in trajectories]
+
+
+def test_the_training_arm_resets_with_the_training_noise_and_evaluation_with_the_task_s(tmp_path):
+    path = wide_training_noise_task(tmp_path)
+    task = load_task(path)
+    # The data worker's arm: its trajectories start farther out than noise_rad allows.
+    config = AsyncConfig(task=str(path), pacing="fast", total_trajectories=3, eval_episodes=0,
+                         reset="teleport")
+    trained = start_offsets(data_worker_starts(config, tmp_path), task)
     assert trained.max() > 0.1 and trained.max() <= 0.3 + 1e-6, trained
     # The sequential learner's training arm does the same; its evaluation arm keeps noise_rad.
     learner = SequentialLearner(SequentialConfig(**{**TINY, "task": str(path)}, seed=0), task)
@@ -251,6 +256,24 @@ def test_the_training_arm_resets_with_the_training_noise_and_evaluation_with_the
     finally:
         env.close()
     assert evaluated.max() <= 0.05 + 1e-6 and evaluated.max() > 0.02, evaluated
+
+
+def test_the_run_s_training_noise_overrides_the_task_file_s_and_never_the_evaluation_s(tmp_path):
+    # `--training-noise-rad` lands in the run's config (tests/sim/test_launch.py); here both
+    # learners' training arms take it over the task file's 0.3 rad.
+    path = wide_training_noise_task(tmp_path)
+    task = load_task(path)
+    config = AsyncConfig(task=str(path), pacing="fast", total_trajectories=2, eval_episodes=0,
+                         reset="teleport", training_noise_rad=0.01)
+    trained = start_offsets(data_worker_starts(config, tmp_path), task)
+    assert trained.max() <= 0.01 + 1e-6, trained
+    learner = SequentialLearner(SequentialConfig(**{**TINY, "task": str(path)}, seed=0,
+                                                 training_noise_rad=0.0), task)
+    try:
+        assert learner.env.reset_noise_rad == 0.0
+        assert learner.eval_env.reset_noise_rad == 0.05
+    finally:
+        learner.close()
 
 
 def test_the_sequential_learner_imagines_through_the_task_s_fixture_gate_when_asked(tmp_path):
