@@ -555,3 +555,56 @@ def test_the_end_diagnostic_reports_the_approach_per_outcome_on_a_real_run(plann
         diag.main([str(planner_run), "--approach-height", "0"])
     assert refused.value.code == 2
     assert "--approach-height must be a positive" in capsys.readouterr().err
+
+
+def test_the_start_offset_diagnostic_bins_each_check_episode_by_its_start(tmp_path, capsys):
+    """diag_start_offsets.py: each episode of a `robot-app eval --json` report goes to the bin of
+    its start's offset from the hole's axis, measured on the start the evaluation's own
+    (physical) reset reaches; two reports of one task pool their episodes."""
+    import importlib.util
+
+    from robot_app.env import PR2Env
+    from robot_app.kinematics import target_points
+    from robot_app.types import POINTS_SLICE
+
+    spec = importlib.util.spec_from_file_location(
+        "diag_start_offsets", REPO / "benchmarks" / "diag_start_offsets.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    task = load_task("shape_matching")
+    seeds = episode_seeds(0, 6)  # `robot-app eval`'s first six reset seeds
+    successes = [True, False, True, True, False, True]
+    first, second = tmp_path / "a.json", tmp_path / "b.json"
+    first.write_text(json.dumps({"task": "shape_matching", "seeds": seeds,
+                                 "successes": successes}))
+    second.write_text(json.dumps({"task": "shape_matching", "seeds": seeds[:2],
+                                  "successes": [True, True]}))
+    out = tmp_path / "offsets.json"
+    assert diag.main([str(first), str(second), "--bins-mm", "5", "10", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+
+    env = PR2Env(task, pacing="fast")  # physical resets, as the evaluation's arm does them
+    try:
+        tip_xy = [env.reset(seed=s)[0][POINTS_SLICE][:2] for s in seeds]
+    finally:
+        env.close()
+    offsets = 1000 * np.linalg.norm(np.array(tip_xy) - target_points(task)[0, :2], axis=1)
+    expected = np.searchsorted([5.0, 10.0], offsets, side="right")
+    assert len(set(expected.tolist())) > 1  # the six starts span bins, so the binning can fail
+    near_edge = np.min(np.abs(offsets[:, None] - np.array([5.0, 10.0])))
+    assert near_edge > 0.5  # none within 0.5 mm of an edge: the teleport start may differ a bit
+    rows = result["files"][0]["bins"]
+    assert [r["episodes"] for r in rows] == [int((expected == i).sum()) for i in range(3)]
+    assert [r["successes"] for r in rows] == [
+        int(np.asarray(successes)[expected == i].sum()) for i in range(3)]
+    pooled = result["tasks"]["shape_matching"]
+    assert sum(r["episodes"] for r in pooled["bins"]) == 8 and pooled["distinct_starts"] == 6
+    assert sum(r["successes"] for r in pooled["bins"]) == 6
+    assert "shape_matching, all 8 episodes" in capsys.readouterr().out
+
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"task": "shape_matching", "seeds": [1, 2], "successes": [True]}))
+    assert diag.main([str(bad)]) == 2
+    assert "'seeds' and 'successes' of one length" in capsys.readouterr().err
+    assert diag.main([str(first), "--bins-mm", "10", "5"]) == 2
+    assert "positive and increasing" in capsys.readouterr().err
