@@ -22,7 +22,8 @@
 
 Exit codes: 0 done; 2 bad input (one message that says what to change); 1 a failure (a
 worker crashed, a backend faulted; one message) or a bug (one line, and the file the
-traceback was written to). robot_app.errors.exit_code says which error is which.
+traceback was written to), or, silently, stdout's reader went away (`| head`).
+robot_app.errors.exit_code says which error is which.
 """
 
 from __future__ import annotations
@@ -44,10 +45,22 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        return args.handler(args)
+        code = args.handler(args)
+        sys.stdout.flush()  # here, not at exit: a reader that went away is caught below
+        return code
     except RobotAppError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exit_code(exc)
+    except BrokenPipeError:
+        # The reader of stdout went away (`robot-app runs | head`): not a bug. Point stdout at
+        # devnull so the interpreter's own flush at exit does not raise again (the recipe of
+        # Python's signal module docs), and exit 1 without a message.
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):  # stdout has no file descriptor (captured, replaced)
+            pass
+        return EXIT_FAILURE
     except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback in a file
         first = (str(exc).strip().splitlines() or [""])[0]
         where = _save_traceback()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -55,6 +56,21 @@ def test_tasks_list_shows_the_three_tasks():
     assert result.returncode == 0
     assert [line.split()[0] for line in result.stdout.splitlines()] == [
         "lego_stacking", "reach", "shape_matching"]
+
+
+def test_a_reader_that_goes_away_is_not_reported_as_a_bug():
+    # `robot-app tasks check NAME | head -1`: stdout's pipe has no reader by the time it is
+    # written (here: none from the start, so the write always fails), which is not a bug.
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        done = subprocess.run([sys.executable, "-m", "robot_app.cli", "tasks", "check", "reach"],
+                              stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=120,
+                              cwd=ROOT)
+    finally:
+        os.close(write_end)
+    assert done.returncode == 1, done.stderr
+    assert done.stderr == ""  # neither "a bug in robot_app" nor Python's "Exception ignored"
 
 
 def test_tasks_check_reports_a_reachable_target_and_the_start_distance():
