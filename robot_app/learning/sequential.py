@@ -86,9 +86,10 @@ class SequentialConfig(FrozenModel):
     # time counted as a real arm pays it; "teleport" sets the state (0 s), for plumbing and quick
     # experiments only, never for reported robot time.
     reset: str = Field("physical", pattern="^(physical|teleport)$")
-    # The training arm's reset noise (rad, uniform per joint around the task's start). None: the task file's training_noise_rad, else its noise_rad;
-    # the launcher resolves it so config.json records what the run trained on. Every
-    # evaluation arm keeps the task's noise_rad, so the criterion does not move.
+    # The training arm's reset noise (rad, uniform per joint around the task's start). None:
+    # the task file's training_noise_rad, else its noise_rad; the launcher resolves it so
+    # config.json records what the run trained on. Every evaluation arm keeps the task's
+    # noise_rad, so the criterion does not move.
     training_noise_rad: float | None = Field(None, ge=0.0, le=0.5)
 
     @model_validator(mode="after")

@@ -481,7 +481,7 @@ def test_the_training_reset_noise_defaults_to_the_task_s_noise_and_can_be_wider(
     lego = load_task(shipped_path("lego_stacking"))  # sets no training noise
     assert lego.initial.training_noise_rad is None
     assert lego.initial.training_noise == lego.initial.noise_rad == 0.02
-    shape = load_task(shipped_path("shape_matching"))  # trains on twice the spread (docs/results.md 0.25)
+    shape = load_task(shipped_path("shape_matching"))  # twice the spread (docs/results.md 0.25)
     assert shape.initial.training_noise == 0.04 and shape.initial.noise_rad == 0.02
     wider = load_task(write(bad_dir, mutated("shape_matching", "initial.training_noise_rad", 0.03)))
     assert wider.initial.training_noise == 0.03 and wider.initial.noise_rad == 0.02
