@@ -4,6 +4,7 @@ asynchronous runs' metrics streams, and built from the same steps as the workers
 from __future__ import annotations
 
 import multiprocessing as mp
+import time
 
 import numpy as np
 import pytest
@@ -227,7 +228,11 @@ def data_worker_starts(config: AsyncConfig, folder) -> list[np.ndarray]:
     try:
         DataWorker(config, 0, servers, WorkerContext(folder, lambda: False,
                                                      lambda stream, record: None)).run()
-        trajectories = servers.data.pull_all(wait_s=5.0)
+        # The notices travel through a multiprocessing queue's feeder thread: one pull can see
+        # only some of them on a busy machine, so pull until all are in (or a long deadline).
+        trajectories, deadline = [], time.monotonic() + 60.0
+        while len(trajectories) < config.total_trajectories and time.monotonic() < deadline:
+            trajectories += servers.data.pull_all(wait_s=1.0)
     finally:
         servers.data.close()
     assert len(trajectories) == config.total_trajectories
