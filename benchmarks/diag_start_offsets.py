@@ -30,6 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from robot_app.env import PR2Env  # noqa: E402
+from robot_app.errors import ConfigError  # noqa: E402
 from robot_app.kinematics import target_points  # noqa: E402
 from robot_app.runs import read_run  # noqa: E402
 from robot_app.tasks import load_task  # noqa: E402
@@ -119,7 +120,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     try:
         reports = [(path, *read_eval(path)) for path in args.evals]
-    except BadEvalFile as error:
+        for _, task_ref, _, _ in reports:  # a task file moved or removed since the run
+            load_task(task_ref)
+    except (BadEvalFile, ConfigError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

@@ -608,3 +608,8 @@ def test_the_start_offset_diagnostic_bins_each_check_episode_by_its_start(tmp_pa
     assert "'seeds' and 'successes' of one length" in capsys.readouterr().err
     assert diag.main([str(first), "--bins-mm", "10", "5"]) == 2
     assert "positive and increasing" in capsys.readouterr().err
+    gone = tmp_path / "gone.json"  # a run's task file that is no longer there
+    gone.write_text(json.dumps({"task": str(tmp_path / "moved.toml"), "seeds": [1],
+                                "successes": [True]}))
+    assert diag.main([str(gone)]) == 2
+    assert "moved.toml" in capsys.readouterr().err
