@@ -33,7 +33,7 @@ from robot_app.env import PR2Env  # noqa: E402
 from robot_app.errors import ConfigError  # noqa: E402
 from robot_app.kinematics import target_points  # noqa: E402
 from robot_app.runs import read_run  # noqa: E402
-from robot_app.tasks import load_task  # noqa: E402
+from robot_app.tasks import Task, load_task  # noqa: E402
 from robot_app.types import POINTS_SLICE  # noqa: E402
 
 EXIT_BAD_INPUT = 2
@@ -67,10 +67,9 @@ def read_eval(path: Path) -> tuple[str, list[int], list[bool]]:
     return str(task), [int(s) for s in seeds], [bool(s) for s in successes]
 
 
-def start_offsets_mm(task_ref: str, seeds: list[int]) -> dict[int, float]:
+def start_offsets_mm(task: Task, seeds: list[int]) -> dict[int, float]:
     """Per reset seed: the first object point's distance from its target across base z at the
     start (mm), with the evaluation's reset noise (the task's noise_rad)."""
-    task = load_task(task_ref)
     target_xy = target_points(task)[0, :2]
     env = PR2Env(task, pacing="fast", reset_mode="teleport")
     try:
@@ -120,8 +119,8 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     try:
         reports = [(path, *read_eval(path)) for path in args.evals]
-        for _, task_ref, _, _ in reports:  # a task file moved or removed since the run
-            load_task(task_ref)
+        # each task once; a task file moved or removed since its run is refused here
+        tasks = {ref: load_task(ref) for _, ref, _, _ in reports}
     except (BadEvalFile, ConfigError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -129,11 +128,11 @@ def main(argv: list[str] | None = None) -> int:
     by_task: dict[str, dict] = {}
     files = []
     for path, task_ref, seeds, successes in reports:
-        name = load_task(task_ref).name
-        pooled = by_task.setdefault(name, {"ref": task_ref, "offsets": {}, "episodes": []})
+        name = tasks[task_ref].name
+        pooled = by_task.setdefault(name, {"offsets": {}, "episodes": []})
         missing = [s for s in seeds if s not in pooled["offsets"]]
         if missing:
-            pooled["offsets"].update(start_offsets_mm(task_ref, missing))
+            pooled["offsets"].update(start_offsets_mm(tasks[task_ref], missing))
         offsets = [pooled["offsets"][s] for s in seeds]
         pooled["episodes"].extend(zip(offsets, successes))
         rows = binned(offsets, successes, edges)

@@ -185,8 +185,9 @@ def training_noise(config, task: Task) -> float:
     """The training arm's reset noise (rad) of an AsyncConfig or SequentialConfig: its
     training_noise_rad, else the task file's (initial.training_noise: training_noise_rad, else
     noise_rad)."""
-    override = getattr(config, "training_noise_rad", None)
-    return task.initial.training_noise if override is None else float(override)
+    if config.training_noise_rad is None:
+        return task.initial.training_noise
+    return float(config.training_noise_rad)
 
 
 def checkpoint_due(last: float, config: AsyncConfig) -> bool:
