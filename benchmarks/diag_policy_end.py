@@ -47,7 +47,7 @@ from robot_app.evaluation.run_policy import episode_seeds, load_policy  # noqa: 
 from robot_app.kinematics import ArmKinematics, target_points  # noqa: E402
 from robot_app.learning.planner import run_ensemble  # noqa: E402
 from robot_app.learning.steps import evaluate_deterministic  # noqa: E402
-from robot_app.tasks import load_task  # noqa: E402
+from robot_app.runs import run_task  # noqa: E402
 from robot_app.types import N_JOINTS, POINTS_SLICE  # noqa: E402
 
 
@@ -89,7 +89,7 @@ def played_on_the_arm(run_dir: Path, episodes: int):
     `robot-app eval`'s first `episodes` reset seeds: (policy, info, task, target points (9,) m,
     episodes)."""
     policy, info = load_policy(run_dir)
-    task = load_task(info["task"])
+    task = run_task(run_dir, info["task"])  # RUN/task.toml when the run saved one
     env = PR2Env(task, pacing="fast")
     try:
         played = evaluate_deterministic(env, policy, None, episode_seeds(0, episodes))

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from robot_app.env import PR2Env  # noqa: E402
 from robot_app.errors import ConfigError  # noqa: E402
 from robot_app.kinematics import target_points  # noqa: E402
-from robot_app.runs import read_run  # noqa: E402
+from robot_app.runs import TASK_COPY, read_run  # noqa: E402
 from robot_app.tasks import Task, load_task  # noqa: E402
 from robot_app.types import POINTS_SLICE  # noqa: E402
 
@@ -62,6 +62,8 @@ def read_eval(path: Path) -> tuple[str, list[int], list[bool]]:
     if run_dir and (Path(run_dir) / "config.json").is_file():
         saved, _ = read_run(Path(run_dir))
         task = (saved.get("config") or {}).get("task", task)
+        if (Path(run_dir) / TASK_COPY).is_file():  # the task the run trained on, byte for byte
+            task = str(Path(run_dir) / TASK_COPY)
     if not task:
         raise BadEvalFile(f"{path}: names no task and no run folder with a config.json")
     return str(task), [int(s) for s in seeds], [bool(s) for s in successes]

@@ -414,6 +414,35 @@ class MetricsWriter:
             self._tb = None
 
 
+TASK_COPY = "task.toml"  # RUN/task.toml: the task file the run was started with, byte for byte
+
+
+def save_task_copy(run_dir: str | Path, task) -> Path:
+    """Write RUN/task.toml, the bytes of `task`'s file (a robot_app.tasks.Task), atomically.
+    The launcher and the experiment harness call it when they create a run folder, so that what
+    reads the run later (evaluation, replay, resume, its own workers) uses the task it trained
+    on, not tasks/NAME.toml as edited since, nor a /tmp copy that is gone. Returns the path."""
+    path = Path(run_dir) / TASK_COPY
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as handle:
+        handle.write(Path(task.source).read_bytes())
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+    return path
+
+
+def run_task(run_dir: str | Path, task_ref: str):
+    """The Task of a run folder: its RUN/task.toml (save_task_copy) when it has one, else
+    task_ref (the config's task: a name in tasks/ or a path), for run folders from before the
+    copy was saved. Raises ConfigError for a malformed copy or an unknown task_ref."""
+    from robot_app.tasks import load_task
+
+    copy = Path(run_dir) / TASK_COPY
+    return load_task(copy) if copy.is_file() else load_task(task_ref)
+
+
 def write_run_config(run_dir: str | Path, mode: str, config, **extra) -> Path:
     """Write RUN/config.json, {"mode": mode, **extra, "config": config}, atomically; config is a
     pydantic model (dumped as JSON: AsyncConfig, SequentialConfig) or a plain dict. extra: e.g.

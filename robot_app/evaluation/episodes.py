@@ -14,8 +14,7 @@ from robot_app.evaluation.plots import PLOT_NAME, _threshold, plot_learning_curv
 from robot_app.evaluation.run_policy import episode_seeds, load_policy, read_run_config  # noqa: F401
 from robot_app.evaluation.video import VIDEO_NAME, record_episode_video
 from robot_app.learning.planner import check_planner
-from robot_app.runs import RunError, write_json
-from robot_app.tasks import load_task
+from robot_app.runs import RunError, run_task, write_json
 
 EVAL_DIR = "eval"
 REPORT_NAME = "eval.json"
@@ -145,7 +144,7 @@ def evaluate_policy_checkpoint(run_dir: str | Path, episodes: int | None = 10, s
                 f"(got {episodes})")
     else:
         seeds = episode_seeds(seed, episodes)
-    task = load_task(info["task"])
+    task = run_task(run_dir, info["task"])  # RUN/task.toml: the task it trained on
     report = EvalReport(run_dir=str(run_dir), task=task.name, mode=info["mode"],
                         policy_version=info["version"], policy_steps=info["steps"],
                         episodes=len(seeds), seed=seed,

@@ -10,8 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from robot_app.evaluation.run_policy import read_run_config
-from robot_app.runs import RunError
-from robot_app.tasks import load_task
+from robot_app.runs import RunError, run_task
 
 PLOT_NAME = "learning_curves.png"
 
@@ -48,9 +47,9 @@ def _series(rows: list[dict], x_keys: tuple[str, ...], y_key: str):
     return x, y
 
 
-def _threshold(config: dict) -> float | None:
+def _threshold(run_dir: Path, config: dict) -> float | None:
     try:
-        return float(load_task(config["task"]).success_threshold_m)
+        return float(run_task(run_dir, config["task"]).success_threshold_m)
     except Exception:  # noqa: BLE001 - the plot does without the line
         return None
 
@@ -72,7 +71,7 @@ def plot_learning_curves(run_dir: str | Path, path: str | Path) -> dict:
 
     run_dir, path = Path(run_dir), Path(path)
     mode, config, _ = read_run_config(run_dir)
-    threshold = _threshold(config)
+    threshold = _threshold(run_dir, config)
     metrics = run_dir / "metrics"
     streams = {name: _read_csv(metrics / f"{name}.csv")
                for name in ("data", "model", "policy", "eval", "sequential")}

@@ -17,6 +17,7 @@ import numpy as np
 
 from robot_app.errors import ConfigError, RobotAppError
 from robot_app.evaluation.run_policy import episode_seeds, load_policy
+from robot_app.runs import run_task
 from robot_app.tasks import Task, load_task
 
 VIDEO_NAME = "episode.gif"
@@ -241,7 +242,7 @@ def record_episode_video(source, task: str | Task | None, path: str | Path, widt
             raise ConfigError("record_episode_video needs a task when given a policy")
     else:
         policy, info = load_policy(source, checkpoint)
-        task = task if task is not None else info["task"]
+        task = task if task is not None else run_task(source, info["task"])
     task = task if isinstance(task, Task) else load_task(task)
     if width < 16 or height < 16 or not fps > 0:
         raise ConfigError(f"need width, height >= 16 and fps > 0, got {width}x{height} at {fps}")

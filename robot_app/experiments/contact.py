@@ -85,11 +85,10 @@ def touching_fixture(sim, fixture: set[int], q: np.ndarray, qd: np.ndarray) -> b
 def load_run(run_dir: Path):
     """(task, trajectories in collection order, per-trajectory contact flags (T,) bool)."""
     from robot_app.learning.servers import TrajectoryJournal
-    from robot_app.runs import read_json
-    from robot_app.tasks import load_task
+    from robot_app.runs import read_json, run_task
     from robot_app.types import Q_SLICE, QD_SLICE
 
-    task = load_task(read_json(run_dir / "config.json")["config"]["task"])
+    task = run_task(run_dir, read_json(run_dir / "config.json")["config"]["task"])
     trajectories = TrajectoryJournal(run_dir / "data").load_all()
     if not trajectories:
         raise ConfigError(f"{run_dir}/data holds no trajectories: give a run folder that has "

@@ -95,7 +95,8 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
     from robot_app.learning.dynamics import DynamicsConfig
     from robot_app.learning.runtime import LocalRuntime
     from robot_app.learning.workers import AsyncConfig
-    from robot_app.runs import write_run_config
+    from robot_app.runs import save_task_copy, write_run_config
+    from robot_app.tasks import load_task
 
     s = cell.settings
     # The ensemble's seed follows the cell's: AsyncConfig.dynamics.seed is 0 unless set.
@@ -115,6 +116,7 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
                          collection_batch=collection_batch,
                          **({} if obs_normalizer is None else {"obs_normalizer": obs_normalizer}))
     write_run_config(cell.folder, "async", config, runtime="local")
+    save_task_copy(cell.folder, load_task(task))
     progress = finished(LocalRuntime(config, cell.folder, tensorboard=False).run())
     return {"config": config.model_dump(mode="json"), "trajectories": progress.trajectories,
             "env_steps": progress.env_steps, "robot_time_s": progress.robot_time_s,
@@ -126,7 +128,8 @@ def run_sequential(cell: Cell, algo: str) -> dict:
     """The sequential baseline (SequentialRun) on the cell, realtime pacing; see cell.Method."""
     from robot_app.learning.runtime.sequential_run import SequentialRun
     from robot_app.learning.sequential import SequentialConfig
-    from robot_app.runs import write_run_config
+    from robot_app.runs import save_task_copy, write_run_config
+    from robot_app.tasks import load_task
 
     s = cell.settings
     config = SequentialConfig(task=cell.task, algo=algo, seed=cell.seed, pacing="realtime",
@@ -139,6 +142,7 @@ def run_sequential(cell: Cell, algo: str) -> dict:
                               model_points_from_joints=cell_points_from_joints(cell.task),
                               eval_episodes=s.eval_episodes)
     write_run_config(cell.folder, "sequential", config)
+    save_task_copy(cell.folder, load_task(cell.task))
     # SequentialRun writes the same metrics/eval.csv and status.json as an async run.
     progress = finished(SequentialRun(config, cell.folder, tensorboard=False).run())
     return {"config": config.model_dump(), "trajectories": progress.trajectories,

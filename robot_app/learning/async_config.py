@@ -157,6 +157,8 @@ class AsyncConfig(FrozenModel):
         return self
 
     def load_task(self) -> Task:
+        """The task named by self.task (tasks/NAME.toml or a path) as it is now; a run's
+        workers read its saved copy instead (robot_app.runs.run_task)."""
         return load_task(self.task)
 
 

@@ -30,7 +30,7 @@ from robot_app.learning.policy import GaussianMLPPolicy
 from robot_app.learning.steps import evaluate_deterministic
 from robot_app.learning.telemetry import (RESTART_MIN_BEST, EvalRecord, confirm_evaluation,
                                           confirmation_episodes, pass_distance)
-from robot_app.runs import read_metrics
+from robot_app.runs import read_metrics, run_task
 from robot_app.types import N_JOINTS, OBS_DIM
 
 POLL_S = 0.05  # how often it looks for a new policy version
@@ -99,7 +99,7 @@ class EvalWorker:
     def run(self) -> None:
         from robot_app.env import PR2Env
 
-        config, task = self.config, self.config.load_task()
+        config, task = self.config, run_task(self.ctx.run_dir, self.config.task)
         policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
         rng = evaluation_stream(config.seed, self.ctx.run_dir, self.ctx.resume)
         version, last = 0, -np.inf

@@ -34,7 +34,7 @@ from pydantic import Field, model_validator
 from robot_app.config import FrozenModel, PositiveFloat, validate_model
 from robot_app.errors import ConfigError
 from robot_app.learning.algorithms import Algorithm
-from robot_app.runs import new_run_dir, read_run, write_run_config
+from robot_app.runs import new_run_dir, read_run, save_task_copy, write_run_config
 
 Mode = Literal["async", "sequential", "gym", "replay", "video"]
 OnRecord = Callable[[str, dict, object], None]  # (stream, record, progress)
@@ -287,6 +287,7 @@ def _learning_run(request: RunRequest) -> RuntimeRun:
         config = _sequential_config(request, task_ref)
     runs_dir = usable_runs_dir(request.runs_dir)
     with _new_folder(runs_dir, task.name, request.mode) as run_dir:
+        save_task_copy(run_dir, task)
         if request.mode == "async":
             write_run_config(run_dir, "async", config, runtime=request.runtime)
         else:

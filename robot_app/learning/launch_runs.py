@@ -226,11 +226,11 @@ class ReplayRun(OwnRun):
 
 def replay_run(request: RunRequest) -> ReplayRun:
     from robot_app.evaluation import load_policy
-    from robot_app.tasks import load_task
+    from robot_app.runs import run_task
 
     folder = check_source(request.source, needs="checkpoints/policy.pt")
     policy, info = load_policy(folder)  # RunError when the checkpoint is unreadable
-    return ReplayRun(folder, policy, load_task(info["task"]),
+    return ReplayRun(folder, policy, run_task(folder, info["task"]),
                      pacing=request.pacing or "realtime", time_scale=request.time_scale,
                      seed=request.seed)
 

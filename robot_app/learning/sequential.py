@@ -48,6 +48,7 @@ from robot_app.learning.normaliser import ObsNormalizer, policy_obs_stats
 from robot_app.learning.telemetry import (DataRecord, EvalRecord, ModelRecord, PolicyRecord,
                                           PASS_MARGIN, confirm_evaluation, confirmation_episodes,
                                           evaluation_passes, pass_distance)
+from robot_app.runs import run_task
 from robot_app.tasks import Task, load_task
 from robot_app.types import N_JOINTS, OBS_DIM
 
@@ -329,7 +330,9 @@ def train_sequential(config: SequentialConfig, *, task: Task | None = None,
     the run folder, where the arm publishes its live state and reads the E-STOP flag (None: an
     arm outside any run folder, which no panel can attach to).
     """
-    learner = SequentialLearner(config, task or load_task(config.task), arm, emit, run_dir,
+    if task is None:  # a run folder's RUN/task.toml when it has one
+        task = run_task(run_dir, config.task) if run_dir is not None else load_task(config.task)
+    learner = SequentialLearner(config, task, arm, emit, run_dir,
                                 checkpoint_dir=checkpoint_dir)
     history: list[IterationStats] = []
     try:

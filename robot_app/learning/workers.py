@@ -54,7 +54,7 @@ from robot_app.learning.servers import Params, Trajectory, TrajectoryJournal
 from robot_app.learning.steps import (StartStates, collect_episode, fit_until_stopped, improve,
                                       member_params)
 from robot_app.learning.telemetry import DataRecord, ModelRecord, PolicyRecord
-from robot_app.runs import load_checkpoint, save_checkpoint
+from robot_app.runs import load_checkpoint, run_task, save_checkpoint
 from robot_app.tasks import Task
 from robot_app.types import N_JOINTS, OBS_DIM
 
@@ -87,7 +87,7 @@ class DataWorker:
         self.time_quota_s = config.robot_time_budget_s / n
 
     def run(self) -> None:
-        config, task = self.config, self.config.load_task()
+        config, task = self.config, run_task(self.ctx.run_dir, self.config.task)
         journal = TrajectoryJournal(self.ctx.run_dir / "data")
         seq = journal.next_seq(self.index)
         mine = [t for t in journal.load_all() if t.worker == self.index] if seq else []
@@ -197,7 +197,8 @@ class ModelWorker:
 
     def run(self) -> None:
         config = self.config
-        self.task = config.load_task()  # the start and the target, for the policy's normaliser
+        # the start and the target, for the policy's normaliser
+        self.task = run_task(self.ctx.run_dir, config.task)
         self.trainer = EnsembleTrainer(config.dynamics.model_copy(update={"device": config.device}),
                                        kinematics=ArmKinematics.from_task(self.task))
         self.buffer = TransitionBuffer(config.buffer_capacity, seed=config.seed)
@@ -367,7 +368,7 @@ class PolicyWorker:
         self.checkpoint = ctx.run_dir / "checkpoints" / POLICY_CHECKPOINT
 
     def run(self) -> None:
-        config, task = self.config, self.config.load_task()
+        config, task = self.config, run_task(self.ctx.run_dir, self.config.task)
         self.policy = policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
         ensemble = ensemble_of(config).eval().requires_grad_(False)
         # What the policy imagines with: the ensemble, gated by the fixture when the task file

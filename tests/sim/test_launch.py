@@ -299,6 +299,49 @@ def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):
         make_run(RunRequest(resume=str(sequential.run_dir)))
 
 
+def test_a_run_keeps_a_copy_of_its_task_file_and_its_readers_use_that_copy(tmp_path,
+                                                                          make_policy_run):
+    """RUN/task.toml holds the bytes the run was started with: editing the task file afterwards,
+    or removing it, changes nothing for the run's evaluation, replay or resume."""
+    from robot_app.evaluation import evaluate_policy_checkpoint
+    from robot_app.runs import load_checkpoint, save_checkpoint
+
+    text = (tasks_dir() / "reach.toml").read_text(encoding="utf-8")
+    assert "\nsuccess_threshold_m = 0.03 " in text
+    source = tmp_path / "my_reach.toml"
+    source.write_text(text.replace("\nsuccess_threshold_m = 0.03 ", "\nsuccess_threshold_m = 0.05 "),
+                      encoding="utf-8")
+    run = make_run(RunRequest(task=str(source), budget_s=30, runs_dir=str(tmp_path / "runs")))
+    assert (run.run_dir / "task.toml").read_bytes() == source.read_bytes()
+    assert run.runtime.task.success_threshold_m == 0.05
+    sequential = make_run(RunRequest(mode="sequential", task="shape_matching",
+                                     runs_dir=str(tmp_path / "s")))
+    assert ((sequential.run_dir / "task.toml").read_bytes()
+            == (tasks_dir() / "shape_matching.toml").read_bytes())
+    # a policy checkpoint as the run's policy worker saves it (naming the config's task)
+    state = load_checkpoint(make_policy_run(tmp_path / "policy") / "checkpoints" / "policy.pt")
+    save_checkpoint(run.run_dir / "checkpoints" / "policy.pt",
+                    {**state, "task": read_json(run.run_dir / "config.json")["config"]["task"]})
+    (run.run_dir / "data").mkdir()  # its journal (empty: it stopped before a trajectory)
+
+    source.write_text(text, encoding="utf-8")  # edited since the run: the threshold 0.03 again
+    report = evaluate_policy_checkpoint(run.run_dir, episodes=1, seed=0)
+    assert report.success_threshold_m == 0.05
+    source.unlink()  # and removed
+    assert make_run(RunRequest(mode="replay", source=str(run.run_dir))).task.success_threshold_m \
+        == 0.05
+    resumed = make_run(RunRequest(resume=str(run.run_dir), budget_s=60))
+    assert resumed.resume and resumed.runtime.task.success_threshold_m == 0.05
+
+    (run.run_dir / "task.toml").write_text("success_threshold_m = [", encoding="utf-8")
+    with pytest.raises(ConfigError, match="task.toml"):  # a damaged copy is named, not skipped
+        evaluate_policy_checkpoint(run.run_dir, episodes=1, seed=0)
+    # A run folder from before the copy was saved reads the task its config names, as it is now.
+    (run.run_dir / "task.toml").unlink()
+    with pytest.raises(ConfigError, match="my_reach.toml"):
+        evaluate_policy_checkpoint(run.run_dir, episodes=1, seed=0)
+
+
 def test_a_replay_run_drives_the_policy_for_one_episode_and_publishes_every_tick(
         tmp_path, make_policy_run):
     source = make_policy_run(tmp_path / POLICY_RUN)

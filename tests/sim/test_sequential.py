@@ -23,7 +23,7 @@ from robot_app.learning.servers import (LocalDataServer, ParamLayout, SharedPara
 from robot_app.learning.steps import collect_episode, evaluate_deterministic
 from robot_app.learning.telemetry import DataRecord, EvalRecord, ModelRecord, PolicyRecord
 from robot_app.learning.workers import DataWorker
-from robot_app.runs import read_metrics, write_run_config
+from robot_app.runs import read_metrics, save_task_copy, write_run_config
 from robot_app.tasks import load_task
 
 HORIZON = 30  # reach: steps per episode
@@ -261,6 +261,16 @@ def test_the_training_arm_resets_with_the_training_noise_and_evaluation_with_the
     finally:
         env.close()
     assert evaluated.max() <= 0.05 + 1e-6 and evaluated.max() > 0.02, evaluated
+
+
+def test_a_data_worker_resets_as_its_run_folder_s_copy_of_the_task_says(tmp_path):
+    # A run started on reach at a wide training noise, its config naming tasks/reach.toml
+    # (0.05 rad, as it reads now): the worker takes the copy in the run folder, what it trained on.
+    save_task_copy(tmp_path, load_task(wide_training_noise_task(tmp_path)))
+    config = AsyncConfig(task="reach", pacing="fast", total_trajectories=3, eval_episodes=0,
+                         reset="teleport")
+    trained = start_offsets(data_worker_starts(config, tmp_path), load_task("reach"))
+    assert trained.max() > 0.1 and trained.max() <= 0.3 + 1e-6, trained
 
 
 def test_the_run_s_training_noise_overrides_the_task_file_s_and_never_the_evaluation_s(tmp_path):

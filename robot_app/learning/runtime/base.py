@@ -47,8 +47,7 @@ from robot_app.learning.run_checks import check_resumable, quarantine_count
 from robot_app.learning.telemetry import evaluation_passes
 from robot_app.learning.runtime.progress import CARRIED_OVER, Progress  # noqa: F401
 from robot_app.runs import (LIVE_STATES, MetricsWriter, RunLock, read_json, refuse_if_in_use,
-                            remove_tmp_files, write_json)
-from robot_app.tasks import load_task
+                            remove_tmp_files, run_task, write_json)
 
 SHUTDOWN_TIMEOUT_S = 60.0  # after a stop, workers finish their step and save within this
 # s after a stop, for a worker that had not even started (its "_started" record): on a starved
@@ -161,7 +160,7 @@ class Runtime(ABC):
     def __init__(self, config: AsyncConfig, run_dir: str | Path, *, resume: bool = False,
                  tensorboard: bool = True) -> None:
         self.config, self.run_dir, self.resume = config, Path(run_dir), resume
-        self.task = load_task(config.task)
+        self.task = run_task(self.run_dir, config.task)  # RUN/task.toml when it has one
         self.progress = Progress()
         self._tensorboard = tensorboard
         self._stop_reason, self._stop_state = "", ""
