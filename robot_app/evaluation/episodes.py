@@ -235,7 +235,7 @@ def evaluate_run(run_dir: str | Path, episodes: int | None = 10, video: bool = T
         for key in ("policy_version", "median_final_distance_m", "success_rate",
                     "success_threshold_m"):
             result[key] = None
-        threshold = _threshold(config)
+        threshold = _threshold(run_dir, config)
         result["success_threshold_m"] = threshold
     out.mkdir(parents=True, exist_ok=True)
     result["video"] = result["video_mp4"] = result["video_info"] = None
