@@ -77,6 +77,12 @@ class LinearFeatureBaseline:
         gram, rhs = phi.T @ phi, phi.T @ target
         eye = torch.eye(gram.shape[0], dtype=gram.dtype, device=gram.device)
         reg = self.reg_coeff
+        if not (torch.isfinite(gram).all() and torch.isfinite(rhs).all()):
+            # Non-finite returns (imagination that diverged): no baseline beats a NaN one, and
+            # MKL's gelsd raises on a NaN input ("Parameter 6 was incorrect") instead of
+            # returning one, which took the policy worker down.
+            self.coeffs = torch.zeros(gram.shape[0], dtype=gram.dtype, device=gram.device)
+            return self
         for _ in range(5):
             # gelsd (SVD): the CPU default, gelsy, returned different last digits for the
             # same input from one call to the next, so the same seed gave another run

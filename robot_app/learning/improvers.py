@@ -282,7 +282,11 @@ class MBMPO(_Improver):
             for k in ks:
                 batch = to_batch(policy, rollouts.select(members == k), cfg, adapted[k])
                 pre_batches[k].append(batch)
-                adapted[k] = adapt(policy, adapted[k], [batch], cfg.inner_lr, create_graph=False)
+                step_k = adapt(policy, adapted[k], [batch], cfg.inner_lr, create_graph=False)
+                # A member whose imagination diverged (non-finite returns) keeps what it had:
+                # a NaN adaptation published to the arm's policy would stop the data worker.
+                if all(bool(torch.isfinite(t).all()) for t in step_k.values()):
+                    adapted[k] = step_k
         with torch.no_grad():
             inner_loss = float(torch.stack([log_likelihood_loss(policy, pre_batches[k][0], None)
                                             for k in ks]).mean())

@@ -370,10 +370,10 @@ class PolicyWorker:
     def run(self) -> None:
         config, task = self.config, run_task(self.ctx.run_dir, self.config.task)
         self.policy = policy = GaussianMLPPolicy(OBS_DIM, N_JOINTS)
-        ensemble = ensemble_of(config).eval().requires_grad_(False)
+        self.ensemble = ensemble = ensemble_of(config).eval().requires_grad_(False)
         # What the policy imagines with: the ensemble, gated by the fixture when the task file
         # asks (learning.fixture); new weights still go into `ensemble`.
-        imagined = imagination_model(task, ensemble)
+        self.imagined = imagined = imagination_model(task, ensemble)
         max_kl = {} if config.policy_max_kl is None else {"max_kl": config.policy_max_kl}
         improver = make_improver(config.algo, task.control.horizon_steps, seed=config.seed,
                                  **max_kl)

@@ -37,13 +37,15 @@ def publish_untrained_model(config: AsyncConfig, servers: Servers) -> np.ndarray
 
 
 def run_policy_worker(config: AsyncConfig, servers: Servers, run_dir: Path,
-                      should_stop: Callable[[], bool]) -> None:
+                      should_stop: Callable[[], bool]) -> PolicyWorker:
     """PolicyWorker.run() with config's torch threads, as the runtime sets them in a worker
-    process (restored after)."""
+    process (restored after); the worker, once it has stopped."""
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
+    worker = PolicyWorker(config, servers, WorkerContext(run_dir, should_stop,
+                                                         lambda stream, record: None))
     try:
-        PolicyWorker(config, servers, WorkerContext(run_dir, should_stop,
-                                                    lambda stream, record: None)).run()
+        worker.run()
     finally:
         torch.set_num_threads(threads)
+    return worker

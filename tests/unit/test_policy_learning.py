@@ -190,6 +190,19 @@ def test_linear_baseline_fits_a_return_that_is_linear_in_its_features():
     torch.testing.assert_close(baseline.predict(fresh), known_return(fresh), rtol=0, atol=5e-3)
 
 
+def test_linear_baseline_on_non_finite_returns_is_zero_and_does_not_raise():
+    # MKL's least squares raises on a NaN input rather than returning one (a diverged model's
+    # imagined returns); the baseline then predicts nothing, as it does before its first fit.
+    obs = torch.randn(20, 50, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    returns = torch.ones(20, 50, dtype=torch.float64)
+    returns[3, 7], returns[5, 1] = float("nan"), float("inf")
+    baseline = LinearFeatureBaseline().fit(obs, returns)
+    torch.testing.assert_close(baseline.predict(obs), torch.zeros(20, 50, dtype=torch.float64))
+    baseline.fit(obs, torch.ones(20, 50, dtype=torch.float64))  # and it recovers on finite ones
+    torch.testing.assert_close(baseline.predict(obs), torch.ones(20, 50, dtype=torch.float64),
+                               rtol=0, atol=1e-3)
+
+
 # --- imagine --------------------------------------------------------------------------------------
 
 
