@@ -4,17 +4,15 @@ steps on a real, if untrained, ensemble and real PR2 start states) on real param
 
 from __future__ import annotations
 
-import multiprocessing as mp
-
 import numpy as np
 import torch
-from support.policy_worker import publish_untrained_model, run_policy_worker
+from support.policy_worker import (policy_worker_servers, publish_untrained_model,
+                                   run_policy_worker)
 
-from robot_app.learning.async_config import AsyncConfig, Servers
+from robot_app.learning.async_config import AsyncConfig
 from robot_app.learning.checkpoints import POLICY_CHECKPOINT, load_policy
 from robot_app.learning.dynamics import DynamicsConfig
-from robot_app.learning.payloads import ModelPayload, PolicyPayload
-from robot_app.learning.servers import ParamLayout, SharedParamServer
+from robot_app.learning.payloads import PolicyPayload
 
 STEPS = 3  # the average's time constant, policy steps
 VERSIONS = 4  # policy steps the test watches
@@ -25,13 +23,7 @@ def test_the_deployed_parameters_are_the_polyak_average_of_the_versions(tmp_path
     config = AsyncConfig(task="reach", algo="mbmpo", deploy_average_steps=STEPS,
                          start_states=8, checkpoint_interval_s=1e6,
                          dynamics=DynamicsConfig(ensemble_size=2, hidden_sizes=(16, 16)))
-    ctx = mp.get_context("spawn")
-    servers = Servers(
-        data=None,
-        model=SharedParamServer(ctx, ParamLayout.of(ModelPayload.template(config)),
-                                tmp_path / "model.bin"),
-        policy=SharedParamServer(ctx, ParamLayout.of(PolicyPayload.template(config)),
-                                 tmp_path / "policy.bin"))
+    servers = policy_worker_servers(config, tmp_path)
     publish_untrained_model(config, servers)
 
     published: dict[int, PolicyPayload] = {}

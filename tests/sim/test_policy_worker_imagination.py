@@ -7,21 +7,20 @@ on real parameter servers."""
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing as mp
 
 import numpy as np
 import pytest
 import torch
-from support.policy_worker import publish_untrained_model, reach_start_states, run_policy_worker
+from support.policy_worker import (policy_worker_servers, publish_untrained_model,
+                                   reach_start_states, run_policy_worker)
 
 from robot_app import rewards
 from robot_app.kinematics import task_reward
-from robot_app.learning.async_config import AsyncConfig, Servers
+from robot_app.learning.async_config import AsyncConfig
 from robot_app.learning.dynamics import DynamicsConfig
 from robot_app.learning.fixture import FixtureEntryGate
 from robot_app.learning.imagine import imagine
 from robot_app.learning.payloads import ModelPayload, PolicyPayload
-from robot_app.learning.servers import ParamLayout, SharedParamServer
 from robot_app.paths import tasks_dir
 from robot_app.tasks import load_task
 
@@ -40,13 +39,7 @@ def servers_with_a_model(config: AsyncConfig, folder, scale_weights: float,
                          shift_weights: float = 0.0):
     """Servers whose model server holds, as version 2, an untrained ensemble of config's sizes
     with every weight w turned into scale_weights * w + shift_weights; and those weights."""
-    ctx = mp.get_context("spawn")
-    servers = Servers(
-        data=None,
-        model=SharedParamServer(ctx, ParamLayout.of(ModelPayload.template(config)),
-                                folder / "model.bin"),
-        policy=SharedParamServer(ctx, ParamLayout.of(PolicyPayload.template(config)),
-                                 folder / "policy.bin"))
+    servers = policy_worker_servers(config, folder)
     publish_untrained_model(config, servers)
     first = ModelPayload.from_params(servers.model.pull(newer_than=0)[1])
     weights = {name: scale_weights * value + shift_weights

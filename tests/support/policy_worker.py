@@ -3,6 +3,7 @@ and real PR2 start states, on real parameter servers, for as long as `should_sto
 
 from __future__ import annotations
 
+import multiprocessing as mp
 from collections.abc import Callable
 from pathlib import Path
 
@@ -11,7 +12,8 @@ import torch
 
 from robot_app.env import PR2Env
 from robot_app.learning.async_config import AsyncConfig, Servers, WorkerContext
-from robot_app.learning.payloads import ModelPayload, ensemble_of
+from robot_app.learning.payloads import ModelPayload, PolicyPayload, ensemble_of
+from robot_app.learning.servers import ParamLayout, SharedParamServer
 from robot_app.learning.workers import PolicyWorker
 from robot_app.tasks import load_task
 
@@ -23,6 +25,18 @@ def reach_start_states(n: int) -> np.ndarray:
         return np.stack([env.reset(seed=seed)[0] for seed in range(n)]).astype(np.float32)
     finally:
         env.close()
+
+
+def policy_worker_servers(config: AsyncConfig, folder: Path) -> Servers:
+    """What a policy worker talks to, with config's layouts: a model and a policy server
+    (shared memory files in folder), no data server."""
+    ctx = mp.get_context("spawn")
+    return Servers(
+        data=None,
+        model=SharedParamServer(ctx, ParamLayout.of(ModelPayload.template(config)),
+                                folder / "model.bin"),
+        policy=SharedParamServer(ctx, ParamLayout.of(PolicyPayload.template(config)),
+                                 folder / "policy.bin"))
 
 
 def publish_untrained_model(config: AsyncConfig, servers: Servers) -> np.ndarray:
