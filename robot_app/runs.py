@@ -240,10 +240,16 @@ def load_checkpoint(path: str | Path) -> dict:
 def write_json(path: Path, value: dict) -> None:
     """Atomically, as strict JSON: NaN and infinities (e.g. a success time not reached yet)
     are written as null, which every JSON parser (jq, a browser's JSON.parse) accepts."""
-    tmp = path.with_name(path.name + ".tmp")
     text = json.dumps(finite_or_null(value), indent=2, default=_jsonable, allow_nan=False)
-    with open(tmp, "w") as handle:
-        handle.write(text)
+    write_bytes_atomically(path, text.encode())
+
+
+def write_bytes_atomically(path: Path, data: bytes) -> None:
+    """data to a temporary file, fsync, rename: the file is whole or absent, and survives a
+    power loss (fsync_dir)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as handle:
+        handle.write(data)
         handle.flush()
         os.fsync(handle.fileno())  # the bytes first, then the name (fsync_dir)
     os.replace(tmp, path)
@@ -423,13 +429,7 @@ def save_task_copy(run_dir: str | Path, task) -> Path:
     reads the run later (evaluation, replay, resume, its own workers) uses the task it trained
     on, not tasks/NAME.toml as edited since, nor a /tmp copy that is gone. Returns the path."""
     path = Path(run_dir) / TASK_COPY
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as handle:
-        handle.write(Path(task.source).read_bytes())
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
+    write_bytes_atomically(path, Path(task.source).read_bytes())
     return path
 
 
