@@ -15,8 +15,8 @@ The first line printed is the CPU (robot_app.cpu.header()). Every bf16 figure (t
 the bf16 and bf16 + compile trainers, bf16 imagination) needs native bf16 (AVX512_BF16 or AMX):
 on a CPU without it bf16 is emulated, hundreds of times slower than float32 (a quick run once
 stalled for minutes in the bf16 matmul), so those rows are skipped with a printed note and the
-float32 rows and their baselines still run. --quick: 2,220 transitions instead of 22,200, 3
-epochs instead of 8, 20 imagined steps instead of 200, 3 repeats, and no torch.compile (tens of
+float32 rows and their baselines still run. --quick: 1,110 transitions instead of 22,200, 3
+epochs instead of 8, 10 imagined steps instead of 200, 3 repeats, and no torch.compile (tens of
 seconds to compile); under 30 s on an AVX2-only 2-core CPU.
 """
 
@@ -65,7 +65,7 @@ class Counts:
 
 DEFAULT_COUNTS = Counts(transitions=22_200, epochs=8, matmul_repeats=7, imagine_steps=200,
                         imagine_repeats=5, compile=True)
-QUICK_COUNTS = Counts(transitions=2_220, epochs=3, matmul_repeats=3, imagine_steps=20,
+QUICK_COUNTS = Counts(transitions=1_110, epochs=3, matmul_repeats=3, imagine_steps=10,
                       imagine_repeats=3, compile=False)
 
 

@@ -115,9 +115,11 @@ def passing_run(tmp_path_factory):
                     .replace("success_threshold_m = 0.03", "success_threshold_m = 5.0"))
     run_dir = folder / "run"
     # The budget is far beyond what the first evaluation needs on any CPU: the run must end
-    # by its success, however slow the learning side is beside the arm.
+    # by its success, however slow the learning side is beside the arm. 21 confirmation
+    # episodes: the fewest that differ from the first set's 20 (the smallest set allowed),
+    # since the evaluation's episodes take most of the fixture's time (30 once cost 40-57 s).
     config = AsyncConfig(task=str(task), pacing="fast", robot_time_budget_s=1e5,
-                         eval_interval_s=0.1, confirm_episodes=30)
+                         eval_interval_s=0.1, confirm_episodes=21)
     run_dir.mkdir()
     write_run_config(run_dir, "async", config)  # as make_run does (eval reads it)
     progress = LocalRuntime(config, run_dir, tensorboard=False).run()
@@ -132,9 +134,9 @@ def test_a_passing_run_delivers_the_evaluated_parameters_and_status_names_them(p
     assert status["delivered_policy"] == "checkpoints/success.pt"
     evals = read_metrics(run_dir, "eval")
     passed = [row for row in evals if "success.pt" in str(row["saved"])]
-    # 20 episodes that passed, and the confirm_episodes = 30 fresh ones that confirmed them
+    # 20 episodes that passed, and the confirm_episodes = 21 fresh ones that confirmed them
     # (confirm_evaluation; by default as many as the first set)
-    assert len(passed) == 1 and int(passed[0]["episodes"]) == 50
+    assert len(passed) == 1 and int(passed[0]["episodes"]) == 41
     _, info = load_policy(run_dir / "checkpoints" / SUCCESS_CHECKPOINT)
     assert info["version"] == int(passed[0]["policy_version"]) == status["delivered_policy_version"]
     assert info["evaluation"]["success_rate"] == status["delivered_success_rate"] == 1.0
@@ -229,15 +231,15 @@ def test_eval_in_run_starts_replays_the_passing_evaluation_exactly(passing_run, 
 
     _, run_dir, _ = passing_run
     recorded = load_policy(run_dir / "checkpoints" / SUCCESS_CHECKPOINT)[1]["evaluation"]
-    seeds = recorded["reset_seeds"]  # the 20 that passed, then the 30 that confirmed them
-    assert len(seeds) == len(set(seeds)) == recorded["episodes"] == 50
+    seeds = recorded["reset_seeds"]  # the 20 that passed, then the 21 that confirmed them
+    assert len(seeds) == len(set(seeds)) == recorded["episodes"] == 41
     assert min(seeds) >= EVAL_SEED_OFFSET  # none of training's starts
 
     code = main(["eval", str(run_dir), "--in-run-starts", "--no-video", "--no-plot", "--json"])
     out, err = capsys.readouterr()
     assert code == 0, err
     report = read_json(run_dir / "eval" / "eval_inrun.json")  # the plain check is left alone
-    assert report["seeds"] == seeds and report["episodes"] == 50
+    assert report["seeds"] == seeds and report["episodes"] == 41
     # Deterministic episodes of the same parameters from the same starts: the same distances,
     # so the same median to the last bit, and the same success rate.
     assert report["median_final_distance_m"] == recorded["final_distance_m"]
@@ -247,7 +249,7 @@ def test_eval_in_run_starts_replays_the_passing_evaluation_exactly(passing_run, 
 
     assert main(["eval", str(run_dir), "--in-run-starts", "--no-video", "--no-plot"]) == 0
     out = capsys.readouterr().out
-    assert "the 50 starts of the in-run evaluation" in out and "replayed: 50 of 50" in out
+    assert "the 41 starts of the in-run evaluation" in out and "replayed: 41 of 41" in out
     assert "in-run:   100.0% below the threshold, median final distance" in out
     assert "differs" not in out
 
