@@ -117,10 +117,13 @@ def _add_run_command(commands) -> None:
                      help="async: in_order fits the model to early stopping, then takes "
                           "--policy-steps policy steps on it, in turns, while the arm collects "
                           "(the seed paper's partially asynchronous mode; default interleaved)")
-    run.add_argument("--obs-normalizer", choices=("start_to_target", "first_data"), default=None,
+    run.add_argument("--obs-normalizer", choices=("start_to_target", "first_data", "target_log"),
+                     default=None,
                      help="what the policy's observation normaliser is fitted to, once: the "
-                          "first trajectory and the poses from the start to the target, or the "
-                          "first trajectory alone (default: first_data)")
+                          "first trajectory and the poses from the start to the target, the "
+                          "first trajectory alone (default: first_data), or that with the "
+                          "object's points centred on their targets on a log scale, 1 mm apart "
+                          "near the goal (target_log)")
     run.add_argument("--max-kl", type=float, default=None, metavar="KL",
                      help="MB-MPO and ME-TRPO (async or sequential): the trust region, the "
                           "mean KL a policy step may reach (default: the task file's "

@@ -34,6 +34,7 @@ from pydantic import Field, model_validator
 from robot_app.config import FrozenModel, PositiveFloat, validate_model
 from robot_app.errors import ConfigError
 from robot_app.learning.algorithms import Algorithm
+from robot_app.learning.normaliser import ObsNormalizer
 from robot_app.runs import new_run_dir, read_run, save_task_copy, write_run_config
 
 Mode = Literal["async", "sequential", "gym", "replay", "video"]
@@ -101,7 +102,7 @@ class RunRequest(FrozenModel):
     training_noise_rad: float | None = Field(None, ge=0, le=0.5)
     # what the policy's observation normaliser is fitted to (learning.normaliser; None: the
     # config's default)
-    obs_normalizer: Literal["start_to_target", "first_data"] | None = None
+    obs_normalizer: ObsNormalizer | None = None
     learning_order: Literal["interleaved", "in_order"] | None = None
     collection_batch: int | None = Field(None, gt=0)
     # the trust region (mean KL per policy step) of MB-MPO and ME-TRPO (None: the task file's

@@ -19,6 +19,13 @@ what, is the question this module answers:
   the start and the target then lies within a few std (reach seed 0: the target pan at -2.2
   std instead of -15). Measured on reach seeds 0-3 (docs/results.md 0.10): no better than the
   default beyond the run-to-run spread, so it is an option (`robot-app run --obs-normalizer`).
+- "target_log": the first trajectory's statistics for the joint features, and the object's
+  points centred on their targets and scaled logarithmically (GaussianMLPPolicy: a negative
+  std): z = sign(e) log(1 + |e| / 2 mm) for a point error e (m, base frame). A point 1 mm off
+  its target is then 0.41 apart from one on it, where "first_data" puts lego's 1 mm at
+  0.008-0.034 std (its points' std is 2.9-12 cm: the first trajectory flails over half a metre),
+  and 12 cm off is 4.1, not past the input clip. For the insertion tasks, whose misses come in
+  2-3 mm off the axis with 1 mm of clearance (lego) or 3 mm (shape matching): an option.
 """
 
 from __future__ import annotations
@@ -31,8 +38,10 @@ from robot_app.kinematics import ArmKinematics, target_points
 from robot_app.tasks import Task
 from robot_app.types import OBS_DIM, POINTS_SLICE, Q_SLICE
 
-ObsNormalizer = Literal["start_to_target", "first_data"]
+ObsNormalizer = Literal["start_to_target", "first_data", "target_log"]
+OBS_NORMALIZERS: tuple[str, ...] = ObsNormalizer.__args__
 STD_FLOOR = 1e-3  # added to every std (rad, rad/s, m): a feature that never moved stays finite
+POINT_LOG_SCALE_M = 0.002  # "target_log": the point error (m) at which the scale turns logarithmic
 
 
 def start_to_target_poses(task: Task, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -63,6 +72,11 @@ def policy_obs_stats(first_obs: np.ndarray, task: Task | None,
         for cols, path in ((Q_SLICE, q), (POINTS_SLICE, points)):
             both = np.concatenate([obs[:, cols], path])
             mean[cols], std[cols] = both.mean(0), both.std(0)
-    elif kind not in ("start_to_target", "first_data"):
-        raise ValueError(f"unknown obs normaliser {kind!r}: use 'start_to_target' or 'first_data'")
+    elif kind == "target_log" and task is not None:
+        std = std + STD_FLOOR
+        mean[POINTS_SLICE] = target_points(task).reshape(-1)
+        std[POINTS_SLICE] = -POINT_LOG_SCALE_M  # negative: logarithmic (GaussianMLPPolicy)
+        return mean, std
+    elif kind not in OBS_NORMALIZERS:
+        raise ValueError(f"unknown obs normaliser {kind!r}: use one of {list(OBS_NORMALIZERS)}")
     return mean, std + STD_FLOOR

@@ -3,6 +3,13 @@
     obs (..., obs_dim) --normalise--> MLP --> mean (..., act_dim)
     a ~ N(mean, diag(exp(log_std))^2), log_std (act_dim,) clamped to [LOG_STD_MIN, LOG_STD_MAX]
 
+A negative std marks a feature scaled logarithmically: z = (obs - mean) / |std|, then
+sign(z) * log(1 + |z|) (slope 1/|std| at the mean, a few units at 100 |std|). The
+"target_log" normaliser (robot_app.learning.normaliser) centres the object's points on their
+targets that way, so that a millimetre near the goal is not 0.01 std of a feature whose std
+came from the first, flailing trajectory. Encoded in the std's sign so that the policy's
+buffers, flat vector and checkpoints keep their shape.
+
 Actions are *normalised*: torque (N·m) = clip(a, -1, 1) * action_scale (the task's torque
 limits). The policy never clips; whoever turns an action into a torque does (see
 robot_app.learning). The fixed observation normaliser (per-feature mean and std) is a pair of
@@ -98,9 +105,18 @@ class GaussianMLPPolicy(nn.Module):
         if obs.shape[-1:] != (self.obs_dim,):
             raise ShapeError(f"obs must have trailing dimension {self.obs_dim}, "
                              f"got shape {tuple(obs.shape)}")
+        return self.mean_net(self.normalise(obs)), self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def normalise(self, obs: Tensor) -> Tensor:
+        """The mean network's input for obs (..., obs_dim): (obs - mean) / |std|, log-scaled
+        where std < 0 (the module docstring), clipped to +-OBS_CLIP."""
         obs = obs.to(self.obs_mean.dtype)
-        normalised = ((obs - self.obs_mean) / self.obs_std).clamp(-OBS_CLIP, OBS_CLIP)
-        return self.mean_net(normalised), self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        scaled = (obs - self.obs_mean) / self.obs_std.abs()
+        logarithmic = self.obs_std < 0
+        if bool(logarithmic.any()):
+            scaled = torch.where(logarithmic, torch.sign(scaled) * torch.log1p(scaled.abs()),
+                                 scaled)
+        return scaled.clamp(-OBS_CLIP, OBS_CLIP)
 
     def distribution(self, obs: Tensor, params: Params | None = None) -> Independent:
         """The action distribution at obs (..., obs_dim): batch shape (...), event (act_dim,).
@@ -141,8 +157,9 @@ class GaussianMLPPolicy(nn.Module):
     def set_obs_normalizer(self, mean: np.ndarray | Tensor, std: np.ndarray | Tensor) -> None:
         """Fix the observation normalisation: obs -> (obs - mean) / std, each (obs_dim,).
 
-        std values below MIN_OBS_STD are raised to it. Raises ShapeError on a wrong shape and
-        ValueError on non-finite values or a negative std.
+        A negative std scales its feature logarithmically (the module docstring). |std| values
+        below MIN_OBS_STD are raised to it, keeping the sign. Raises ShapeError on a wrong shape
+        and ValueError on non-finite values.
         """
         mean_t = torch.as_tensor(np.asarray(mean, dtype=np.float64))
         std_t = torch.as_tensor(np.asarray(std, dtype=np.float64))
@@ -152,11 +169,10 @@ class GaussianMLPPolicy(nn.Module):
                                  f"got {tuple(value.shape)}")
             if not torch.isfinite(value).all():
                 raise ValueError(f"obs normaliser {name} must be finite, got {value.tolist()}")
-        if (std_t < 0).any():
-            raise ValueError(f"obs normaliser std must be >= 0, got {std_t.tolist()}")
+        sign = torch.where(std_t < 0, -1.0, 1.0).to(std_t.dtype)
         with torch.no_grad():
             self.obs_mean.copy_(mean_t)
-            self.obs_std.copy_(std_t.clamp_min(MIN_OBS_STD))
+            self.obs_std.copy_(sign * std_t.abs().clamp_min(MIN_OBS_STD))
 
     def _flat_state(self) -> list[Tensor]:
         # Trainable parameters first (in named_parameters order), then the normaliser.

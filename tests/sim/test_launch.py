@@ -158,13 +158,15 @@ def test_the_cli_and_the_panel_write_the_same_config_json_for_the_same_request(
     assert saved[0]["config"]["robot_time_budget_s"] == 45.0
 
 
-@pytest.mark.parametrize("mode", ["async", "sequential"])
-def test_the_normaliser_and_trust_region_options_reach_the_saved_config(tmp_path, mode):
+@pytest.mark.parametrize(("mode", "normaliser"), [("async", "start_to_target"),
+                                                  ("sequential", "target_log")])
+def test_the_normaliser_and_trust_region_options_reach_the_saved_config(tmp_path, mode,
+                                                                        normaliser):
     args = build_parser().parse_args(["run", "reach", "--mode", mode, "--obs-normalizer",
-                                      "start_to_target", "--runs-dir", str(tmp_path),
+                                      normaliser, "--runs-dir", str(tmp_path),
                                       "--max-kl", "0.05", "--confirm-episodes", "50"])
     saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
-    assert saved["config"]["obs_normalizer"] == "start_to_target"
+    assert saved["config"]["obs_normalizer"] == normaliser
     assert saved["config"]["policy_max_kl"] == 0.05
     assert saved["config"]["confirm_episodes"] == 50
     default = build_parser().parse_args(["run", "reach", "--mode", mode, "--runs-dir",

@@ -7,8 +7,11 @@ import numpy as np
 import pytest
 
 from robot_app.kinematics import ArmKinematics, target_points
-from robot_app.learning.normaliser import STD_FLOOR, policy_obs_stats, start_to_target_poses
-from robot_app.learning.policy import OBS_CLIP
+import torch
+
+from robot_app.learning.normaliser import (POINT_LOG_SCALE_M, STD_FLOOR, policy_obs_stats,
+                                          start_to_target_poses)
+from robot_app.learning.policy import OBS_CLIP, GaussianMLPPolicy
 from robot_app.tasks import load_task
 from robot_app.types import OBS_DIM, POINTS_SLICE, Q_SLICE, QD_SLICE
 
@@ -76,5 +79,43 @@ def test_bad_first_data_or_kind_is_refused_with_the_shape_or_the_choices():
         policy_obs_stats(np.zeros((0, OBS_DIM)), task)
     with pytest.raises(ValueError, match="got \\(3, 7\\)"):
         policy_obs_stats(np.zeros((3, 7)), task)
-    with pytest.raises(ValueError, match="'start_to_target' or 'first_data'"):
+    with pytest.raises(ValueError, match="'start_to_target', 'first_data', 'target_log'"):
         policy_obs_stats(np.zeros((3, OBS_DIM)), task, "running")  # type: ignore[arg-type]
+
+
+def test_target_log_puts_the_points_on_their_targets_a_millimetre_apart_and_far_ones_inside():
+    """lego: first_data leaves 1 mm at a few hundredths of a std; target_log centres the points
+    on their targets on a log scale: 1 mm off is log(1.5) = 0.41 from on target, 12 cm off
+    (the start) is log(61) = 4.1, inside the clip; the joint features are first_data's."""
+    task = load_task("lego_stacking")
+    rng = np.random.default_rng(2)
+    obs = first_trajectory_like(task, rng, spread_rad=0.2)  # a flailing first trajectory
+    first_mean, first_std = policy_obs_stats(obs, task, "first_data")
+    mean, std = policy_obs_stats(obs, task, "target_log")
+    for cols in (Q_SLICE, QD_SLICE):
+        np.testing.assert_array_equal(mean[cols], first_mean[cols])
+        np.testing.assert_array_equal(std[cols], first_std[cols])
+    np.testing.assert_allclose(mean[POINTS_SLICE], target_points(task).reshape(-1))
+    np.testing.assert_array_equal(std[POINTS_SLICE], -POINT_LOG_SCALE_M)
+
+    goal = torch.as_tensor(target_obs(task))
+    one_mm, twelve_cm = goal.clone(), goal.clone()
+    one_mm[POINTS_SLICE.start] += 0.001  # point 0, x (m, base frame)
+    twelve_cm[POINTS_SLICE][2::3] += 0.12  # every point 12 cm up (the start's height)
+    coarse = GaussianMLPPolicy(obs_normalizer=(first_mean, first_std))
+    assert float((coarse.normalise(one_mm) - coarse.normalise(goal)).abs().max()) < 0.05
+    policy = GaussianMLPPolicy(obs_normalizer=(mean, std))
+    at_goal = policy.normalise(goal)
+    np.testing.assert_allclose(at_goal[POINTS_SLICE].numpy(), 0.0, atol=1e-4)
+    apart = (policy.normalise(one_mm) - at_goal).numpy()
+    assert apart[POINTS_SLICE.start] == pytest.approx(np.log1p(0.5), rel=1e-4)  # float32
+    assert np.count_nonzero(apart) == 1
+    np.testing.assert_allclose(policy.normalise(twelve_cm)[POINTS_SLICE][2::3].numpy(),
+                               np.log1p(60.0), rtol=1e-5)
+    assert np.log1p(60.0) < OBS_CLIP
+
+    # The sign travels with the flat vector (what workers push) and the state dict.
+    copy = GaussianMLPPolicy()
+    copy.set_flat_params(policy.get_flat_params())
+    np.testing.assert_array_equal(copy.obs_std.numpy(), policy.obs_std.numpy())
+    np.testing.assert_array_equal(copy.normalise(one_mm).numpy(), policy.normalise(one_mm).numpy())
