@@ -325,6 +325,12 @@ class Task(FrozenModel):
     # and reach set "joints", measured on seeds 0-9 (docs/results.md 0.16, 0.17); shape matching
     # keeps "learned" (0.17: fewer passes with "joints").
     model_points: Literal["learned", "joints"] = "learned"
+    # What the policy's observation normaliser is fitted to, once, on this task
+    # (robot_app.learning.normaliser): "first_data", "start_to_target", or "target_log", the
+    # object's points centred on their targets on a log scale (1 mm off is 0.41 apart near the
+    # goal). None: the learner's default, "first_data". Async and sequential runs use it;
+    # `robot-app run --obs-normalizer` overrides it.
+    obs_normalizer: Literal["first_data", "start_to_target", "target_log"] | None = None
     # The fixture as a hard constraint on imagination (robot_app.learning.fixture): the
     # object's first point may pass below the fixture's entry (shape matching: the hole's mouth,
     # hole_depth_m above its target; lego stacking: the studs' top) only within this distance

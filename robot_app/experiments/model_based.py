@@ -69,6 +69,14 @@ def cell_points_from_joints(task: str) -> bool:
     return load_task(task).model_points == "joints"
 
 
+def cell_obs_normalizer(task: str, obs_normalizer: str | None = None) -> str | None:
+    """A cell's policy normaliser, as `robot-app run` has it: the method's own, else the task
+    file's obs_normalizer, else None (the config's default)."""
+    from robot_app.tasks import load_task
+
+    return obs_normalizer or load_task(task).obs_normalizer
+
+
 def task_for(cell: Cell, overrides: dict[str, dict[str, float]] | None) -> str:
     """The cell's task name, or, for a variant, the path of a copy of the task's TOML in the
     cell folder with the values of `overrides` ({section: {key: value}}) changed, so that the
@@ -101,6 +109,7 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
     s = cell.settings
     # The ensemble's seed follows the cell's: AsyncConfig.dynamics.seed is 0 unless set.
     task = task_for(cell, task_overrides)
+    normaliser = cell_obs_normalizer(task, obs_normalizer)
     dynamics = DynamicsConfig(seed=cell.seed, points_from_joints=cell_points_from_joints(task),
                               **({} if ema_weight is None else {"ema_weight": ema_weight}))
     config = AsyncConfig(task=task, algo=algo, seed=cell.seed,
@@ -114,7 +123,7 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
                          policy_max_kl=cell_max_kl(task, algo, max_kl),
                          learning_order=learning_order,
                          collection_batch=collection_batch,
-                         **({} if obs_normalizer is None else {"obs_normalizer": obs_normalizer}))
+                         **({} if normaliser is None else {"obs_normalizer": normaliser}))
     write_run_config(cell.folder, "async", config, runtime="local")
     save_task_copy(cell.folder, load_task(task))
     progress = finished(LocalRuntime(config, cell.folder, tensorboard=False).run())
@@ -140,7 +149,9 @@ def run_sequential(cell: Cell, algo: str) -> dict:
                               confirm_episodes=cell_confirm_episodes(cell.task),
                               policy_max_kl=cell_max_kl(cell.task, algo),
                               model_points_from_joints=cell_points_from_joints(cell.task),
-                              eval_episodes=s.eval_episodes)
+                              eval_episodes=s.eval_episodes,
+                              **({} if (normaliser := cell_obs_normalizer(cell.task)) is None
+                                 else {"obs_normalizer": normaliser}))
     write_run_config(cell.folder, "sequential", config)
     save_task_copy(cell.folder, load_task(cell.task))
     # SequentialRun writes the same metrics/eval.csv and status.json as an async run.

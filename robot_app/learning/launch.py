@@ -310,7 +310,6 @@ def _async_config(request: RunRequest, task_ref: str):
     optional = {"pacing": request.pacing, "total_trajectories": request.trajectories,
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
                 "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
-                "obs_normalizer": request.obs_normalizer,
                 "collection_batch": request.collection_batch,
                 "deploy_average_steps": request.deploy_average,
                 "restart_drop": request.restart_from_best,
@@ -336,8 +335,7 @@ def _sequential_config(request: RunRequest, task_ref: str):
               "confirm_pass": request.confirm_pass}
     optional = {"iterations": request.iterations, "rollouts_per_iteration": request.rollouts,
                 "max_epochs": request.epochs, "policy_steps": request.policy_steps,
-                "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes,
-                "obs_normalizer": request.obs_normalizer}
+                "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes}
     values.update({k: v for k, v in optional.items() if v is not None})
     from_task = _from_the_task(request, task_ref)
     values["model_points_from_joints"] = from_task.pop("points_from_joints")
@@ -352,9 +350,11 @@ def _from_the_task(request: RunRequest, task_ref: str) -> dict:
     --confirm-episodes, else the task's, absent: as many as the first set), for MB-MPO the
     trust region (policy_max_kl: --max-kl, else the task's mbmpo_max_kl; absent: the improver's
     default), where the model's points come from (points_from_joints: --model-points,
-    else the task's model_points; the caller puts it where its config keeps it), and the
+    else the task's model_points; the caller puts it where its config keeps it), the
     training arm's reset noise (training_noise_rad: --training-noise-rad, else the task's
-    initial.training_noise), resolved here so the run's config.json records it."""
+    initial.training_noise) and the policy's normaliser (obs_normalizer: --obs-normalizer,
+    else the task's; absent: the config's default), resolved here so the run's config.json
+    records it."""
     from robot_app.learning.improvers import trust_region
     from robot_app.tasks import load_task
 
@@ -375,6 +375,9 @@ def _from_the_task(request: RunRequest, task_ref: str) -> dict:
     values["training_noise_rad"] = (request.training_noise_rad
                                     if request.training_noise_rad is not None
                                     else task.initial.training_noise)
+    normaliser = request.obs_normalizer or task.obs_normalizer
+    if normaliser is not None:
+        values["obs_normalizer"] = normaliser
     return values
 
 

@@ -372,3 +372,17 @@ def test_a_grid_cell_takes_the_confirmation_set_from_the_task_file_as_robot_app_
     text = (tasks_dir() / "reach.toml").read_text(encoding="utf-8")
     edited.write_text(text.replace("\n[", "\nconfirm_episodes = 50\n\n[", 1), encoding="utf-8")
     assert cell_confirm_episodes(str(edited)) == 50
+
+
+def test_a_grid_cell_takes_the_policy_normaliser_from_the_task_file_unless_its_method_says(
+        tmp_path):
+    from robot_app.experiments.model_based import cell_obs_normalizer
+
+    assert cell_obs_normalizer("reach") is None  # the config's default, first_data
+    assert cell_obs_normalizer("reach", "start_to_target") == "start_to_target"  # the method's
+    edited = tmp_path / "reach_log.toml"
+    text = (tasks_dir() / "reach.toml").read_text(encoding="utf-8")
+    edited.write_text(text.replace("\n[", '\nobs_normalizer = "target_log"\n\n[', 1),
+                      encoding="utf-8")
+    assert cell_obs_normalizer(str(edited)) == "target_log"
+    assert cell_obs_normalizer(str(edited), "start_to_target") == "start_to_target"

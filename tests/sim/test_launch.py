@@ -284,6 +284,21 @@ def test_the_pass_rule_comes_from_the_task_file_unless_the_command_says(tmp_path
     assert saved["config"][key] == default
 
 
+@pytest.mark.parametrize("option, expected", [([], "target_log"),
+                                              (["--obs-normalizer", "first_data"], "first_data")])
+@pytest.mark.parametrize("mode", ["async", "sequential"])
+def test_the_policy_normaliser_comes_from_the_task_file_unless_the_command_says(tmp_path, option,
+                                                                              expected, mode):
+    task = tmp_path / "lego_log.toml"  # the shipped lego plus the normaliser line
+    text = (tasks_dir() / "lego_stacking.toml").read_text(encoding="utf-8")
+    task.write_text(text.replace("\n[", '\nobs_normalizer = "target_log"\n\n[', 1),
+                    encoding="utf-8")
+    args = build_parser().parse_args(["run", str(task), "--mode", mode, *option,
+                                      "--runs-dir", str(tmp_path / "runs")])
+    saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
+    assert saved["config"]["obs_normalizer"] == expected
+
+
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):
     first = make_run(RunRequest(task="reach", budget_s=30, runs_dir=str(tmp_path)))
     before = read_json(first.run_dir / "config.json")

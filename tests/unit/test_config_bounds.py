@@ -151,6 +151,17 @@ def test_a_task_s_model_points_other_than_learned_or_joints_is_refused(tmp_path:
     assert "model_points" in message and "'learned'" in message and "'joints'" in message, message
 
 
+@pytest.mark.parametrize("value", ["target", "running", 1, ""])
+def test_a_task_s_obs_normalizer_outside_the_three_kinds_is_refused(tmp_path: Path,
+                                                                    value: Any) -> None:
+    path = _task(tmp_path, "obs_normalizer", value)
+    with pytest.raises(ConfigError) as info:
+        load_task(path)
+    message = str(info.value)
+    assert "obs_normalizer" in message and "'target_log'" in message, message
+    assert load_task(_task(tmp_path, "obs_normalizer", "target_log")).obs_normalizer == "target_log"
+
+
 def test_reach_and_lego_take_the_model_s_points_from_the_joints(tmp_path: Path) -> None:
     assert load_task("lego_stacking").model_points == "joints"  # docs/results.md 0.16
     assert load_task("reach").model_points == "joints"  # 0.17
