@@ -221,7 +221,8 @@ def test_the_runs_criterion_is_the_tasks_pass_rate_unless_the_cli_asks_for_anoth
 
     assert rate("reach") == 0.9  # the default: the task file says nothing
     assert rate("shape_matching") == 0.95  # tasks/shape_matching.toml's pass_rate
-    assert rate("lego_stacking") == 0.9
+    assert rate("lego_stacking") == 0.95  # and so does lego's, since docs/results.md 0.27
+    assert rate("lego_stacking", "--pass-rate", "0.9") == 0.9  # its ablation
     assert rate("reach", "--pass-rate", "0.95") == 0.95
     assert rate("shape_matching", "--pass-rate", "1.0") == 1.0
 

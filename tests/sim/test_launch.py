@@ -289,14 +289,20 @@ def test_the_pass_rule_comes_from_the_task_file_unless_the_command_says(tmp_path
 @pytest.mark.parametrize("mode", ["async", "sequential"])
 def test_the_policy_normaliser_comes_from_the_task_file_unless_the_command_says(tmp_path, option,
                                                                               expected, mode):
-    task = tmp_path / "lego_log.toml"  # the shipped lego plus the normaliser line
-    text = (tasks_dir() / "lego_stacking.toml").read_text(encoding="utf-8")
+    task = tmp_path / "reach_log.toml"  # the shipped reach plus the normaliser line
+    text = (tasks_dir() / "reach.toml").read_text(encoding="utf-8")
     task.write_text(text.replace("\n[", '\nobs_normalizer = "target_log"\n\n[', 1),
                     encoding="utf-8")
-    args = build_parser().parse_args(["run", str(task), "--mode", mode, *option,
-                                      "--runs-dir", str(tmp_path / "runs")])
-    saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
-    assert saved["config"]["obs_normalizer"] == expected
+
+    def normaliser(task_ref, folder):
+        args = build_parser().parse_args(["run", str(task_ref), "--mode", mode, *option,
+                                          "--runs-dir", str(tmp_path / folder)])
+        saved = json.loads((make_run(run_request(args)).run_dir / "config.json").read_text())
+        return saved["config"]["obs_normalizer"]
+
+    assert normaliser(task, "edited") == expected
+    assert normaliser("lego_stacking", "lego") == expected  # its file sets it (results 0.27)
+    assert normaliser("reach", "reach") == ("first_data" if not option else expected)
 
 
 def test_resume_saves_only_the_new_budgets_and_refuses_other_changes(tmp_path):
