@@ -24,8 +24,9 @@ what, is the question this module answers:
   std): z = sign(e) log(1 + |e| / 2 mm) for a point error e (m, base frame). A point 1 mm off
   its target is then 0.41 apart from one on it, where "first_data" puts lego's 1 mm at
   0.008-0.034 std (its points' std is 2.9-12 cm: the first trajectory flails over half a metre),
-  and 12 cm off is 4.1, not past the input clip. For the insertion tasks, whose misses come in
-  2-3 mm off the axis with 1 mm of clearance (lego) or 3 mm (shape matching): an option.
+  and 12 cm off is 4.1, not past the input clip. Lego stacking's task file sets it: on seeds
+  0-9 every run passed, median 170 s against 257 s (docs/results.md 0.27). A task file's
+  `obs_normalizer` picks the kind; `robot-app run --obs-normalizer` overrides it.
 """
 
 from __future__ import annotations
