@@ -141,24 +141,19 @@ def test_the_cli_exits_2_and_names_the_field_of_a_bad_task_file(tmp_path: Path) 
     assert "control.rate_hz" in result.stderr and "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("value", ["fk", "Joints", True, 1, ""])
-def test_a_task_s_model_points_other_than_learned_or_joints_is_refused(tmp_path: Path,
-                                                                      value: Any) -> None:
-    path = _task(tmp_path, "model_points", value)
+@pytest.mark.parametrize("key, value, choices", [
+    *[("model_points", v, ("'learned'", "'joints'")) for v in ("fk", "Joints", True, 1, "")],
+    *[("obs_normalizer", v, ("'target_log'",)) for v in ("target", "running", 1, "")]])
+def test_a_task_s_model_points_or_obs_normalizer_outside_its_choices_is_refused(
+        tmp_path: Path, key: str, value: Any, choices: tuple[str, ...]) -> None:
+    path = _task(tmp_path, key, value)
     with pytest.raises(ConfigError) as info:
         load_task(path)
     message = str(info.value)
-    assert "model_points" in message and "'learned'" in message and "'joints'" in message, message
+    assert key in message and all(choice in message for choice in choices), message
 
 
-@pytest.mark.parametrize("value", ["target", "running", 1, ""])
-def test_a_task_s_obs_normalizer_outside_the_three_kinds_is_refused(tmp_path: Path,
-                                                                    value: Any) -> None:
-    path = _task(tmp_path, "obs_normalizer", value)
-    with pytest.raises(ConfigError) as info:
-        load_task(path)
-    message = str(info.value)
-    assert "obs_normalizer" in message and "'target_log'" in message, message
+def test_a_task_s_obs_normalizer_target_log_is_loaded(tmp_path: Path) -> None:
     assert load_task(_task(tmp_path, "obs_normalizer", "target_log")).obs_normalizer == "target_log"
 
 
