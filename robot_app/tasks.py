@@ -306,8 +306,13 @@ class Task(FrozenModel):
     # end well inside the threshold, or whose seated ends spread across it for geometric
     # reasons (lego's 1 mm clearance), may set less. `robot-app run --pass-margin` overrides it.
     pass_margin: Annotated[float, Strict(), Field(ge=0.0, lt=1.0)] | None = None
-    # The size of that confirmation set, the fresh episodes run only after a first set of 20
-    # passed (None: as many as the first set, 20). More separates a policy that truly does the
+    # The size of an in-run evaluation's first set (None: the learner's default, 20), at
+    # least 20 (issue 16). The pass counts whole episodes, so the first set sets how fine
+    # pass_rate can be: at 20 a rate above 0.95 asks for all 20, where 25 lets 0.96 pass at
+    # 24 of 25 (docs/results.md 0.28). `robot-app run --eval-episodes` overrides it.
+    eval_episodes: Annotated[int, Strict(), Field(ge=20, le=1000)] | None = None
+    # The size of the confirmation set, the fresh episodes run only after the first set
+    # passed (None: as many as the first set). More separates a policy that truly does the
     # task from one that passed by luck: at pass_rate 0.94, 19 of 20 then 47 of 50 passes a
     # policy that truly does 88 % in 4 % of its evaluations and one at 96 % in 70 %; 19 + 19
     # of 20 in 8 % and 66 % (docs/results.md 0.12 item 6). An integer, at least 20.

@@ -67,7 +67,9 @@ def _add_grid(sub) -> None:
     grid.add_argument("--budget-s", type=float, help="model-based robot-time budget (600)")
     grid.add_argument("--time-scale", type=float, help="robot s per wall s, realtime cells (1)")
     grid.add_argument("--eval-episodes", type=int, default=20,
-                      help="deterministic episodes per evaluation during training")
+                      help="deterministic episodes per evaluation during training (a "
+                           "model-based cell takes its task file's eval_episodes where it "
+                           "sets one, as it takes the file's pass_rate)")
     grid.add_argument("--out", type=Path, default=Path("results/grid"))
     grid.add_argument("--full-budget", action="store_true",
                       help="do not stop a cell at its first success: curves over the budget")

@@ -74,7 +74,8 @@ def _add_run_command(commands) -> None:
                      help="stop after this much training robot time (s, default 600)")
     run.add_argument("--data-workers", type=int, default=None, help="async: arms collecting")
     run.add_argument("--eval-episodes", type=int, default=None,
-                     help="episodes per evaluation on a simulated arm (default 20; 0: none); "
+                     help="episodes per evaluation on a simulated arm (default: the task file's "
+                          "eval_episodes, else 20; 0: none); "
                           "an evaluation passes at --pass-rate of them below the task's "
                           "threshold less the pass margin")
     run.add_argument("--pass-margin", type=float, default=None, metavar="FRACTION",

@@ -44,6 +44,16 @@ def cell_pass_margin(task: str) -> float:
     return PASS_MARGIN if margin is None else margin
 
 
+def cell_eval_episodes(task: str, grid_setting: int) -> int:
+    """A cell's first evaluation set, as `robot-app run` has it: the task file's
+    eval_episodes, part of its criterion like pass_rate; where the file sets none, the grid's
+    --eval-episodes (grid_setting)."""
+    from robot_app.tasks import load_task
+
+    first = load_task(task).eval_episodes
+    return grid_setting if first is None else first
+
+
 def cell_confirm_episodes(task: str) -> int | None:
     """A cell's confirmation set, as `robot-app run` has it: the task file's confirm_episodes,
     else None (as many as the first set)."""
@@ -118,7 +128,7 @@ def run_async(cell: Cell, algo: str, ema_weight: float | None = None,
                          robot_time_budget_s=s.budget_s, stop_on_success=not s.full_budget,
                          success_rate=cell_pass_rate(task), pass_margin=cell_pass_margin(task),
                          confirm_episodes=cell_confirm_episodes(task),
-                         eval_episodes=s.eval_episodes,
+                         eval_episodes=cell_eval_episodes(task, s.eval_episodes),
                          eval_interval_s=EVAL_INTERVAL_ROBOT_S / s.time_scale, dynamics=dynamics,
                          policy_max_kl=cell_max_kl(task, algo, max_kl),
                          learning_order=learning_order,
@@ -149,7 +159,7 @@ def run_sequential(cell: Cell, algo: str) -> dict:
                               confirm_episodes=cell_confirm_episodes(cell.task),
                               policy_max_kl=cell_max_kl(cell.task, algo),
                               model_points_from_joints=cell_points_from_joints(cell.task),
-                              eval_episodes=s.eval_episodes,
+                              eval_episodes=cell_eval_episodes(cell.task, s.eval_episodes),
                               **({} if (normaliser := cell_obs_normalizer(cell.task)) is None
                                  else {"obs_normalizer": normaliser}))
     write_run_config(cell.folder, "sequential", config)

@@ -309,7 +309,7 @@ def _async_config(request: RunRequest, task_ref: str):
               "confirm_pass": request.confirm_pass}
     optional = {"pacing": request.pacing, "total_trajectories": request.trajectories,
                 "robot_time_budget_s": request.budget_s, "data_workers": request.data_workers,
-                "eval_episodes": request.eval_episodes, "learning_order": request.learning_order,
+                "learning_order": request.learning_order,
                 "collection_batch": request.collection_batch,
                 "deploy_average_steps": request.deploy_average,
                 "restart_drop": request.restart_from_best,
@@ -335,7 +335,7 @@ def _sequential_config(request: RunRequest, task_ref: str):
               "confirm_pass": request.confirm_pass}
     optional = {"iterations": request.iterations, "rollouts_per_iteration": request.rollouts,
                 "max_epochs": request.epochs, "policy_steps": request.policy_steps,
-                "robot_time_budget_s": request.budget_s, "eval_episodes": request.eval_episodes}
+                "robot_time_budget_s": request.budget_s}
     values.update({k: v for k, v in optional.items() if v is not None})
     from_task = _from_the_task(request, task_ref)
     values["model_points_from_joints"] = from_task.pop("points_from_joints")
@@ -346,7 +346,8 @@ def _sequential_config(request: RunRequest, task_ref: str):
 def _from_the_task(request: RunRequest, task_ref: str) -> dict:
     """What the task file sets unless the request overrides it: the criterion (success_rate:
     --pass-rate, else the task's pass_rate, 0.9 unless it asks for more; pass_margin:
-    --pass-margin, else the task's, absent: the config's default, 0.2; confirm_episodes:
+    --pass-margin, else the task's, absent: the config's default, 0.2; eval_episodes, the
+    first set's size: --eval-episodes, else the task's, absent: 20; confirm_episodes:
     --confirm-episodes, else the task's, absent: as many as the first set), for MB-MPO the
     trust region (policy_max_kl: --max-kl, else the task's mbmpo_max_kl; absent: the improver's
     default), where the model's points come from (points_from_joints: --model-points,
@@ -364,6 +365,9 @@ def _from_the_task(request: RunRequest, task_ref: str) -> dict:
     margin = request.pass_margin if request.pass_margin is not None else task.pass_margin
     if margin is not None:
         values["pass_margin"] = margin
+    first = request.eval_episodes if request.eval_episodes is not None else task.eval_episodes
+    if first is not None:
+        values["eval_episodes"] = first
     confirm = (request.confirm_episodes if request.confirm_episodes is not None
                else task.confirm_episodes)
     if confirm is not None:

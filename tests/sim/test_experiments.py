@@ -363,15 +363,18 @@ def test_a_grid_cell_takes_the_pass_margin_from_the_task_file_as_robot_app_run_d
     assert cell_pass_margin(str(edited)) == 0.1
 
 
-def test_a_grid_cell_takes_the_confirmation_set_from_the_task_file_as_robot_app_run_does(
+def test_a_grid_cell_takes_its_evaluation_sets_from_the_task_file_as_robot_app_run_does(
         tmp_path):
-    from robot_app.experiments.model_based import cell_confirm_episodes
+    from robot_app.experiments.model_based import cell_confirm_episodes, cell_eval_episodes
 
     assert cell_confirm_episodes("reach") is None  # as many as the first set
-    edited = tmp_path / "reach_confirm.toml"
+    assert cell_eval_episodes("reach", 20) == 20  # the grid's --eval-episodes
+    edited = tmp_path / "reach_sets.toml"
     text = (tasks_dir() / "reach.toml").read_text(encoding="utf-8")
-    edited.write_text(text.replace("\n[", "\nconfirm_episodes = 50\n\n[", 1), encoding="utf-8")
+    edited.write_text(text.replace("\n[", "\nconfirm_episodes = 50\neval_episodes = 25\n\n[", 1),
+                      encoding="utf-8")
     assert cell_confirm_episodes(str(edited)) == 50
+    assert cell_eval_episodes(str(edited), 20) == 25  # the file's, as `robot-app run` takes it
 
 
 def test_a_grid_cell_takes_the_policy_normaliser_from_the_task_file_unless_its_method_says(

@@ -260,6 +260,7 @@ def test_the_training_noise_comes_from_the_task_file_unless_the_command_says(tmp
 
 # (config key, task file value, command-line value, the config's value without either)
 PASS_RULES = [("pass_margin", 0.1, 0.3, PASS_MARGIN),
+              ("eval_episodes", 25, 30, 20),
               ("confirm_episodes", 50, 30, None)]  # None: as many as the first set
 
 

@@ -87,6 +87,7 @@ def test_a_control_rate_outside_1_to_1000_hz_is_refused(tmp_path: Path, value: A
     *[("pass_margin", v) for v in (-0.1, 1.0, 1.5, float("nan"), True, "0.1")],
     *[("mbmpo_max_kl", v) for v in (0.0, -0.03, 1.5, float("nan"), True, "0.06")],
     *[("confirm_episodes", v) for v in (19, 0, 1001, 50.0, True, "50")],  # whole episodes
+    *[("eval_episodes", v) for v in (19, 0, 1001, 25.0, True, "25")],
 ])
 def test_a_task_pass_rule_or_trust_region_out_of_range_is_refused(tmp_path: Path, field: str,
                                                                   value: Any) -> None:
@@ -108,10 +109,12 @@ def test_a_task_pass_margin_is_the_learner_s_default_unless_the_file_sets_it(tmp
     assert load_task(_task(tmp_path, "pass_margin", 0.0)).pass_margin == 0.0  # no band
 
 
-def test_a_task_confirmation_set_is_as_large_as_the_first_unless_the_file_sets_it(
+def test_a_task_evaluation_sets_are_the_learner_s_unless_the_file_sets_them(
         tmp_path: Path) -> None:
     assert load_task("reach").confirm_episodes is None  # AsyncConfig: as many as eval_episodes
     assert load_task(_task(tmp_path, "confirm_episodes", 50)).confirm_episodes == 50
+    assert load_task("reach").eval_episodes is None  # AsyncConfig's 20
+    assert load_task(_task(tmp_path, "eval_episodes", 25)).eval_episodes == 25
 
 
 def test_a_task_trust_region_loads_and_is_unset_where_a_task_sets_none(tmp_path: Path) -> None:
