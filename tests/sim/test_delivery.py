@@ -215,13 +215,19 @@ def test_the_runs_criterion_is_the_tasks_pass_rate_unless_the_cli_asks_for_anoth
 
     config_of = _async_config if mode == "async" else _sequential_config
 
-    def rate(*argv):
+    def config(*argv):
         request = run_request(build_parser().parse_args(["run", *argv, "--mode", mode]))
-        return config_of(request, argv[0]).success_rate
+        return config_of(request, argv[0])
+
+    def rate(*argv):
+        return config(*argv).success_rate
 
     assert rate("reach") == 0.9  # the default: the task file says nothing
     assert rate("shape_matching") == 0.95  # tasks/shape_matching.toml's pass_rate
-    assert rate("lego_stacking") == 0.95  # and so does lego's, since docs/results.md 0.27
+    lego = config("lego_stacking")  # 24 of 25, then 96 of 100, since docs/results.md 0.28
+    assert (lego.success_rate, lego.eval_episodes, lego.confirm_episodes) == (0.96, 25, 100)
+    plain = config("reach")
+    assert (plain.eval_episodes, plain.confirm_episodes) == (20, None)  # the learner's
     assert rate("lego_stacking", "--pass-rate", "0.9") == 0.9  # its ablation
     assert rate("reach", "--pass-rate", "0.95") == 0.95
     assert rate("shape_matching", "--pass-rate", "1.0") == 1.0
