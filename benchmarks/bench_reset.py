@@ -9,13 +9,22 @@ loop and the safety layer, on the MuJoCo arm, ending when every joint is within 
 
 - "JointMove": the default (robot_app.control.pd.JointMove), computed torque on M(q) with a
   discrete-time design at 10 rad/s, scaled as a whole to the torque limits;
-- "PD 4 rad/s": the baseline it replaced, PDController's diagonal-inertia PD. Robot time is simulated time, so the figures do not depend on
-the CPU; the script reports and never fails on a miss. Each episode before a reset is one of:
+- "JointMove, B qd unscaled": the same until 2026-12-25, which scaled only the inertial term
+  and always added the full damping cancellation B qd (it anti-damps the light joints while a
+  shoulder runs at its top speed; see JointMove's docstring);
+- "PD 4 rad/s": the baseline both replaced, PDController's diagonal-inertia PD.
+
+Robot time is simulated time, so the figures do not depend on the CPU; the script reports and
+never fails on a miss. "past goal" is the furthest any joint went beyond its goal during the
+move (rad), "timeouts" the moves that ended at the 10 s timeout. Each episode before a reset is
+one of:
 
 - "exploring": 30 steps of uniform random torques at half the task's limits (an early episode);
+- "flailing": a whole horizon of uniform random torques at the full limits (what an untrained
+  policy does in a run's first trajectories);
 - "from target": the arm placed at the reach target (a late, successful reach episode).
 
---quick: 4 resets per task and case instead of 12, JointMove only (no baseline); about 6 s.
+--quick: 4 resets per task and case instead of 12, JointMove only (no baseline); about 10 s.
 """
 
 from __future__ import annotations
@@ -32,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from robot_app import cpu  # noqa: E402
 from robot_app.control.pd import JointMove, PDController  # noqa: E402
+from robot_app.types import Q_SLICE, QD_SLICE  # noqa: E402
 from robot_app.env import PR2Env  # noqa: E402
 from robot_app.tasks import load_task  # noqa: E402
 
@@ -39,18 +49,60 @@ TASKS = ("reach", "shape_matching", "lego_stacking")
 TARGET_S = 1.5  # the issue's median per reset
 
 
+class UnscaledDampingJointMove(JointMove):
+    """JointMove before 2026-12-25: s M W a + B qd, s the largest that fits the limits (0 when
+    the damping term alone fills one), then clipped."""
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        q, qd = observation[Q_SLICE], observation[QD_SLICE]
+        acceleration = self.kp * (self.q_goal - q) - self.kd * qd  # rad/s²
+        inertia = self.kinematics.mass_matrix(q)
+        inertial = inertia @ (self._hold_gain(inertia) @ acceleration)  # N·m
+        damping = self.damping * qd  # N·m
+        magnitude = np.abs(inertial)
+        moving = magnitude > 1e-12
+        room = self.limits - np.sign(inertial) * damping
+        scale = float(np.clip(np.min(room[moving] / magnitude[moving], initial=1.0), 0.0, 1.0))
+        return np.clip(scale * inertial + damping, -self.limits, self.limits)
+
+
 CONTROLLERS = {
     "JointMove": JointMove,
+    "JointMove, B qd unscaled": UnscaledDampingJointMove,
     "PD 4 rad/s": lambda task, q_goal, kinematics: PDController(task, [q_goal]),
 }
+CASES = ("exploring", "flailing", "from target")
+TIMEOUT_S = 10.0  # PR2Env's physical reset gives up after this much robot time
+
+
+def _recording(make_controller, moves: list):
+    """A reset_controller factory that records, per move, how far any joint went beyond its
+    goal (rad; 0 if none crossed it): the controller sees every observation of the move."""
+    def factory(task, q_goal, kinematics):
+        controller = make_controller(task, q_goal, kinematics)
+        goal = np.asarray(q_goal, dtype=float)
+        move = {"start_error": None, "past_goal_rad": 0.0}
+        moves.append(move)
+
+        def command(observation):
+            error = observation[Q_SLICE] - goal
+            if move["start_error"] is None:
+                move["start_error"] = np.sign(error)
+            beyond = float(np.max(-error * move["start_error"]))
+            move["past_goal_rad"] = max(move["past_goal_rad"], beyond)
+            return controller(observation)
+        return command
+    return factory
 
 
 def reset_times(task_name: str, episodes: int, case: str, seed: int = 0,
-                controller: str = "JointMove") -> list[float]:
-    """Robot seconds of `episodes` physical resets after episodes of the given case."""
+                controller: str = "JointMove") -> list[tuple[float, float]]:
+    """(robot seconds, rad past the goal) of `episodes` physical resets after episodes of the
+    given case."""
     task = load_task(task_name)
     env = PR2Env(task, pacing="fast", reset_mode="physical")
-    env.reset_controller = CONTROLLERS[controller]
+    moves: list[dict] = []
+    env.reset_controller = _recording(CONTROLLERS[controller], moves)
     rng = np.random.default_rng(seed)
     target_q = None
     if case == "from target":
@@ -59,25 +111,29 @@ def reset_times(task_name: str, episodes: int, case: str, seed: int = 0,
             env.close()
             return []  # the insertion tasks' targets are object poses, not joint angles
         target_q = np.array(list(joints.values()))
-    times = []
+    steps, amplitude = ((task.control.horizon_steps, 1.0) if case == "flailing"
+                        else (30, 0.5))  # steps, fraction of the torque limits
+    results = []
     try:
         env.reset(seed=seed)
         for i in range(episodes):
             if target_q is None:
-                for _ in range(task.control.horizon_steps):
+                for _ in range(steps):
                     *_, terminated, truncated, _ = env.step(
-                        rng.uniform(-0.5, 0.5, 7) * task.torque_limits)
+                        rng.uniform(-amplitude, amplitude, 7) * task.torque_limits)
                     if terminated or truncated:
                         break
             else:  # a teleport there, then the physical reset back
                 env.reset_mode = "teleport"
                 env.reset(options={"initial_q": target_q + rng.uniform(-0.02, 0.02, 7)})
                 env.reset_mode = "physical"
+            moves.clear()
             _, info = env.reset(seed=seed + 1 + i)
-            times.append(float(info["reset_robot_time_s"]))
+            past = max((move["past_goal_rad"] for move in moves), default=0.0)
+            results.append((float(info["reset_robot_time_s"]), past))
     finally:
         env.close()
-    return times
+    return results
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,22 +148,31 @@ def main(argv: list[str] | None = None) -> int:
           f"<= {TARGET_S:g} s")
     rows = []
     for task in TASKS:
-        for case in ("exploring", "from target"):
+        for case in CASES:
             medians = {}
             for controller in (["JointMove"] if args.quick else CONTROLLERS):
-                times = reset_times(task, episodes, case, controller=controller)
-                if not times:
+                results = reset_times(task, episodes, case, controller=controller)
+                if not results:
                     break
+                times = [t for t, _ in results]
+                past = [p for _, p in results]
+                timeouts = sum(t >= TIMEOUT_S - 1e-6 for t in times)
                 median = medians[controller] = float(np.median(times))
                 rows.append({"task": task, "case": case, "controller": controller,
                              "median_s": median, "max_s": float(np.max(times)),
-                             "samples_s": times})
-                verdict = "PASS" if median <= TARGET_S else "MISS"
-                print(f"  {task:15s} {case:12s} {controller:11s} median {median:5.2f}  "
-                      f"max {np.max(times):5.2f}  {verdict}")
+                             "samples_s": times, "timeouts": int(timeouts),
+                             "past_goal_rad": past})
+                # The target is the reset a run pays after most of its trajectories; a flail
+                # is its first few, reported as a worst case.
+                verdict = ("-" if case == "flailing"
+                           else "PASS" if median <= TARGET_S else "MISS")
+                print(f"  {task:15s} {case:11s} {controller:24s} median {median:5.2f}  "
+                      f"max {np.max(times):5.2f}  timeouts {timeouts:2d}  past goal median "
+                      f"{np.median(past):4.2f} max {np.max(past):4.2f} rad  {verdict}")
             if len(medians) == len(CONTROLLERS) and not args.quick:
-                print(f"  {'':15s} {'':12s} JointMove / PD median: "
-                      f"{medians['JointMove'] / medians['PD 4 rad/s']:.2f}")
+                print(f"  {'':15s} {'':11s} JointMove / PD median: "
+                      f"{medians['JointMove'] / medians['PD 4 rad/s']:.2f}; JointMove / "
+                      f"B qd unscaled: {medians['JointMove'] / medians['JointMove, B qd unscaled']:.2f}")
     if args.json:
         meta = {"quick": args.quick, "episodes": episodes, "target_median_s": TARGET_S,
                 "cpu": {**asdict(cpu.detect()), "header": cpu.header()}}

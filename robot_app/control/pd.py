@@ -61,7 +61,7 @@ class JointMove:
     scaled down as a whole to fit the task's torque limits.
 
         a   = k_p (q_goal - q) - k_d qd                  (rad/s², the designed acceleration)
-        tau = s M(q) W(q) a + B qd,  s in [0, 1] the largest with |tau| <= the limits  [N·m]
+        tau = s (M(q) W(q) a + B qd),  s in (0, 1] the largest with |tau| <= the limits [N·m]
 
     M(q) is the 7x7 joint-space inertia at the current configuration (Pinocchio's CRBA, kg·m²)
     and B the diagonal URDF joint damping (N·m·s/rad). Over one period the arm obeys
@@ -90,6 +90,14 @@ class JointMove:
       forearm onto the table for the whole 10 s timeout (shape matching and lego stacking).
       Scaling the whole acceleration keeps the joints coordinated instead: the move goes
       where the unsaturated one would, only slower.
+    - Scaling only the inertial term, s M W a + B qd (the controller until 2026-12-25): a
+      shoulder at its top speed (10 N·m against 10 N·m·s/rad of damping, 1 rad/s) leaves no
+      room, s = 0, and every joint then gets only B qd, which cancels its own damping: the
+      light joints spin on freely, pushed along their motion. After an untrained policy's
+      flail the forearm roll went 3.3 rad past its goal, and moves ended at the 10 s timeout
+      1.1-4.7 rad from the start (tests/sim/test_joint_move.py; benchmarks/bench_reset.py,
+      "flailing"). Scaling the damping term with the rest keeps (1 - s) of the joints' own
+      damping while the move is torque-limited: it only slows.
     - Coriolis and centrifugal terms (Pinocchio's RNEA): no measurable change at these speeds.
     The shoulders are torque-limited, not gain-limited: 10 N·m against 10 N·m·s/rad of damping
     is 1 rad/s at most.
@@ -119,12 +127,8 @@ class JointMove:
         q, qd = observation[Q_SLICE], observation[QD_SLICE]
         acceleration = self.kp * (self.q_goal - q) - self.kd * qd  # rad/s², per joint
         inertia = self.kinematics.mass_matrix(q)
-        inertial = inertia @ (self._hold_gain(inertia) @ acceleration)  # N·m
-        damping = self.damping * qd  # N·m, cancels the joints' own viscous damping
-        # Per joint, the largest s with |s * inertial + damping| <= limit; the move takes the
-        # smallest (0 when the damping term alone is over a limit: the final clip holds it).
-        magnitude = np.abs(inertial)
-        moving = magnitude > 1e-12
-        room = self.limits - np.sign(inertial) * damping
-        scale = float(np.clip(np.min(room[moving] / magnitude[moving], initial=1.0), 0.0, 1.0))
-        return np.clip(scale * inertial + damping, -self.limits, self.limits)
+        # N·m: the designed torque; B qd cancels the joints' own viscous damping
+        designed = inertia @ (self._hold_gain(inertia) @ acceleration) + self.damping * qd
+        # The largest s <= 1 with every |s * designed| within its limit (always > 0).
+        scale = min(1.0, float(np.min(self.limits / np.maximum(np.abs(designed), 1e-12))))
+        return np.clip(scale * designed, -self.limits, self.limits)

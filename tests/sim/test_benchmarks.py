@@ -52,9 +52,19 @@ def test_bench_reset_quick_reports_the_physical_reset_time_of_every_task(tmp_pat
     rows = report["rows"]
     assert {row["task"] for row in rows} == {"reach", "shape_matching", "lego_stacking"}
     assert {row["controller"] for row in rows} == {"JointMove"}  # the default; no baseline
+    # reach has a joint-space target; the insertion tasks' targets are object poses
+    assert {(row["task"], row["case"]) for row in rows} == {
+        *((task, case) for task in ("reach", "shape_matching", "lego_stacking")
+          for case in ("exploring", "flailing")), ("reach", "from target")}
     for row in rows:  # robot time of real moves: positive, within the move's 10 s timeout
         assert len(row["samples_s"]) == 4 and all(0 < t <= 10.2 for t in row["samples_s"])
-        assert (("PASS" if row["median_s"] <= 1.5 else "MISS") in result.stdout)
+        assert row["timeouts"] == sum(t >= 9.999 for t in row["samples_s"])
+        assert len(row["past_goal_rad"]) == 4
+        assert all(math.isfinite(p) and p >= 0.0 for p in row["past_goal_rad"])
+        verdict = ("-" if row["case"] == "flailing"
+                   else "PASS" if row["median_s"] <= 1.5 else "MISS")
+        assert any(line.split()[:2] == [row["task"], row["case"].split()[0]]
+                   and line.rstrip().endswith(verdict) for line in result.stdout.splitlines())
 
 
 def test_bench_control_quick_reports_tick_overhead_can_round_trip_and_jitter(tmp_path):
