@@ -52,7 +52,7 @@ def test_a_torque_limited_move_scales_its_whole_torque_and_never_pushes_a_joint_
     """The shoulder pan at its top speed away from the goal (1 rad/s: its damping alone takes
     the whole 10 N·m limit) while the forearm roll spins away from its goal: the command is
     the designed torque scaled down as a whole, so the forearm roll is braked, not pushed on
-    along its motion (the controller before 2026-12-25 sent it +0.2 N·m, its limit)."""
+    along its motion (the controller before 2026-12-25 sent it +0.025 N·m, along the spin)."""
     task = load_task("shape_matching")
     kinematics = ArmKinematics.from_task(task)
     q_goal = task.initial_q
