@@ -24,12 +24,19 @@ one of:
   policy does in a run's first trajectories);
 - "from target": the arm placed at the reach target (a late, successful reach episode).
 
---quick: 4 resets per task and case instead of 12, JointMove only (no baseline); about 10 s.
+"detoured" counts the moves that stalled against the scene and reached the start by the
+detour (robot_app.control.reset_move), "away" those that ended away from it (stalled again, or
+timed out). A last table replays four poses where flailing lego stacking policies left the
+arm, under the table's near edge, with the guard and without it (the straight move alone).
+
+--quick: 4 resets per task and case instead of 12, JointMove only (no baseline), and the
+wedged poses with the guard only; about 15 s.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from dataclasses import asdict
@@ -40,6 +47,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from robot_app import cpu  # noqa: E402
+from robot_app.control import reset_move  # noqa: E402
 from robot_app.control.pd import JointMove, PDController  # noqa: E402
 from robot_app.types import Q_SLICE, QD_SLICE  # noqa: E402
 from robot_app.env import PR2Env  # noqa: E402
@@ -95,10 +103,52 @@ def _recording(make_controller, moves: list):
     return factory
 
 
+# Where flailing lego stacking policies left the arm (rad; trajectory ends of four realtime
+# runs, 2026-12-25): the upper arm and the elbow under the table's near edge, where the
+# straight move presses the shoulder lift up into the table top at its 10 N·m limit.
+WEDGED_UNDER_THE_TABLE_RAD = {
+    "elbow under the edge": [-0.019, 0.699, -0.37, -2.137, 1.85, -1.603, 3.13],
+    "forearm rolled over": [0.075, 0.837, -0.655, -2.305, 3.04, -0.085, 2.065],
+    "upper arm rolled out": [0.342, 0.478, 1.065, -1.669, 2.606, -1.99, 2.087],
+    "shoulder lifted low": [0.113, 1.262, -0.612, -1.933, 1.992, -1.083, 1.768],
+}
+
+
+@contextlib.contextmanager
+def unguarded():
+    """The straight move alone, as before the guard: no stall ever ends or detours it."""
+    update = reset_move.StallGuard.update
+    reset_move.StallGuard.update = lambda self, *args: ""
+    try:
+        yield
+    finally:
+        reset_move.StallGuard.update = update
+
+
+def wedged_reset(q, *, guarded: bool = True) -> dict:
+    """The physical reset of lego stacking's arm placed at rest at q (rad): its outcome, robot
+    seconds, the torques written to the backend (N·m) and the final joint error (rad)."""
+    env = PR2Env("lego_stacking", reset_mode="teleport")
+    try:
+        env.reset(options={"initial_q": np.asarray(q, dtype=float)})
+        env.reset_mode = "physical"
+        sent = []
+        write = env.backend.write
+        env.backend.write = lambda command: (sent.append(np.array(command.torques)),
+                                             write(command))[1]
+        with contextlib.nullcontext() if guarded else unguarded():
+            _, info = env.reset(options={"initial_q": env.task.initial_q})
+        return {"outcome": info["reset_outcome"], "seconds": float(info["reset_robot_time_s"]),
+                "sent": np.array(sent), "limits": env.task.torque_limits,
+                "error_rad": float(np.max(np.abs(env.loop.last_state.q - env.task.initial_q)))}
+    finally:
+        env.close()
+
+
 def reset_times(task_name: str, episodes: int, case: str, seed: int = 0,
-                controller: str = "JointMove") -> list[tuple[float, float]]:
-    """(robot seconds, rad past the goal) of `episodes` physical resets after episodes of the
-    given case."""
+                controller: str = "JointMove") -> list[tuple[float, float, str]]:
+    """(robot seconds, rad past the goal, outcome) of `episodes` physical resets after episodes
+    of the given case."""
     task = load_task(task_name)
     env = PR2Env(task, pacing="fast", reset_mode="physical")
     moves: list[dict] = []
@@ -130,7 +180,7 @@ def reset_times(task_name: str, episodes: int, case: str, seed: int = 0,
             moves.clear()
             _, info = env.reset(seed=seed + 1 + i)
             past = max((move["past_goal_rad"] for move in moves), default=0.0)
-            results.append((float(info["reset_robot_time_s"]), past))
+            results.append((float(info["reset_robot_time_s"]), past, info["reset_outcome"]))
     finally:
         env.close()
     return results
@@ -154,29 +204,46 @@ def main(argv: list[str] | None = None) -> int:
                 results = reset_times(task, episodes, case, controller=controller)
                 if not results:
                     break
-                times = [t for t, _ in results]
-                past = [p for _, p in results]
+                times = [t for t, _, _ in results]
+                past = [p for _, p, _ in results]
+                outcomes = [o for _, _, o in results]
                 timeouts = sum(t >= TIMEOUT_S - 1e-6 for t in times)
+                detoured = outcomes.count(reset_move.DETOURED)
+                away = sum(o in reset_move.AWAY_FROM_START for o in outcomes)
                 median = medians[controller] = float(np.median(times))
                 rows.append({"task": task, "case": case, "controller": controller,
                              "median_s": median, "max_s": float(np.max(times)),
                              "samples_s": times, "timeouts": int(timeouts),
-                             "past_goal_rad": past})
+                             "past_goal_rad": past, "outcomes": outcomes,
+                             "detoured": detoured, "away": away})
                 # The target is the reset a run pays after most of its trajectories; a flail
                 # is its first few, reported as a worst case.
                 verdict = ("-" if case == "flailing"
                            else "PASS" if median <= TARGET_S else "MISS")
                 print(f"  {task:15s} {case:11s} {controller:24s} median {median:5.2f}  "
-                      f"max {np.max(times):5.2f}  timeouts {timeouts:2d}  past goal median "
+                      f"max {np.max(times):5.2f}  timeouts {timeouts:2d}  detoured "
+                      f"{detoured:2d}  away {away:2d}  past goal median "
                       f"{np.median(past):4.2f} max {np.max(past):4.2f} rad  {verdict}")
             if len(medians) == len(CONTROLLERS) and not args.quick:
                 print(f"  {'':15s} {'':11s} JointMove / PD median: "
                       f"{medians['JointMove'] / medians['PD 4 rad/s']:.2f}; JointMove / "
                       f"B qd unscaled: {medians['JointMove'] / medians['JointMove, B qd unscaled']:.2f}")
+    print("lego stacking, arms wedged under the table's near edge (from rest): outcome, robot s, "
+          "final joint error")
+    wedged = []
+    for pose, q in WEDGED_UNDER_THE_TABLE_RAD.items():
+        for guarded in ((True,) if args.quick else (True, False)):
+            result = wedged_reset(q, guarded=guarded)
+            wedged.append({"pose": pose, "guarded": guarded,
+                           **{k: result[k] for k in ("outcome", "seconds", "error_rad")}})
+            label = "guard and detour" if guarded else "straight move alone"
+            print(f"  {pose:22s} {label:20s} {result['outcome']:22s} {result['seconds']:5.2f} s"
+                  f"  {result['error_rad']:4.2f} rad")
     if args.json:
         meta = {"quick": args.quick, "episodes": episodes, "target_median_s": TARGET_S,
                 "cpu": {**asdict(cpu.detect()), "header": cpu.header()}}
-        args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+        args.json.write_text(json.dumps({"meta": meta, "rows": rows, "wedged": wedged},
+                                        indent=2))
     return 0
 
 

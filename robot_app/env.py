@@ -23,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from robot_app import env_ids, rewards
-from robot_app.control import ControlLoop
+from robot_app.control import ControlLoop, reset_move
 from robot_app.control.pd import JointMove
 from robot_app.errors import ConfigError, FaultLatched
 from robot_app.hal import open_backend
@@ -179,16 +179,19 @@ class PR2Env(gym.Env):
                 self.backend.connect()
             self.backend.teleport(q0)
             observation = self.loop.start()
-            reset_time = 0.0
+            reset_time, outcome = 0.0, reset_move.TELEPORTED
         else:
             observation = self.loop.start()
             began = self.loop.last_state.robot_time
-            observation = self._move_physically(q0, observation)
+            observation, outcome = self._move_physically(q0, observation)
             reset_time = float(self.loop.last_state.robot_time - began)
         self._steps = 0
         self._observation = observation
         info = self._info(observation, None)
         info["reset_robot_time_s"] = reset_time  # the physical move took this robot time (s)
+        # reset_move.REACHED, ...; one of reset_move.AWAY_FROM_START: the episode starts where
+        # the arm was left, not at its start (pressed against the scene, timed out, stopped)
+        info["reset_outcome"] = outcome
         return observation.astype(np.float32), info
 
     def step(self, action):
@@ -244,21 +247,26 @@ class PR2Env(gym.Env):
         return info
 
     def _move_physically(self, q_goal: np.ndarray, observation: np.ndarray,
-                         tolerance_rad: float = 0.02, timeout_s: float = 10.0) -> np.ndarray:
-        """A move to q_goal (JointMove) through the loop and the safety layer (robot time
-        passes); it ends within tolerance_rad of q_goal and 0.05 rad/s, or at timeout_s."""
-        controller = self.reset_controller(self.task, q_goal, self.kinematics)
-        start = self.loop.last_state.robot_time
-        while self.loop.last_state.robot_time - start < timeout_s:
+                         tolerance_rad: float = 0.02,
+                         timeout_s: float = 10.0) -> tuple[np.ndarray, str]:
+        """A move to q_goal through the loop and the safety layer (robot time passes), guarded
+        against pushing into the scene (robot_app.control.reset_move.move_to_start: the
+        straight JointMove, a detour when it stalls, the push ended when that stalls too).
+        It ends within tolerance_rad of q_goal and 0.05 rad/s, or at timeout_s. Returns (the
+        last observation, the outcome: reset_move.REACHED, DETOURED, STALLED, ...)."""
+
+        def step(torques: np.ndarray) -> np.ndarray | None:
             if self.safety.estopped or self.safety.faulted:
-                break  # zero torque is being sent: the move is over (the operator resets)
-            q, qd = observation[:7], observation[7:14]
-            if np.max(np.abs(q - q_goal)) < tolerance_rad and np.max(np.abs(qd)) < 0.05:
-                break
-            self.loop.act(controller(observation))
+                return None  # zero torque is being sent: the move is over (the operator resets)
+            self.loop.act(torques)
             self.loop.wait()
-            _, observation = self.loop.sense()
-        return observation
+            _, following = self.loop.sense()
+            return following
+
+        observation, outcome, _ = reset_move.move_to_start(
+            self.reset_controller, self.task, self.kinematics, q_goal, observation, step,
+            tolerance_rad=tolerance_rad, timeout_s=timeout_s)
+        return observation, outcome
 
 
 def _not_numeric(action) -> bool:

@@ -58,6 +58,8 @@ def _cmd_resume(args: argparse.Namespace) -> int:
 def _drive(run) -> int:
     """Run an async or sequential run to its end in this thread, one table row per
     trajectory, then the summary. Ctrl-C (or SIGTERM) stops it cleanly."""
+    from robot_app.control import reset_move
+
     _header(run)
     print(f"{'robot s':>8s} {'traj':>5s} {'return':>8s} {'final d':>8s} {'model v':>7s} "
           f"{'loss':>6s} {'policy v':>8s} {'stale d/p':>9s} {'eval ok':>7s} {'eval d':>7s}",
@@ -70,6 +72,13 @@ def _drive(run) -> int:
                   f"{record['file'] or run.run_dir / 'data' / 'quarantine'}", file=sys.stderr,
                   flush=True)
             return
+        if stream == "data" and record.get("reset_outcome") in reset_move.AWAY_FROM_START:
+            # the operator should hear of an arm pressed against the scene, and where it was
+            print(f"warning: the reset before trajectory {record['seq']} of data worker "
+                  f"{record['worker']} {record['reset_outcome']} after "
+                  f"{record['reset_robot_time_s']:.1f} s of robot time, away from the start "
+                  f"(its push was ended); the episode began where the arm was. Look for "
+                  f"something in the arm's way if this repeats", file=sys.stderr, flush=True)
         if stream == "safety" and record.get("event") in ("estop", "fault"):
             # the arm holds at zero torque until the operator's reset: a headless run must
             # say so, or it just looks stuck
@@ -143,6 +152,10 @@ def _summary(run, p: dict) -> None:
     print(f"{p['state']} ({p['reason']}): {p['trajectories']} trajectories, "
           f"{p['robot_time_s']:.1f} s of robot time ({p.get('reset_robot_time_s', 0.0):.1f} s "
           f"of it resets), {p['env_steps']} env steps")
+    if p.get("resets_detoured") or p.get("resets_away_from_start"):
+        print(f"physical resets: {p.get('resets_detoured', 0)} stalled against the scene and "
+              f"reached the start by the detour; {p.get('resets_away_from_start', 0)} ended "
+              f"away from it (those episodes began where the arm was)")
     if p.get("quarantined"):
         print(f"{p['quarantined']} bad trajectories (NaN or a wrong shape) were set aside in "
               f"{run_dir / 'data' / 'quarantine'} (why: quarantine.jsonl there)")

@@ -43,7 +43,9 @@ class Episode:
     clipped to [-1, 1]; rewards (T,) float32.
 
     final_distance_m: the env's last `distance` (m; NaN for an env without one). success: its
-    last `is_success`. reset_robot_time_s: robot time the reset took (s; 0 for a teleport).
+    last `is_success`. reset_robot_time_s: robot time the reset took (s; 0 for a teleport);
+    reset_outcome: how it ended (robot_app.control.reset_move: "reached", "stalled", ...; ""
+    from an env that does not say).
     safety_events: steps on which a safety stage changed the command; safety_zeroed: steps sent
     as zero torque (fault, e-stop). overruns: control-loop overruns during the episode.
     wall_start, wall_end: time.time() at the reset and after the last step (s). reset_seed:
@@ -57,6 +59,7 @@ class Episode:
     final_distance_m: float
     success: bool
     reset_robot_time_s: float = 0.0
+    reset_outcome: str = ""
     safety_events: int = 0
     safety_zeroed: int = 0
     overruns: int = 0
@@ -104,6 +107,7 @@ def collect_episode(env, act: Act, seed: int, *, action_scale: np.ndarray | None
     except RunStopped:
         return None  # stopped during the reset move (the arm was left at zero torque)
     reset_time = float(info.get("reset_robot_time_s", 0.0))
+    reset_outcome = str(info.get("reset_outcome", ""))
     rows: tuple[list, list, list, list] = ([], [], [], [])
     safety_events = safety_zeroed = 0
     done = False
@@ -127,6 +131,7 @@ def collect_episode(env, act: Act, seed: int, *, action_scale: np.ndarray | None
     return Episode(obs=observations, actions=actions, next_obs=next_observations, rewards=rewards,
                    final_distance_m=float(info.get("distance", float("nan"))),
                    success=bool(info.get("is_success", False)), reset_robot_time_s=reset_time,
+                   reset_outcome=reset_outcome,
                    safety_events=safety_events, safety_zeroed=safety_zeroed,
                    overruns=(loop.rate.stats.overruns - overruns_before) if loop is not None else 0,
                    wall_start=wall_start, wall_end=time.time(),

@@ -55,9 +55,10 @@ class _Record:
 class DataRecord(_Record):
     """One collected episode ("data"). robot_time_s: this arm's cumulative training robot time;
     episode_robot_time_s: this episode's, reset included (reset_robot_time_s of it was the
-    reset move; 0 for a teleport). policy_version: the policy that
-    collected it; member: whose adaptation (-1: the policy itself). staleness: policy versions
-    published meanwhile. safety_events / safety_zeroed / overruns: steps changed by a safety
+    reset move; 0 for a teleport), reset_outcome how that move ended (reset_move's "reached",
+    "stalled", ...: away from the start, the episode began where the arm was). policy_version:
+    the policy that collected it; member: whose adaptation (-1: the policy itself).
+    staleness: policy versions published meanwhile. safety_events / safety_zeroed / overruns: steps changed by a safety
     stage / sent as zero torque / control-loop overruns."""
 
     stream: ClassVar[str] = "data"
@@ -78,6 +79,7 @@ class DataRecord(_Record):
     safety_events: int
     safety_zeroed: int
     reset_robot_time_s: float = 0.0
+    reset_outcome: str = ""
 
     @classmethod
     def of(cls, episode, *, worker: int, seq: int, robot_time_s: float,
@@ -93,7 +95,8 @@ class DataRecord(_Record):
                    staleness=int(staleness), overruns=int(episode.overruns),
                    safety_events=int(episode.safety_events),
                    safety_zeroed=int(episode.safety_zeroed),
-                   reset_robot_time_s=float(episode.reset_robot_time_s))
+                   reset_robot_time_s=float(episode.reset_robot_time_s),
+                   reset_outcome=str(episode.reset_outcome))
 
 
 @dataclass(frozen=True)

@@ -65,6 +65,15 @@ def test_bench_reset_quick_reports_the_physical_reset_time_of_every_task(tmp_pat
                    else "PASS" if row["median_s"] <= 1.5 else "MISS")
         assert any(line.split()[:2] == [row["task"], row["case"].split()[0]]
                    and line.rstrip().endswith(verdict) for line in result.stdout.splitlines())
+        assert len(row["outcomes"]) == 4
+        assert row["detoured"] == row["outcomes"].count("reached by the detour")
+        assert row["away"] <= 4 - row["outcomes"].count("reached") - row["detoured"]
+    # the arms wedged under the table: with the guard, each one reaches its start by the detour
+    wedged = report["wedged"]
+    assert len(wedged) == 4 and all(w["guarded"] for w in wedged)  # --quick: no baseline
+    assert all(w["outcome"] == "reached by the detour" and w["error_rad"] < 0.02
+               and w["seconds"] < 10.0 for w in wedged)
+    assert sum("guard and detour" in line for line in result.stdout.splitlines()) == 4
 
 
 def test_bench_control_quick_reports_tick_overhead_can_round_trip_and_jitter(tmp_path):

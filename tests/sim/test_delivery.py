@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from robot_app.control import reset_move
 from robot_app.evaluation import evaluate_run
 from robot_app.learning.checkpoints import POLICY_CHECKPOINT, load_policy, save_policy
 from robot_app.learning.delivery import (BEST_CHECKPOINT, SUCCESS_CHECKPOINT, DeliveredPolicy,
@@ -174,6 +175,13 @@ def test_robot_time_counts_the_physical_resets_separately(passing_run):
     steps = sum(int(r["steps"]) for r in rows)
     assert status["reset_robot_time_s"] == pytest.approx(sum(resets))
     assert status["robot_time_s"] == pytest.approx(steps * 0.1 + sum(resets))
+    # how each reset ended, per trajectory, and the counts status.json gives the operator
+    outcomes = [r["reset_outcome"] for r in rows]
+    assert set(outcomes) <= {reset_move.REACHED, reset_move.DETOURED, *reset_move.AWAY_FROM_START}
+    assert outcomes.count(reset_move.REACHED) >= len(rows) - 1  # reach: nothing in the way
+    assert status["resets_detoured"] == outcomes.count(reset_move.DETOURED)
+    assert status["resets_away_from_start"] == sum(o in reset_move.AWAY_FROM_START
+                                                   for o in outcomes)
 
 
 def test_cli_reset_teleport_is_refused_on_the_can_arm(tmp_path, capsys):

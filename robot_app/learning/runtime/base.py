@@ -429,6 +429,7 @@ class Runtime(ABC):
         write_json(path, {"state": state, "mode": self.mode, "runtime": type(self).__name__,
                           **{k: snap[k] for k in ("reason", "limit", "trajectories", "env_steps",
                                                   "robot_time_s", "reset_robot_time_s",
+                                                  "resets_detoured", "resets_away_from_start",
                                                   "success_robot_time_s",
                                                   "eval_success_rate", "eval_final_distance_m",
                                                   "delivered_policy", "delivered_success_rate",

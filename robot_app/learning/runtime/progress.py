@@ -9,8 +9,11 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from robot_app.control import reset_move
+
 # status.json fields a resumed run takes over from its earlier sessions
-CARRIED_OVER = ("success_robot_time_s", "reset_robot_time_s", "delivered_policy",
+CARRIED_OVER = ("success_robot_time_s", "reset_robot_time_s", "resets_detoured",
+                "resets_away_from_start", "delivered_policy",
                 "delivered_success_rate", "delivered_final_distance_m", "delivered_robot_time_s",
                 "delivered_policy_version")
 
@@ -35,6 +38,11 @@ class Progress:
     eval_final_distance_m: float = float("nan")
     success_robot_time_s: float = float("nan")  # training robot time of the first success
     reset_robot_time_s: float = 0.0  # the physical reset moves' share of robot_time_s (s)
+    # Physical resets that stalled against the scene and were brought to the start by the
+    # detour, and those that ended away from it (stalled, no progress, timed out, stopped:
+    # those episodes began where the arm was; robot_app.control.reset_move).
+    resets_detoured: int = 0
+    resets_away_from_start: int = 0
     # The policy the run delivers (robot_app.learning.delivery): "checkpoints/success.pt" once
     # an evaluation passed, else "checkpoints/best.pt" (the best evaluated), "" before any; and
     # that evaluation's success rate, median final distance (m), the training robot time (s)
@@ -70,6 +78,9 @@ class Progress:
                 self.collection_ended = float(np.nanmax([self.collection_ended, record["wall_end"]]))
                 self.collection_s += record["wall_s"]
                 self.reset_robot_time_s += float(record.get("reset_robot_time_s", 0.0))
+                outcome = record.get("reset_outcome", "")
+                self.resets_detoured += outcome == reset_move.DETOURED
+                self.resets_away_from_start += outcome in reset_move.AWAY_FROM_START
             elif stream == "model":
                 self.model_version, self.model_val_loss = record["version"], record["val_loss"]
             elif stream == "policy":
