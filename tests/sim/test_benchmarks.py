@@ -128,3 +128,31 @@ def test_bench_dynamics_compiles_only_a_bf16_graph_on_native_bf16_and_never_when
     assert skipped_variants(QUICK_COUNTS, native_bf16=True) == [
         "bf16 + torch.compile skipped: --quick never compiles (tens of seconds)"]
     assert len(skipped_variants(QUICK_COUNTS, native_bf16=False)) == 2
+
+
+def test_bench_reset_replay_replays_recorded_trajectory_ends_with_and_without_the_guard(tmp_path):
+    """A run folder as robot-app run writes it (task.toml, data/traj-*.npz) whose one
+    trajectory ended with the arm wedged under the table: the straight move times out there,
+    the guarded one reaches the start by the detour."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import numpy as np
+    from bench_reset import WEDGED_UNDER_THE_TABLE_RAD
+
+    run = tmp_path / "runs" / "20261225-000000-lego_stacking-async"
+    (run / "data").mkdir(parents=True)
+    (run / "task.toml").write_text((ROOT / "tasks" / "lego_stacking.toml").read_text())
+    end = np.zeros((3, 23), dtype=np.float32)
+    end[-1, :7] = WEDGED_UNDER_THE_TABLE_RAD["elbow under the edge"]
+    np.savez(run / "data" / "traj-w00-000000.npz", obs=end, next_obs=end)
+    out = tmp_path / "replay.json"
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_reset_replay.py"), str(tmp_path / "runs"),
+         "--json", str(out)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(out.read_text())
+    assert_cpu_header_first(result.stdout, report)
+    (row,) = report["rows"]
+    assert row["straight"] == {"outcome": "timed out", "seconds": 10.0}
+    assert row["guarded"]["outcome"] == "reached by the detour"
+    assert row["guarded"]["seconds"] < 10.0
+    assert report["summary"]["guarded"]["outcomes"] == {"reached by the detour": 1}
