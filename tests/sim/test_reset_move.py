@@ -127,3 +127,23 @@ def test_without_the_guard_the_straight_move_pushes_into_the_table_until_its_tim
     assert reset["error_rad"] > 0.5
     # the shoulder lift (joint 1) held at its 10 N·m limit for the last 5 s
     assert np.all(np.abs(reset["sent"][-50:, 1]) > 0.999 * reset["limits"][1])
+
+
+def test_over_can_a_wedged_arm_is_reset_by_the_detour_through_the_driver_and_the_drives():
+    """The whole stack: PR2Env's reset through the safety layer, the CAN driver, the virtual
+    bus and the simulated drives (lockstep: the drives' physics advances one period per
+    command set, so the move does not depend on CPU speed; it runs paced, in real time)."""
+    from robot_app.env import PR2Env
+    from robot_app.hal.can.simulated import simulated_can_arm
+
+    task = load_task("lego_stacking")
+    with simulated_can_arm(task, "sim", mode="lockstep", state_timeout_s=1.0) as (backend, node):
+        node.reset(np.asarray(WEDGED_UNDER_THE_TABLE_RAD["elbow under the edge"]))
+        env = PR2Env(task, backend=backend, reset_mode="physical", calibration=backend.calibration)
+        try:
+            _, info = env.reset(options={"initial_q": task.initial_q})
+            assert info["reset_outcome"] == reset_move.DETOURED, info["reset_outcome"]
+            assert np.max(np.abs(node.q - task.initial_q)) < 0.03
+            assert env.safety.counters["clamp"] == 0  # the move kept to the torque limits
+        finally:
+            env.close()
