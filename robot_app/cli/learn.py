@@ -55,11 +55,28 @@ def _cmd_resume(args: argparse.Namespace) -> int:
     return _drive(make_run(request))
 
 
+def reset_warning(record: dict) -> str | None:
+    """The warning for a data record whose physical reset left the arm away from its start
+    (robot_app.control.reset_move.AWAY_FROM_START), else None."""
+    from robot_app.control import reset_move
+
+    outcome = record.get("reset_outcome")
+    if outcome not in reset_move.AWAY_FROM_START:
+        return None
+    why = {reset_move.STALLED: "pressed against something the detour did not free it from; "
+                               "its push was ended",
+           reset_move.TIMED_OUT: "still moving at its 10 s timeout",
+           reset_move.STOPPED: "stopped by an e-stop or a fault"}[outcome]
+    return (f"warning: the reset before trajectory {record['seq']} of data worker "
+            f"{record['worker']} ended away from the start after "
+            f"{float(record.get('reset_robot_time_s', 0.0)):.1f} s of robot time ({outcome}: "
+            f"{why}); the episode began where the arm was. If this repeats, look for something "
+            f"in the arm's way")
+
+
 def _drive(run) -> int:
     """Run an async or sequential run to its end in this thread, one table row per
     trajectory, then the summary. Ctrl-C (or SIGTERM) stops it cleanly."""
-    from robot_app.control import reset_move
-
     _header(run)
     print(f"{'robot s':>8s} {'traj':>5s} {'return':>8s} {'final d':>8s} {'model v':>7s} "
           f"{'loss':>6s} {'policy v':>8s} {'stale d/p':>9s} {'eval ok':>7s} {'eval d':>7s}",
@@ -72,13 +89,9 @@ def _drive(run) -> int:
                   f"{record['file'] or run.run_dir / 'data' / 'quarantine'}", file=sys.stderr,
                   flush=True)
             return
-        if stream == "data" and record.get("reset_outcome") in reset_move.AWAY_FROM_START:
-            # the operator should hear of an arm pressed against the scene, and where it was
-            print(f"warning: the reset before trajectory {record['seq']} of data worker "
-                  f"{record['worker']} {record['reset_outcome']} after "
-                  f"{record['reset_robot_time_s']:.1f} s of robot time, away from the start "
-                  f"(its push was ended); the episode began where the arm was. Look for "
-                  f"something in the arm's way if this repeats", file=sys.stderr, flush=True)
+        warning = reset_warning(record) if stream == "data" else None
+        if warning:  # the operator should hear of an arm left away from its start
+            print(warning, file=sys.stderr, flush=True)
         if stream == "safety" and record.get("event") in ("estop", "fault"):
             # the arm holds at zero torque until the operator's reset: a headless run must
             # say so, or it just looks stuck

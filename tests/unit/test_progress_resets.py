@@ -26,3 +26,16 @@ def test_the_reset_outcomes_are_counted_and_carried_over_a_resume():
     assert snap["resets_away_from_start"] == 2  # stalled, timed out
     assert snap["reset_robot_time_s"] == pytest.approx(21.4)
     assert {"resets_detoured", "resets_away_from_start"} <= set(CARRIED_OVER)
+
+
+def test_the_run_warns_the_operator_of_every_reset_that_left_the_arm_away_from_its_start():
+    from robot_app.cli.learn import reset_warning
+
+    record = {"seq": 7, "worker": 0, "reset_robot_time_s": 6.1}
+    stalled = reset_warning({**record, "reset_outcome": reset_move.STALLED})
+    assert stalled.startswith("warning: the reset before trajectory 7 of data worker 0 ended "
+                              "away from the start after 6.1 s of robot time (stalled: ")
+    assert "its push was ended" in stalled and "the episode began where the arm was" in stalled
+    assert "still moving" in reset_warning({**record, "reset_outcome": reset_move.TIMED_OUT})
+    for fine in (reset_move.REACHED, reset_move.DETOURED, reset_move.TELEPORTED, ""):
+        assert reset_warning({**record, "reset_outcome": fine}) is None
