@@ -251,7 +251,8 @@ class PR2Env(gym.Env):
                          timeout_s: float = 10.0) -> tuple[np.ndarray, str]:
         """A move to q_goal through the loop and the safety layer (robot time passes), guarded
         against pushing into the scene (robot_app.control.reset_move.move_to_start: the
-        straight JointMove, a detour when it stalls, the push ended when that stalls too).
+        straight JointMove, a detour when it is pressed or stuck, the push ended when nothing
+        frees the arm).
         It ends within tolerance_rad of q_goal and 0.05 rad/s, or at timeout_s. Returns (the
         last observation, the outcome: reset_move.REACHED, DETOURED, STALLED, ...)."""
 

@@ -38,9 +38,9 @@ class Progress:
     eval_final_distance_m: float = float("nan")
     success_robot_time_s: float = float("nan")  # training robot time of the first success
     reset_robot_time_s: float = 0.0  # the physical reset moves' share of robot_time_s (s)
-    # Physical resets that stalled against the scene and were brought to the start by the
-    # detour, and those that ended away from it (stalled, no progress, timed out, stopped:
-    # those episodes began where the arm was; robot_app.control.reset_move).
+    # Physical resets that were pressed against the scene and brought to the start by the
+    # detour, and those that ended away from it (stalled, timed out, stopped: those episodes
+    # began where the arm was; robot_app.control.reset_move).
     resets_detoured: int = 0
     resets_away_from_start: int = 0
     # The policy the run delivers (robot_app.learning.delivery): "checkpoints/success.pt" once
