@@ -24,9 +24,9 @@ one of:
   policy does in a run's first trajectories);
 - "from target": the arm placed at the reach target (a late, successful reach episode).
 
-"detoured" counts the moves that stalled against the scene and reached the start by the
-detour (robot_app.control.reset_move), "away" those that ended away from it (stalled again, or
-timed out). A last table replays four poses where flailing lego stacking policies left the
+"detoured" counts the moves that were pressed against the scene (or stuck) and reached the
+start by the detour (robot_app.control.reset_move), "away" those that ended away from it
+(stalled after the detour, or timed out). A last table replays four poses where flailing lego stacking policies left the
 arm, under the table's near edge, with the guard and without it (the straight move alone).
 
 --quick: 4 resets per task and case instead of 12, JointMove only (no baseline), and the

@@ -121,8 +121,8 @@ def move_to_start(make_controller, task, kinematics, q_start, observation: np.nd
        when it drags a link across the table, so only NO_PROGRESS ends it; it then ends its
        push with one period of zero torque, and the episode starts where the arm is.
 
-    Every leg ends within tolerance_rad of q_start on every joint and below settled_rad_s, or
-    at timeout_s of robot time in all. Returns (the last observation, the outcome: REACHED,
+    It ends within tolerance_rad of q_start on every joint and below settled_rad_s, or at
+    timeout_s of robot time in all (the legs share it). Returns (the last observation, the outcome: REACHED,
     DETOURED, STALLED, TIMED_OUT or STOPPED, the robot seconds it took)."""
     period_s = 1.0 / task.control.rate_hz
     q_start = np.asarray(q_start, dtype=float)
