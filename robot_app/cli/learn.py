@@ -166,8 +166,8 @@ def _summary(run, p: dict) -> None:
           f"{p['robot_time_s']:.1f} s of robot time ({p.get('reset_robot_time_s', 0.0):.1f} s "
           f"of it resets), {p['env_steps']} env steps")
     if p.get("resets_detoured") or p.get("resets_away_from_start"):
-        print(f"physical resets: {p.get('resets_detoured', 0)} pressed against the scene "
-              f"reached the start by the detour; {p.get('resets_away_from_start', 0)} ended "
+        print(f"physical resets: {p.get('resets_detoured', 0)} were pressed against the scene "
+              f"and reached the start by the detour; {p.get('resets_away_from_start', 0)} ended "
               f"away from it (those episodes began where the arm was)")
     if p.get("quarantined"):
         print(f"{p['quarantined']} bad trajectories (NaN or a wrong shape) were set aside in "

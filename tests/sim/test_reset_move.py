@@ -1,6 +1,8 @@
 """The physical reset's guard (robot_app.control.reset_move): a move pressed against the scene
 is detected, detoured around, and when nothing frees it, its push is ended; a move that only
-brakes a joint flung away from its goal is left alone. Robot time here is simulated time: no CPU speed in it."""
+brakes a joint flung away from its goal is left alone. The guard counts control periods, and
+the arms here advance one period per command (MuJoCo, or the CAN drives in lockstep), so no
+outcome depends on CPU speed (checked with both cores busy)."""
 
 from __future__ import annotations
 
